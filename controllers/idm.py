@@ -1,0 +1,78 @@
+"""Intelligent Driver Model (Treiber, Hennecke, Helbing 2000), REFERENCE.md section 1."""
+from dataclasses import dataclass
+import math
+
+import numba as nb
+
+from controllers.validation import check_range
+
+GAP_FLOOR = 0.01  # [m] smallest gap the IDM formula sees; keeps (s*/s)^2 finite at contact
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    v0: float = 30.0      # desired speed [m/s]
+    T: float = 1.0        # desired time headway [s]
+    a: float = 1.3        # maximum acceleration [m/s^2]
+    b: float = 2.0        # comfortable deceleration [m/s^2]
+    delta: float = 4.0    # acceleration exponent [-]
+    s0: float = 2.0       # jam distance [m]
+    noise: float = 0.3    # sigma of the acceleration noise; added as sqrt(dt)*N(0, noise) [m/s^2 * s^-1/2]
+
+    def __post_init__(self):
+        check_range("idm.v0", self.v0, 0.0, 100.0, lo_open=True)
+        check_range("idm.T", self.T, 0.0, 10.0, lo_open=True)
+        check_range("idm.a", self.a, 0.0, 10.0, lo_open=True)
+        check_range("idm.b", self.b, 0.0, 10.0, lo_open=True)
+        check_range("idm.delta", self.delta, 0.0, 20.0, lo_open=True)
+        check_range("idm.s0", self.s0, 0.0, 50.0)
+        check_range("idm.noise", self.noise, 0.0, 5.0)
+
+
+@nb.njit(cache=True)
+def desired_gap(v, v_lead, T, a, b, s0):
+    """s* = s0 + max(0, v*T + v*(v - v_lead) / (2*sqrt(a*b))) [m]."""
+    return s0 + max(0.0, v * T + v * (v - v_lead) / (2.0 * math.sqrt(a * b)))
+
+
+@nb.njit(cache=True)
+def free_term(v, v0, delta):
+    """(v/v0)^delta, with the common delta = 4 done by two squarings (pow is the slow path)."""
+    r = v / v0
+    if delta == 4.0:
+        r2 = r * r
+        return r2 * r2
+    return r ** delta
+
+
+@nb.njit(cache=True)
+def idm_accel(v, v_lead, gap, v0, T, a, b, delta, s0):
+    """a_idm = a*[1 - (v/v0)^delta - (s*/s)^2] [m/s^2]; gap is bumper to bumper [m]."""
+    s = max(gap, GAP_FLOOR)
+    ss = desired_gap(v, v_lead, T, a, b, s0) / s
+    return a * (1.0 - free_term(v, v0, delta) - ss * ss)
+
+
+@nb.njit(cache=True)
+def idm_free_accel(v, v0, a, delta):
+    """IDM with no leader ahead: a*[1 - (v/v0)^delta] [m/s^2]."""
+    return a * (1.0 - free_term(v, v0, delta))
+
+
+def equilibrium_gap(v, p: IDMParams):
+    """s_e(v) = (s0 + v*T) / sqrt(1 - (v/v0)^delta) [m], the gap at which IDM holds speed v."""
+    return (p.s0 + v * p.T) / math.sqrt(1.0 - (v / p.v0) ** p.delta)
+
+
+def equilibrium_speed(gap, p: IDMParams, tol=1e-12):
+    """The speed v with s_e(v) = gap, by bisection on [0, v0) [m/s]."""
+    if gap <= p.s0:
+        return 0.0
+    lo, hi = 0.0, p.v0 * (1.0 - 1e-15)
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        if equilibrium_gap(mid, p) < gap:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)

@@ -1,0 +1,28 @@
+"""Config validation shared by every layer: one error type, one message shape."""
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value; the message names the dotted key, the value and what is allowed."""
+
+
+def check_range(key, value, lo=None, hi=None, lo_open=False, hi_open=False):
+    """Raise ConfigError unless lo <= value <= hi (strict where *_open)."""
+    ok = True
+    if lo is not None:
+        ok = ok and (value > lo if lo_open else value >= lo)
+    if hi is not None:
+        ok = ok and (value < hi if hi_open else value <= hi)
+    if value != value:  # NaN
+        ok = False
+    if not ok:
+        left = "(" if lo_open else "["
+        right = ")" if hi_open else "]"
+        lo_s = "-inf" if lo is None else f"{lo:g}"
+        hi_s = "inf" if hi is None else f"{hi:g}"
+        raise ConfigError(f"{key}={value!r} is out of range; allowed {left}{lo_s}, {hi_s}{right}")
+
+
+def check_choice(key, value, choices):
+    """Raise ConfigError unless value is one of choices."""
+    if value not in choices:
+        raise ConfigError(f"{key}={value!r} is not allowed; choose one of {', '.join(map(str, choices))}")

@@ -1,0 +1,27 @@
+"""Columns of State.acc: online sums, over the evaluation window unless noted.
+
+Metric sums (VEH_STEPS .. SUM_ABS_A_REAL) cover vehicles inside the control range only.
+"""
+_NAMES = (
+    "VEH_STEPS",       # vehicle-steps in the control range [-]
+    "SUM_V",           # sum of speeds [m/s]
+    "SUM_V2",          # sum of squared speeds [m^2/s^2]
+    "DIST",            # distance travelled [m]
+    "FUEL_RAV4",       # fuel, set-up "rav4" [g]
+    "FUEL_PAPER",      # fuel, set-up "paper-code" [g]
+    "SUM_ABS_A",       # sum of |commanded noise-free acceleration after safety| [m/s^2]
+    "SUM_ABS_A_REAL",  # sum of |realized acceleration (v' - v)/dt, noise included| [m/s^2]
+    "AV_STEPS",        # AV-steps in the control range [-]
+    "EXITS",           # vehicles leaving the downstream end [-]
+    "LANE_CHANGES",    # accepted lane changes [-]
+    "SAFETY",          # safety-bound interventions, whole run [-]
+    "COLLISIONS",      # steps where the bound could not keep the emergency deceleration, whole run [-]
+    "VEH_UPDATES",     # vehicles integrated, whole run [-]
+    "ENTERED",         # vehicles inserted, whole run [-]
+    "EXITED",          # vehicles that left, whole run [-]
+    "LC_CONFLICTS",    # lane-change proposals refused because another vehicle claimed the gap [-]
+)
+for _i, _n in enumerate(_NAMES):
+    globals()[_n] = _i
+NACC = len(_NAMES)
+NAMES = _NAMES

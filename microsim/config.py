@@ -1,0 +1,288 @@
+"""Frozen, validated, composed scenario configs and dotted-path overrides (`--set idm.a=1.0`)."""
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+import math
+
+from controllers.follower_stopper import FollowerStopperParams
+from controllers.idm import IDMParams
+from controllers.validation import ConfigError, check_choice, check_range
+
+ROAD_KINDS = ("ring", "highway")
+CONTROLLERS = ("idm", "fs", "expert", "policy")
+HEADWAYS = ("deterministic", "poisson")
+ENERGY_SETUPS = ("rav4", "paper-code")
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    length: float = 5.0            # vehicle length [m]
+    accel_min: float = -4.5        # bound on commanded acceleration (SUMO vType decel) [m/s^2]
+    accel_max: float = 2.6         # bound on commanded acceleration (SUMO vType accel) [m/s^2]
+    emergency_decel: float = 9.0   # deceleration the safety bound assumes for leader and follower [m/s^2]
+
+    def __post_init__(self):
+        check_range("vehicle.length", self.length, 0.0, 30.0, lo_open=True)
+        check_range("vehicle.accel_min", self.accel_min, -20.0, 0.0, hi_open=True)
+        check_range("vehicle.accel_max", self.accel_max, 0.0, 20.0, lo_open=True)
+        check_range("vehicle.emergency_decel", self.emergency_decel, 0.0, 50.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class RoadConfig:
+    kind: str = "highway"          # "ring" or "highway"
+    lanes: int = 5                 # number of lanes [-]
+    speed_limit: float = 30.0      # speed limit of the road outside the slow segment [m/s]
+    end_speed: float = 5.0         # speed limit of the slow downstream segment [m/s]
+    entry_length: float = 600.0    # entry zone upstream of the studied section [m]
+    section_length: float = 1609.0 # studied section, including the slow segment [m]
+    slow_length: float = 100.0     # slow segment at the downstream end of the section [m]
+
+    def __post_init__(self):
+        check_choice("road.kind", self.kind, ROAD_KINDS)
+        check_range("road.lanes", self.lanes, 1, 16)
+        check_range("road.speed_limit", self.speed_limit, 0.0, 100.0, lo_open=True)
+        check_range("road.end_speed", self.end_speed, 0.0, self.speed_limit, lo_open=True)
+        check_range("road.entry_length", self.entry_length, 0.0, 1e5)
+        check_range("road.section_length", self.section_length, 1.0, 1e6)
+        check_range("road.slow_length", self.slow_length, 0.0, self.section_length, hi_open=True)
+
+    @property
+    def length(self):
+        """Total open-road length from the entry point to the exit [m]."""
+        return self.entry_length + self.section_length
+
+    @property
+    def slow_start(self):
+        """Position where the slow segment starts [m]."""
+        return self.length - self.slow_length
+
+
+@dataclass(frozen=True)
+class RingConfig:
+    vehicles: int = 22             # vehicles per lane [-]
+    length: float = 260.0          # circumference [m]
+    perturbation: float = 0.0      # initial displacement of vehicle 0 of each lane, as a fraction of the spacing [-]
+
+    def __post_init__(self):
+        check_range("ring.vehicles", self.vehicles, 1, 1_000_000)
+        check_range("ring.length", self.length, 1.0, 1e8)
+        check_range("ring.perturbation", self.perturbation, -0.9, 0.9)
+
+
+@dataclass(frozen=True)
+class LaneChangeParams:
+    """MOBIL-like lane changes (Kesting, Treiber, Helbing 2007), REFERENCE.md section 3.
+
+    `frequency` is how often a driver reconsiders its lane: each step a human evaluates MOBIL
+    with probability min(1, frequency*dt), so 1/frequency is the mean time between two looks.
+    """
+    enabled: bool = True
+    frequency: float = 1.0         # lane reconsiderations per second per driver [1/s]
+    politeness: float = 0.2        # MOBIL p [-]
+    threshold: float = 0.1         # MOBIL delta_a_th [m/s^2]
+    safe_decel: float = 4.0        # MOBIL b_safe: largest deceleration imposed on the new follower [m/s^2]
+    keep_right_bias: float = 0.2   # added to the threshold to the left, taken off it to the right [m/s^2]
+
+    def __post_init__(self):
+        check_range("lane_change.frequency", self.frequency, 0.0, 100.0)
+        check_range("lane_change.politeness", self.politeness, 0.0, 1.0)
+        check_range("lane_change.threshold", self.threshold, 0.0, 10.0)
+        check_range("lane_change.safe_decel", self.safe_decel, 0.0, 20.0, lo_open=True)
+        check_range("lane_change.keep_right_bias", self.keep_right_bias, 0.0, 10.0)
+
+
+@dataclass(frozen=True)
+class InflowConfig:
+    rate: float = 2100.0           # demand per lane [veh/h/lane]
+    depart_speed: float = 25.5     # speed at insertion (the original's) [m/s]
+    headways: str = "deterministic"  # "deterministic" (SUMO-like, lanes staggered) or "poisson"
+
+    def __post_init__(self):
+        check_range("inflow.rate", self.rate, 0.0, 10000.0)
+        check_range("inflow.depart_speed", self.depart_speed, 0.0, 100.0)
+        check_choice("inflow.headways", self.headways, HEADWAYS)
+
+
+@dataclass(frozen=True)
+class AVConfig:
+    penetration: float = 0.05      # share of AVs [-]; placed at the end of warm-up and in the inflow
+    controller: str = "idm"        # "idm" = all-human baseline (no vehicle converted), "fs", "expert", "policy"
+    u: float = 5.0                 # desired speed U of the "fs" controller [m/s] ("expert" uses road.end_speed)
+    policy: str = ""               # path of a learned policy file, for controller "policy"
+    fs: FollowerStopperParams = field(default_factory=FollowerStopperParams)
+
+    def __post_init__(self):
+        check_range("av.penetration", self.penetration, 0.0, 1.0)
+        check_choice("av.controller", self.controller, CONTROLLERS)
+        check_range("av.u", self.u, 0.0, 100.0)
+        if self.controller == "policy" and not self.policy:
+            raise ConfigError("av.policy='' is required with av.controller=policy; give a policy file path")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    dt: float = 0.4                # time step [s]
+    warmup: float = 3600.0         # humans-only warm-up before the evaluation window [s]
+    horizon: float = 600.0         # evaluation window after warm-up [s]
+    seed: int = 0                  # random seed of the scenario [-]
+    record_every: float = 0.0      # trajectory record interval in the evaluation window; 0 = no record [s]
+
+    def __post_init__(self):
+        check_range("sim.dt", self.dt, 0.0, 5.0, lo_open=True)
+        check_range("sim.warmup", self.warmup, 0.0, 1e6)
+        check_range("sim.horizon", self.horizon, 0.0, 1e6, lo_open=True)
+        check_range("sim.seed", self.seed, 0, 2**63 - 1)
+        check_range("sim.record_every", self.record_every, 0.0, 1e6)
+
+    @property
+    def warmup_steps(self):
+        return int(round(self.warmup / self.dt))
+
+    @property
+    def horizon_steps(self):
+        return int(round(self.horizon / self.dt))
+
+
+@dataclass(frozen=True)
+class EnergyConfig:
+    setup: str = "rav4"            # fleet set-up reported as `mpg`: "rav4" or "paper-code"
+
+    def __post_init__(self):
+        check_choice("energy.setup", self.setup, ENERGY_SETUPS)
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    name: str = "custom"
+    road: RoadConfig = field(default_factory=RoadConfig)
+    ring: RingConfig = field(default_factory=RingConfig)
+    idm: IDMParams = field(default_factory=IDMParams)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    lane_change: LaneChangeParams = field(default_factory=LaneChangeParams)
+    inflow: InflowConfig = field(default_factory=InflowConfig)
+    av: AVConfig = field(default_factory=AVConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    energy: EnergyConfig = field(default_factory=EnergyConfig)
+
+    def __post_init__(self):
+        if self.road.kind == "ring":
+            spacing = self.ring.length / self.ring.vehicles
+            if spacing <= self.vehicle.length:
+                raise ConfigError(
+                    f"ring.length={self.ring.length:g} is too short for ring.vehicles={self.ring.vehicles}: "
+                    f"spacing must exceed vehicle.length={self.vehicle.length:g} m")
+
+    @property
+    def is_ring(self):
+        return self.road.kind == "ring"
+
+    def capacity(self):
+        """Vehicle slots per scenario: more than can fit bumper to bumper, so slots never run out."""
+        if self.is_ring:
+            return self.ring.vehicles * self.road.lanes
+        return int(math.ceil(self.road.length / self.vehicle.length) + 1) * self.road.lanes
+
+    def control_range(self):
+        """[start, end) positions where AVs use their controller and metrics are taken [m]."""
+        if self.is_ring:
+            return 0.0, self.ring.length
+        return self.road.entry_length, self.road.slow_start
+
+
+# ---- dotted-path access ---------------------------------------------------------------------
+
+def to_dict(cfg):
+    """Nested plain dict of every resolved value."""
+    out = {}
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        out[f.name] = to_dict(v) if is_dataclass(v) else v
+    return out
+
+
+def from_dict(d, base=None):
+    """Rebuild a ScenarioConfig from `to_dict` output (unknown keys are errors)."""
+    flat = dict(_flatten(d))
+    return apply_overrides(base or ScenarioConfig(), flat)
+
+
+def _flatten(d, prefix=""):
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            yield from _flatten(v, key + ".")
+        else:
+            yield key, v
+
+
+def known_keys(cfg=None, prefix=""):
+    """Every dotted key of the config tree."""
+    cfg = cfg or ScenarioConfig()
+    keys = []
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        if is_dataclass(v):
+            keys += known_keys(v, prefix + f.name + ".")
+        else:
+            keys.append(prefix + f.name)
+    return keys
+
+
+def _parse(key, raw, typ):
+    if not isinstance(raw, str):
+        if typ is float and isinstance(raw, (int, float)) and not isinstance(raw, bool):
+            return float(raw)
+        if typ is int and isinstance(raw, int) and not isinstance(raw, bool):
+            return raw
+        if isinstance(raw, typ):
+            return raw
+        raw = str(raw)
+    try:
+        if typ is bool:
+            low = raw.strip().lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError
+        if typ is int:
+            return int(raw)
+        if typ is float:
+            return float(raw)
+        return str(raw)
+    except ValueError:
+        raise ConfigError(f"{key}={raw!r} is not a valid {typ.__name__}") from None
+
+
+def apply_overrides(cfg, overrides):
+    """Return cfg with each dotted KEY=VALUE applied; unknown keys and bad values raise ConfigError."""
+    for key, raw in overrides.items():
+        cfg = _set(cfg, key.split("."), key, raw)
+    return cfg
+
+
+def _set(obj, parts, key, raw):
+    names = {f.name: f for f in fields(obj)}
+    head = parts[0]
+    if head not in names:
+        where = key.rsplit(".", 1)[0] if "." in key else ""
+        known = ", ".join(sorted(names))
+        raise ConfigError(f"unknown key {key!r}; known keys{' under ' + where if where and len(parts) == 1 else ''}: {known}")
+    cur = getattr(obj, head)
+    if len(parts) == 1:
+        if is_dataclass(cur):
+            raise ConfigError(f"{key!r} is a group; set one of its fields, e.g. {key}.{fields(cur)[0].name}")
+        return replace(obj, **{head: _parse(key, raw, names[head].type)})
+    if not is_dataclass(cur):
+        raise ConfigError(f"unknown key {key!r}; {'.'.join(key.split('.')[:-len(parts) + 1])} has no sub-keys")
+    return replace(obj, **{head: _set(cur, parts[1:], key, raw)})
+
+
+def parse_set_args(items):
+    """['idm.a=1.0', ...] -> {'idm.a': '1.0', ...}."""
+    out = {}
+    for item in items or ():
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r} must have the form KEY=VALUE, e.g. idm.a=1.0")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out

@@ -1,0 +1,49 @@
+"""Ballistic update (Treiber & Kanagaraj 2015) with a documented safety bound, REFERENCE.md section 2.
+
+Safety bound: after the step, a follower must be able to stop behind where its leader would
+stop if both braked at the emergency deceleration bE,
+
+    v'^2 <= v_l'^2 + 2*bE*g'     and     g' >= 0,
+
+with g' the bumper-to-bumper gap after the step and (x_l', v_l') the leader's state after its
+own update (leaders are integrated first). If the commanded step breaks either condition, the
+largest v' that satisfies both under constant acceleration within the step is taken instead,
+and the intervention is counted. If even stopping within the step at constant deceleration
+cannot keep g' >= 0, the vehicle stops at the leader's bumper and a collision is counted.
+"""
+import math
+
+import numba as nb
+
+
+@nb.njit(cache=True)
+def ballistic(x, v, acc, dt):
+    """(x', v') of one ballistic step; a vehicle whose speed would turn negative stops inside the step."""
+    v_new = v + acc * dt
+    if v_new < 0.0:
+        # acc < 0 here: stop at x - v^2/(2 acc)
+        return x - v * v / (2.0 * acc), 0.0
+    return x + v * dt + 0.5 * acc * dt * dt, v_new
+
+
+@nb.njit(cache=True)
+def safe_step(x, v, acc, dt, has_leader, x_lead_new, v_lead_new, length, b_emerg):
+    """Ballistic step under the safety bound; returns (x', v', code): 0 free, 1 bounded, 2 collision."""
+    x_new, v_new = ballistic(x, v, acc, dt)
+    if not has_leader:
+        return x_new, v_new, 0
+    g_new = x_lead_new - length - x_new
+    if g_new >= 0.0 and v_new * v_new <= v_lead_new * v_lead_new + 2.0 * b_emerg * g_new:
+        return x_new, v_new, 0
+    G = x_lead_new - length - x  # room ahead of the current position
+    # v'^2 + bE*dt*v' - (v_l'^2 + 2 bE G - bE dt v) <= 0 with g' = G - (v + v') dt/2
+    bd = b_emerg * dt
+    disc = bd * bd + 4.0 * (v_lead_new * v_lead_new + 2.0 * b_emerg * G - bd * v)
+    v_s = 0.5 * (-bd + math.sqrt(disc)) if disc > 0.0 else 0.0
+    v_s = min(v_s, 2.0 * G / dt - v, v_new)
+    if v_s > 0.0:
+        return x + 0.5 * (v + v_s) * dt, v_s, 1
+    if G >= 0.5 * v * dt:
+        return x + 0.5 * v * dt, 0.0, 1
+    # stopping at constant deceleration v/dt overruns: stop at the bumper
+    return x + max(G, 0.0), 0.0, 2

@@ -1,0 +1,65 @@
+"""Metrics from the online accumulators (DESIGN.md contract), per scenario and averaged over grids.
+
+Units: mean_speed, speed_std [m/s]; accel_abs_mean* [m/s^2]; mpg [mile/gal];
+outflow_vph_per_lane [veh/h/lane]; wall_s [s]; counts [-]. Speed and acceleration statistics
+are over all vehicle-steps in the evaluation window inside the control range.
+"""
+import math
+
+import numpy as np
+
+from microsim import accumulators as ACC
+from microsim.energy import METERS_PER_MILE, SETUPS
+
+FUEL_COLUMNS = {"rav4": ACC.FUEL_RAV4, "paper-code": ACC.FUEL_PAPER}
+GRID_KEYS = ("mpg", "mpg_paper_code", "accel_abs_mean", "accel_abs_mean_realized", "mean_speed", "speed_std",
+             "outflow_vph_per_lane")
+
+
+def network_mpg(distance_m, fuel_g, setup):
+    """Miles travelled over gallons burnt, with the set-up's gallon conversion."""
+    gallons = fuel_g * SETUPS[setup][2] / 3600.0
+    return (distance_m / METERS_PER_MILE) / gallons if gallons > 0 else float("nan")
+
+
+def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting):
+    """The metrics of one scenario from its accumulator row."""
+    n = acc[ACC.VEH_STEPS]
+    mean_v = acc[ACC.SUM_V] / n if n > 0 else float("nan")
+    var_v = max(acc[ACC.SUM_V2] / n - mean_v * mean_v, 0.0) if n > 0 else float("nan")
+    m = {
+        "mean_speed": mean_v,
+        "speed_std": math.sqrt(var_v),
+        "accel_abs_mean": acc[ACC.SUM_ABS_A] / n if n > 0 else float("nan"),
+        "accel_abs_mean_realized": acc[ACC.SUM_ABS_A_REAL] / n if n > 0 else float("nan"),
+        "mpg": network_mpg(acc[ACC.DIST], acc[FUEL_COLUMNS[cfg.energy.setup]], cfg.energy.setup),
+        "mpg_by_setup": {s: network_mpg(acc[ACC.DIST], acc[c], s) for s, c in FUEL_COLUMNS.items()},
+        "energy_setup": cfg.energy.setup,
+        "distance_m": acc[ACC.DIST],
+        "vehicle_steps_control_range": int(n),
+        "av_share": acc[ACC.AV_STEPS] / n if n > 0 else float("nan"),
+        "vehicles_final": int(vehicles_final),
+        "vehicles_waiting": int(vehicles_waiting),
+        "collisions": int(acc[ACC.COLLISIONS]),
+        "safety_interventions": int(acc[ACC.SAFETY]),
+        "lane_changes": int(acc[ACC.LANE_CHANGES]),
+        "lane_change_conflicts": int(acc[ACC.LC_CONFLICTS]),
+        "vehicle_updates": int(acc[ACC.VEH_UPDATES]),
+        "vehicles_entered": int(acc[ACC.ENTERED]),
+        "vehicles_exited": int(acc[ACC.EXITED]),
+    }
+    m["mpg_paper_code"] = m["mpg_by_setup"]["paper-code"]
+    if not cfg.is_ring:
+        m["outflow_vph_per_lane"] = acc[ACC.EXITS] / cfg.sim.horizon * 3600.0 / cfg.road.lanes
+    return m
+
+
+def grid_average(cells):
+    """Mean and standard deviation over cells of each GRID_KEYS metric present."""
+    out = {}
+    for k in GRID_KEYS:
+        vals = [c[k] for c in cells if k in c]
+        if vals:
+            out[k] = float(np.mean(vals))
+            out[k + "_std"] = float(np.std(vals))
+    return out

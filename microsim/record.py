@@ -1,0 +1,42 @@
+"""Decimated trajectory record (t, x, lane, v, AV flag) of one scenario, for plots."""
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Frames of one scenario: t (F,) [s]; x, v (F, N) [m], [m/s]; lane (F, N) int8, -1 = empty slot; av (F, N) bool."""
+    t: np.ndarray
+    x: np.ndarray
+    v: np.ndarray
+    lane: np.ndarray
+    av: np.ndarray
+    lanes: int
+    length: float       # plotted road length [m]
+    ring: bool
+
+    def points(self, lane):
+        """(t, x, v, av) of every recorded vehicle-frame in one lane, flattened."""
+        f, i = np.nonzero(self.lane == lane)
+        return self.t[f], self.x[f, i], self.v[f, i], self.av[f, i]
+
+
+class RecordBuffers:
+    """Preallocated (B, F, N) buffers the kernel writes every `every` steps."""
+
+    def __init__(self, batch, frames, capacity, every):
+        self.every = every
+        self.x = np.zeros((batch, frames, capacity), np.float32)
+        self.v = np.zeros((batch, frames, capacity), np.float32)
+        self.lane = np.full((batch, frames, capacity), -1, np.int8)
+        self.av = np.zeros((batch, frames, capacity), np.bool_)
+
+    @classmethod
+    def none(cls, batch, capacity):
+        return cls(batch, 0, capacity, 0)
+
+    def trajectory(self, b, t0, dt, lanes, length, ring):
+        frames = self.x.shape[1]
+        t = t0 + np.arange(frames) * self.every * dt
+        return Trajectory(t, self.x[b], self.v[b], self.lane[b], self.av[b], lanes, length, ring)

@@ -1,0 +1,172 @@
+"""The Python edge of the simulator: validate a batch, warm it up (cached), run it, collect metrics."""
+import time
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+
+from controllers.validation import ConfigError
+from microsim import snapshot
+from microsim.energy import COEFFS, SETUP_NAMES, setup_arrays
+from microsim.kernels.step import run_batch
+from microsim.metrics import scenario_metrics
+from microsim.params import pack
+from microsim.record import RecordBuffers
+from microsim.state import make_state, make_work
+
+_MODELS, _ = setup_arrays()
+assert SETUP_NAMES == ("rav4", "paper-code")  # the kernel's two fuel columns, in this order
+
+
+@dataclass
+class Result:
+    """Outcome of one batched run."""
+    configs: list
+    metrics: list                       # one dict per scenario (microsim.metrics)
+    state: object                       # final State
+    trajectories: list = field(default_factory=list)  # Trajectory per scenario when recorded
+    wall_s: float = 0.0                 # simulation loop of the evaluation window [s]
+    warmup_wall_s: float = 0.0          # simulation loop of warm-ups actually run [s]
+    compile_s: float = 0.0              # JIT compile or cache load [s]
+    warmups_cached: int = 0             # scenarios whose warm-up came from the snapshot cache
+
+
+def _check_batch(configs):
+    c0 = configs[0]
+    for c in configs[1:]:
+        for what, get in (("road.kind", lambda c: c.road.kind), ("road.lanes", lambda c: c.road.lanes),
+                          ("sim.dt", lambda c: c.sim.dt), ("sim.warmup", lambda c: c.sim.warmup),
+                          ("sim.horizon", lambda c: c.sim.horizon), ("capacity", lambda c: c.capacity())):
+            if get(c) != get(c0):
+                raise ConfigError(f"{what}={get(c)!r} differs within one batch (first scenario has {get(c0)!r}); "
+                                  "a batch shares road kind, lanes, time grid and geometry")
+
+
+def set_threads(threads):
+    if threads is not None:
+        n = max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS))
+        numba.set_num_threads(n)
+    return numba.get_num_threads()
+
+
+class _Runner:
+    """Holds the batch's parameter rows and buffers, and steps the kernel in chunks (for progress)."""
+
+    def __init__(self, P, state, rec):
+        self.P, self.state, self.rec = P, state, rec
+        self.work = make_work(state.x.shape[0], state.x.shape[1])
+
+    def run(self, n_steps, bar=None, chunk=250):
+        t0 = time.perf_counter()
+        done = 0
+        while done < n_steps:
+            k = min(chunk, n_steps - done)
+            run_batch(self.P, self.state, self.work, k, _MODELS, COEFFS, self.rec.every,
+                      self.rec.x, self.rec.v, self.rec.lane, self.rec.av)
+            done += k
+            if bar is not None:
+                bar.update(k)
+        return time.perf_counter() - t0
+
+    def compile(self):
+        t0 = time.perf_counter()
+        run_batch(self.P, self.state, self.work, 0, _MODELS, COEFFS, self.rec.every,
+                  self.rec.x, self.rec.v, self.rec.lane, self.rec.av)
+        return time.perf_counter() - t0
+
+
+def _progress(total, desc, enabled):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, desc=desc, unit="step", leave=False, dynamic_ncols=True)
+
+
+def warm_states(configs, use_cache=True, threads=None, progress=False):
+    """Batch State at the end of warm-up, from the snapshot cache where possible.
+
+    Returns (state, warmup_wall_s, n_cached)."""
+    P = np.stack([pack(c) for c in configs])
+    w = configs[0].sim.warmup_steps
+    keys = [snapshot.warmup_key(c) for c in configs]
+    states = [None] * len(configs)
+    if use_cache:
+        for b, k in enumerate(keys):
+            path = snapshot.cache_dir() / f"{k}.npz"
+            if path.exists():
+                try:
+                    states[b] = snapshot.load(path)[0]
+                except snapshot.SnapshotError:
+                    states[b] = None  # a stale or broken cache entry is rebuilt below, never used
+    missing = [b for b, s in enumerate(states) if s is None]
+    wall = 0.0
+    if missing:
+        sub = [configs[b] for b in missing]
+        st = make_state(sub)
+        runner = _Runner(P[missing], st, RecordBuffers.none(len(sub), st.x.shape[1]))
+        runner.compile()
+        bar = _progress(w * len(sub), f"warm-up x{len(sub)}", progress)
+        wall = runner.run(w, _ScaledBar(bar, len(sub)) if bar else None)
+        if bar:
+            bar.close()
+        for j, b in enumerate(missing):
+            if use_cache:
+                snapshot.save(snapshot.cache_dir() / f"{keys[b]}.npz", st, j, {"key": keys[b]})
+            states[b] = snapshot.State(*(getattr(st, f)[j:j + 1].copy() for f in snapshot.State._fields))
+    return snapshot.concat(states), wall, len(configs) - len(missing)
+
+
+class _ScaledBar:
+    def __init__(self, bar, k):
+        self.bar, self.k = bar, k
+
+    def update(self, n):
+        self.bar.update(n * self.k)
+
+
+def simulate(configs, *, threads=None, record=False, progress=False, use_cache=None, state=None):
+    """Simulate a batch of scenarios through warm-up and the evaluation window.
+
+    Parameters
+    ----------
+    configs : ScenarioConfig or list of them (sharing road kind, lanes, time grid and geometry)
+    threads : int, optional   numba threads (default: numba's)
+    record : bool             record trajectories every `sim.record_every` s of the window
+    progress : bool           show a progress bar
+    use_cache : bool          reuse cached warm-up snapshots (default: on for open roads)
+    state : State, optional   start from this end-of-warm-up state instead
+    """
+    configs = list(configs) if isinstance(configs, (list, tuple)) else [configs]
+    _check_batch(configs)
+    set_threads(threads)
+    c0 = configs[0]
+    if use_cache is None:
+        use_cache = not c0.is_ring
+    P = np.stack([pack(c) for c in configs])
+    compile_s = _Runner(P[:1], make_state(configs[:1]), RecordBuffers.none(1, c0.capacity())).compile()
+    n_cached = 0
+    warm_wall = 0.0
+    if state is None:
+        if c0.sim.warmup_steps > 0:
+            state, warm_wall, n_cached = warm_states(configs, use_cache, threads, progress)
+        else:
+            state = make_state(configs)
+    H = c0.sim.horizon_steps
+    every = int(round(c0.sim.record_every / c0.sim.dt)) if record and c0.sim.record_every > 0 else 0
+    B, N = state.x.shape
+    rec = RecordBuffers(B, (H + every - 1) // every, N, every) if every else RecordBuffers.none(B, N)
+    runner = _Runner(P, state, rec)
+    bar = _progress(H, "evaluate", progress)
+    wall = runner.run(H, bar)
+    if bar:
+        bar.close()
+    metrics = []
+    for b, c in enumerate(configs):
+        m = scenario_metrics(state.acc[b], c, state.active[b].sum(), state.waiting[b].sum())
+        m["steps"] = H
+        metrics.append(m)
+    trajs = []
+    if every:
+        length = c0.ring.length if c0.is_ring else c0.road.length
+        trajs = [rec.trajectory(b, c0.sim.warmup, c0.sim.dt, c0.road.lanes, length, c0.is_ring) for b in range(B)]
+    return Result(configs, metrics, state, trajs, wall, warm_wall, compile_s, n_cached)

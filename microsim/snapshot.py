@@ -1,0 +1,64 @@
+"""Save and load full states (random streams included) as .npz, and a warm-up cache keyed by config.
+
+A run continued from a snapshot is bit-identical to the uninterrupted run, because every bit
+the step reads (positions, lane lists, free stack, queues, AV credits, generator state, step
+counter, accumulators) is in the State.
+"""
+import hashlib
+import json
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from microsim.config import AVConfig, EnergyConfig, to_dict
+from microsim.state import State
+
+SNAPSHOT_VERSION = 1  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
+
+
+class SnapshotError(ValueError):
+    """A snapshot file is corrupt or does not fit the scenario."""
+
+
+def save(path, state, b=None, meta=None):
+    """Write the state (or scenario b of it) atomically to path (.npz)."""
+    arrays = {f: (getattr(state, f)[b:b + 1] if b is not None else getattr(state, f)) for f in State._fields}
+    arrays["_meta"] = np.array(json.dumps({"version": SNAPSHOT_VERSION, **(meta or {})}))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    os.replace(tmp, path)
+
+
+def load(path):
+    """(State, meta) from a snapshot file; raises SnapshotError on a corrupt or foreign file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["_meta"]))
+            arrays = {f: z[f] for f in State._fields}
+    except (OSError, KeyError, ValueError) as e:
+        raise SnapshotError(f"snapshot {path} is unreadable: {e}") from None
+    if meta.get("version") != SNAPSHOT_VERSION:
+        raise SnapshotError(f"snapshot {path} has version {meta.get('version')}, this code reads {SNAPSHOT_VERSION}")
+    return State(**arrays), meta
+
+
+def concat(states):
+    """One batch state from single-scenario states of equal shape."""
+    return State(*(np.concatenate([getattr(s, f) for s in states]) for f in State._fields))
+
+
+def warmup_key(cfg):
+    """Hash of everything that shapes the warm-up (AV, energy, horizon and record settings do not)."""
+    base = replace(cfg, name="", av=AVConfig(), energy=EnergyConfig(),
+                   sim=replace(cfg.sim, horizon=1.0, record_every=0.0))
+    blob = json.dumps({"v": SNAPSHOT_VERSION, "cfg": to_dict(base)}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def cache_dir():
+    return Path(os.environ.get("MICROSIM_CACHE", Path.home() / ".cache" / "microsim")) / "warmup"

@@ -1,0 +1,128 @@
+"""Simulation state: one NamedTuple of arrays with a leading batch axis and fixed capacity.
+
+Fields (B scenarios, L lanes, N vehicle slots per scenario):
+
+    x            (B, N)    float64  rear-bumper position [m]; on rings unwrapped (grows without bound)
+    v            (B, N)    float64  speed [m/s]
+    a            (B, N)    float64  last step's metric acceleration (commanded, noise-free, after safety) [m/s^2]
+    lane         (B, N)    int32    lane index, 0 = rightmost [-]
+    active       (B, N)    bool     slot holds a vehicle on the road
+    is_av        (B, N)    bool     vehicle is an AV
+    order        (B, L, N) int32    per-lane slot indices, front (most downstream) first
+    count        (B, L)    int32    vehicles in each lane
+    free         (B, N)    int32    stack of free slots
+    n_free       (B,)      int64    height of the free stack
+    rng          (B, 4)    uint64   xoshiro256** state of each scenario
+    step         (B,)      int64    steps taken since t = 0 [-]
+    next_arrival (B, L)    float64  time of the next inflow arrival per lane [s]
+    waiting      (B, L)    int64    vehicles queued upstream of the entry, per lane [-]
+    av_credit    (B, L)    float64  AV share accumulator per lane (an AV whenever it reaches 1) [-]
+    acc          (B, NACC) float64  metric accumulators, see microsim.accumulators
+"""
+from typing import NamedTuple
+
+import numpy as np
+
+from microsim import accumulators as A
+from microsim import rng as _rng
+
+
+class State(NamedTuple):
+    x: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    lane: np.ndarray
+    active: np.ndarray
+    is_av: np.ndarray
+    order: np.ndarray
+    count: np.ndarray
+    free: np.ndarray
+    n_free: np.ndarray
+    rng: np.ndarray
+    step: np.ndarray
+    next_arrival: np.ndarray
+    waiting: np.ndarray
+    av_credit: np.ndarray
+    acc: np.ndarray
+
+
+class Work(NamedTuple):
+    """Per-step scratch buffers (B, N); never part of a snapshot."""
+    a_cmd: np.ndarray    # float64 commanded noise-free acceleration [m/s^2]
+    a_tot: np.ndarray    # float64 applied acceleration, with noise [m/s^2]
+    noise: np.ndarray    # float64 this step's noise [m/s^2]
+    prop: np.ndarray     # int32 proposing slots, in priority order
+    prop_tl: np.ndarray  # int32 target lane of each proposal
+    prop_j: np.ndarray   # int32 insertion index in the target lane
+    prop_a: np.ndarray   # float64 acceleration in the target lane [m/s^2]
+    tmp: np.ndarray      # int32 merge buffer
+    inc: np.ndarray      # int32 incoming slots of one lane
+
+
+def empty_state(batch, lanes, capacity):
+    """All-empty state: every slot free, zeroed streams."""
+    B, L, N = batch, lanes, capacity
+    free = np.empty((B, N), np.int32)
+    free[:] = np.arange(N - 1, -1, -1, dtype=np.int32)  # pop gives slot 0 first
+    return State(
+        x=np.zeros((B, N)), v=np.zeros((B, N)), a=np.zeros((B, N)),
+        lane=np.zeros((B, N), np.int32), active=np.zeros((B, N), np.bool_), is_av=np.zeros((B, N), np.bool_),
+        order=np.full((B, L, N), -1, np.int32), count=np.zeros((B, L), np.int32),
+        free=free, n_free=np.full(B, N, np.int64),
+        rng=np.zeros((B, 4), np.uint64), step=np.zeros(B, np.int64),
+        next_arrival=np.zeros((B, L)), waiting=np.zeros((B, L), np.int64), av_credit=np.zeros((B, L)),
+        acc=np.zeros((B, A.NACC)),
+    )
+
+
+def make_work(batch, capacity):
+    B, N = batch, capacity
+    f = lambda: np.zeros((B, N))
+    i = lambda: np.zeros((B, N), np.int32)
+    return Work(a_cmd=f(), a_tot=f(), noise=f(), prop=i(), prop_tl=i(), prop_j=i(), prop_a=f(), tmp=i(), inc=i())
+
+
+def make_state(configs):
+    """Initial state for a batch of configs sharing road kind, lanes and capacity.
+
+    Rings start at rest with uniform spacing (DESIGN.md), optionally with vehicle 0 of each lane
+    displaced by `ring.perturbation` spacings. Open roads start empty; the inflow fills them.
+    """
+    c0 = configs[0]
+    L, N = c0.road.lanes, max(c.capacity() for c in configs)
+    st = empty_state(len(configs), L, N)
+    st.rng[:] = _rng.make_states([c.sim.seed for c in configs])
+    for b, c in enumerate(configs):
+        if c.is_ring:
+            _place_ring(st, b, c)
+        else:
+            _stagger_inflow(st, b, c)
+    return st
+
+
+def _place_ring(st, b, c):
+    n, Lr = c.ring.vehicles, c.ring.length
+    spacing = Lr / n
+    slot = 0
+    for lane in range(c.road.lanes):
+        # front first: vehicle k of the lane sits at (n - 1 - k) * spacing
+        for k in range(n):
+            s = st.free[b, st.n_free[b] - 1]
+            st.n_free[b] -= 1
+            pos = (n - 1 - k) * spacing
+            if k == n - 1:
+                pos += c.ring.perturbation * spacing
+            st.x[b, s], st.v[b, s], st.lane[b, s] = pos, 0.0, lane
+            st.active[b, s] = True
+            st.order[b, lane, k] = s
+            slot += 1
+        st.count[b, lane] = n
+
+
+def _stagger_inflow(st, b, c):
+    if c.inflow.rate <= 0:
+        st.next_arrival[b, :] = np.inf
+        return
+    headway = 3600.0 / c.inflow.rate
+    for lane in range(c.road.lanes):
+        st.next_arrival[b, lane] = headway * (lane + 0.5) / c.road.lanes
