@@ -46,17 +46,25 @@ def free_term(v, v0, delta):
 
 
 @nb.njit(cache=True)
-def idm_accel(v, v_lead, gap, v0, T, a, b, delta, s0):
-    """a_idm = a*[1 - (v/v0)^delta - (s*/s)^2] [m/s^2]; gap is bumper to bumper [m]."""
-    s = max(gap, GAP_FLOOR)
-    ss = desired_gap(v, v_lead, T, a, b, s0) / s
-    return a * (1.0 - free_term(v, v0, delta) - ss * ss)
-
-
-@nb.njit(cache=True)
 def idm_free_accel(v, v0, a, delta):
     """IDM with no leader ahead: a*[1 - (v/v0)^delta] [m/s^2]."""
     return a * (1.0 - free_term(v, v0, delta))
+
+
+@nb.njit(cache=True)
+def idm_interaction(v, v_lead, gap, T, a, b, s0):
+    """The braking term a*(s*/s)^2 [m/s^2]; gap is bumper to bumper [m]."""
+    ss = desired_gap(v, v_lead, T, a, b, s0) / max(gap, GAP_FLOOR)
+    return a * ss * ss
+
+
+@nb.njit(cache=True)
+def idm_accel(v, v_lead, gap, v0, T, a, b, delta, s0):
+    """a_idm = a*[1 - (v/v0)^delta - (s*/s)^2], evaluated as free term minus interaction term [m/s^2].
+
+    Split this way so a caller may cache the free term of a vehicle and reuse it for several
+    candidate leaders (MOBIL) with bit-identical results."""
+    return idm_free_accel(v, v0, a, delta) - idm_interaction(v, v_lead, gap, T, a, b, s0)
 
 
 def equilibrium_gap(v, p: IDMParams):

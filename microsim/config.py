@@ -7,7 +7,7 @@ from controllers.idm import IDMParams
 from controllers.validation import ConfigError, check_choice, check_range
 
 ROAD_KINDS = ("ring", "highway")
-CONTROLLERS = ("idm", "fs", "expert", "policy")
+CONTROLLERS = ("idm", "fs", "expert")  # "policy" arrives with the imitation package
 HEADWAYS = ("deterministic", "poisson")
 ENERGY_SETUPS = ("rav4", "paper-code")
 
@@ -105,17 +105,14 @@ class InflowConfig:
 @dataclass(frozen=True)
 class AVConfig:
     penetration: float = 0.05      # share of AVs [-]; placed at the end of warm-up and in the inflow
-    controller: str = "idm"        # "idm" = all-human baseline (no vehicle converted), "fs", "expert", "policy"
+    controller: str = "idm"        # "idm" = all-human baseline (no vehicle converted), "fs", "expert"
     u: float = 5.0                 # desired speed U of the "fs" controller [m/s] ("expert" uses road.end_speed)
-    policy: str = ""               # path of a learned policy file, for controller "policy"
     fs: FollowerStopperParams = field(default_factory=FollowerStopperParams)
 
     def __post_init__(self):
         check_range("av.penetration", self.penetration, 0.0, 1.0)
         check_choice("av.controller", self.controller, CONTROLLERS)
         check_range("av.u", self.u, 0.0, 100.0)
-        if self.controller == "policy" and not self.policy:
-            raise ConfigError("av.policy='' is required with av.controller=policy; give a policy file path")
 
 
 @dataclass(frozen=True)

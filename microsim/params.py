@@ -1,33 +1,74 @@
-"""Per-scenario parameters packed as one float64 row each, so a batch sweeps them as arrays.
+"""Per-scenario parameters: one float64 row each in the matrix P (B, NPARAM), so a batch sweeps
+them as arrays, and one `Params` record of scalars that the kernels read once per step.
 
-Column indices are module constants; `pack` is the single place that maps a validated
-ScenarioConfig onto a row. Kernels read P[b, NAME] and never see a config object.
+`pack` is the single place that maps a validated ScenarioConfig onto a row. Kernels never see
+a config object. They take `p = read(P, b)`: loading P[b, k] inside the hot loops instead keeps
+LLVM from hoisting anything and measured 8 times slower on the IDM evaluation.
 """
+from typing import NamedTuple
+
+import numba as nb
 import numpy as np
 
 from microsim.config import CONTROLLERS
 
-_NAMES = (
-    # IDM humans
-    "V0", "T", "A", "B", "DELTA", "S0", "NOISE",
-    # vehicle
-    "LEN", "A_MIN", "A_MAX", "B_EMERG",
-    # lane changes
-    "LC_ON", "LC_FREQ", "LC_POLITE", "LC_THRESH", "LC_BSAFE", "LC_BIAS",
-    # road: ring flag, ring circumference or open-road length, limits, segment and control range
-    "RING", "LENGTH", "SPEED_LIMIT", "END_SPEED", "SLOW_START", "CTRL_START", "CTRL_END",
-    # inflow
-    "RATE", "POISSON", "DEPART_SPEED",
-    # AVs
-    "PEN", "CTRL", "FS_U", "FS_C", "FS_AMAX", "FS_DX10", "FS_DX20", "FS_DX30", "FS_D1", "FS_D2", "FS_D3",
-    # time
-    "DT", "WARMUP_STEPS",
-)
-for _i, _n in enumerate(_NAMES):
-    globals()[_n] = _i
-NPARAM = len(_NAMES)
 
-CTRL_IDM, CTRL_FS, CTRL_EXPERT, CTRL_POLICY = (CONTROLLERS.index(c) for c in ("idm", "fs", "expert", "policy"))
+class Params(NamedTuple):
+    V0: float  # IDM desired speed [m/s]
+    T: float  # IDM time headway [s]
+    A: float  # IDM max acceleration [m/s^2]
+    B: float  # IDM comfortable deceleration [m/s^2]
+    DELTA: float  # IDM exponent [-]
+    S0: float  # IDM jam distance [m]
+    NOISE: float  # acceleration noise sigma [m/s^2 s^-1/2]
+    LEN: float  # vehicle length [m]
+    A_MIN: float  # lower acceleration bound [m/s^2]
+    A_MAX: float  # upper acceleration bound [m/s^2]
+    B_EMERG: float  # safety-bound deceleration [m/s^2]
+    LC_ON: float  # 1 if lane changes run [-]
+    LC_FREQ: float  # lane reconsiderations per driver [1/s]
+    LC_POLITE: float  # MOBIL politeness [-]
+    LC_THRESH: float  # MOBIL threshold [m/s^2]
+    LC_BSAFE: float  # MOBIL safe deceleration [m/s^2]
+    LC_BIAS: float  # keep-right bias [m/s^2]
+    RING: float  # 1 on a ring road [-]
+    LENGTH: float  # ring circumference or open-road length [m]
+    SPEED_LIMIT: float  # road speed limit [m/s]
+    END_SPEED: float  # slow-segment speed limit [m/s]
+    SLOW_START: float  # slow-segment start, +inf on rings [m]
+    CTRL_START: float  # control range start [m]
+    CTRL_END: float  # control range end [m]
+    RATE: float  # inflow per lane [veh/h/lane]
+    POISSON: float  # 1 for Poisson headways [-]
+    DEPART_SPEED: float  # insertion speed [m/s]
+    PEN: float  # AV penetration [-]
+    CTRL: float  # AV controller code, CTRL_* [-]
+    FS_U: float  # U of the fs controller [m/s]
+    FS_C: float  # gap-recovery gain [1/(m s)]
+    FS_AMAX: float  # FS lower-level bound [m/s^2]
+    FS_DX10: float  # FS dx1 base [m]
+    FS_DX20: float  # FS dx2 base [m]
+    FS_DX30: float  # FS dx3 base [m]
+    FS_D1: float  # FS d1 [m/s^2]
+    FS_D2: float  # FS d2 [m/s^2]
+    FS_D3: float  # FS d3 [m/s^2]
+    DT: float  # time step [s]
+    WARMUP_STEPS: float  # warm-up length in steps [-]
+
+
+NAMES = Params._fields
+NPARAM = len(NAMES)
+INDEX = {n: i for i, n in enumerate(NAMES)}
+
+# controller codes (the index in config.CONTROLLERS)
+CTRL_IDM, CTRL_FS, CTRL_EXPERT = (CONTROLLERS.index(c) for c in ("idm", "fs", "expert"))
+
+
+@nb.njit(cache=True)
+def read(P, b):
+    """The Params of scenario b."""
+    r = P[b]
+    return Params(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], r[16], r[17], r[18], r[19], r[20], r[21], r[22], r[23], r[24], r[25], r[26], r[27], r[28], r[29], r[30], r[31], r[32], r[33], r[34], r[35], r[36], r[37], r[38], r[39])
 
 
 def pack(cfg):
@@ -35,8 +76,7 @@ def pack(cfg):
     r, idm, veh, lc, inf, av, fs = cfg.road, cfg.idm, cfg.vehicle, cfg.lane_change, cfg.inflow, cfg.av, cfg.av.fs
     ring = cfg.is_ring
     c0, c1 = cfg.control_range()
-    row = np.zeros(NPARAM)
-    vals = dict(
+    vals = Params(
         V0=idm.v0, T=idm.T, A=idm.a, B=idm.b, DELTA=idm.delta, S0=idm.s0, NOISE=idm.noise,
         LEN=veh.length, A_MIN=veh.accel_min, A_MAX=veh.accel_max, B_EMERG=veh.emergency_decel,
         LC_ON=float(lc.enabled and not ring and r.lanes > 1 and lc.frequency > 0),
@@ -51,6 +91,4 @@ def pack(cfg):
         FS_D1=fs.d1, FS_D2=fs.d2, FS_D3=fs.d3,
         DT=cfg.sim.dt, WARMUP_STEPS=float(cfg.sim.warmup_steps),
     )
-    for k, v in vals.items():
-        row[globals()[k]] = v
-    return row
+    return np.array(vals, dtype=np.float64)

@@ -51,6 +51,8 @@ class Work(NamedTuple):
     a_cmd: np.ndarray    # float64 commanded noise-free acceleration [m/s^2]
     a_tot: np.ndarray    # float64 applied acceleration, with noise [m/s^2]
     noise: np.ndarray    # float64 this step's noise [m/s^2]
+    free: np.ndarray     # float64 IDM free-road term under the local limit [m/s^2]
+    cap: np.ndarray      # float64 acceleration cap from the posted limits (+inf: none) [m/s^2]
     prop: np.ndarray     # int32 proposing slots, in priority order
     prop_tl: np.ndarray  # int32 target lane of each proposal
     prop_j: np.ndarray   # int32 insertion index in the target lane
@@ -79,7 +81,7 @@ def make_work(batch, capacity):
     B, N = batch, capacity
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
-    return Work(a_cmd=f(), a_tot=f(), noise=f(), prop=i(), prop_tl=i(), prop_j=i(), prop_a=f(), tmp=i(), inc=i())
+    return Work(a_cmd=f(), a_tot=f(), noise=f(), free=f(), cap=f(), prop=i(), prop_tl=i(), prop_j=i(), prop_a=f(), tmp=i(), inc=i())
 
 
 def make_state(configs):

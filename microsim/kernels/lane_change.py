@@ -4,128 +4,158 @@ Two phases, as in pynndescent's generate/apply: proposals are computed from a re
 of the lanes, then applied so that no two vehicles take the same gap in one step. Since the
 only other effect of a step's changes is to remove vehicles from lanes, an accepted change
 keeps the gaps its safety check saw, and can never create an overlap.
+
+Inner functions take one scenario's rows (x, v, ... of shape (N,)) rather than the whole
+State, so that nothing but a few pointers crosses a call.
 """
 import numba as nb
 import numpy as np
 
 from microsim import accumulators as ACC
-from microsim.kernels.lanes import insertion_index, rebuild_lane
-from microsim.kernels.longitudinal import clip_accel, human_accel
-from microsim.params import DT, LC_BIAS, LC_BSAFE, LC_FREQ, LC_POLITE, LC_THRESH, LEN, WARMUP_STEPS
+from microsim.kernels.lanes import rebuild_lane
+from microsim.kernels.longitudinal import clip_accel, human_accel_parts
 from microsim.rng import uniform
 
 
 @nb.njit(cache=True)
-def _accel_behind(P, b, st, f, lead):
-    """Noise-free IDM acceleration of vehicle f if `lead` (-1: none) were its leader."""
-    if lead < 0:
-        return human_accel(P, b, st.x[b, f], st.v[b, f], False, 0.0, 0.0)
-    gap = st.x[b, lead] - P[b, LEN] - st.x[b, f]
-    return human_accel(P, b, st.x[b, f], st.v[b, f], True, st.v[b, lead], gap)
+def mobil(p, a_c, a_new, d_of, left, has_nl, x_nl, v_nl, xi, vi, has_nf, x_nf, v_nf, free_nf, cap_nf):
+    """MOBIL margin of one candidate change, from scalars only.
 
-
-@nb.njit(cache=True)
-def mobil(P, b, st, l, k, a_c, tl):
-    """MOBIL for the vehicle at position k of lane l moving to lane tl.
-
-    Returns (margin, j, a_new): margin = incentive - threshold (> 0 means change), j the insertion
-    index in tl, a_new its acceleration there. margin = -inf if unsafe.
+    a_c, a_new: the changer's acceleration now and behind its new leader; d_of: the old
+    follower's gain; (x, v) of the new leader nl and new follower nf (free_nf, cap_nf: nf's
+    free-road term and limit cap). Returns incentive - threshold (> 0: change), or -inf if unsafe.
     """
-    order, x, v, length = st.order[b], st.x[b], st.v[b], P[b, LEN]
-    i = order[l, k]
-    xi = x[i]
-    nt = st.count[b, tl]
-    j = insertion_index(order[tl], nt, x, xi)
-    nl = order[tl, j - 1] if j > 0 else -1
-    nf = order[tl, j] if j < nt else -1
-    if nl >= 0 and x[nl] - length - xi <= 0.0:
-        return -np.inf, j, 0.0
-    if nf >= 0 and xi - length - x[nf] <= 0.0:
-        return -np.inf, j, 0.0
-    bsafe = P[b, LC_BSAFE]
-    a_new = _accel_behind(P, b, st, i, nl)
-    if a_new < -bsafe:
-        return -np.inf, j, 0.0
+    length = p.LEN
+    if has_nl and x_nl - length - xi <= 0.0:
+        return -np.inf
+    if has_nf and xi - length - x_nf <= 0.0:
+        return -np.inf
+    if a_new < -p.LC_BSAFE:
+        return -np.inf
     d_nf = 0.0
-    if nf >= 0:
-        a_nf_new = _accel_behind(P, b, st, nf, i)
-        if a_nf_new < -bsafe:
-            return -np.inf, j, 0.0
-        d_nf = a_nf_new - _accel_behind(P, b, st, nf, nl)
-    d_of = 0.0
-    n = st.count[b, l]
-    if k + 1 < n:
-        of = order[l, k + 1]
-        ol = order[l, k - 1] if k > 0 else -1
-        d_of = _accel_behind(P, b, st, of, ol) - _accel_behind(P, b, st, of, i)
-    gain = (a_new - a_c) + P[b, LC_POLITE] * (d_nf + d_of)
-    thr = P[b, LC_THRESH] + (P[b, LC_BIAS] if tl > l else -P[b, LC_BIAS])
-    return gain - thr, j, a_new
+    if has_nf:
+        a_nf_new = human_accel_parts(p, v_nf, free_nf, cap_nf, True, vi, xi - length - x_nf)
+        if a_nf_new < -p.LC_BSAFE:
+            return -np.inf
+        d_nf = a_nf_new - human_accel_parts(p, v_nf, free_nf, cap_nf, has_nl, v_nl, x_nl - length - x_nf)
+    gain = (a_new - a_c) + p.LC_POLITE * (d_nf + d_of)
+    thr = p.LC_THRESH + (p.LC_BIAS if left else -p.LC_BIAS)
+    return gain - thr
 
 
 @nb.njit(cache=True)
-def lane_changes(P, b, st, wk, n_lanes):
-    """Generate proposals for humans who reconsider this step, then apply them without conflicts."""
-    p_look = P[b, LC_FREQ] * P[b, DT]
-    rs = st.rng[b]
+def _advance(order_t, nt, x, j, xq):
+    """Move insertion index j forward past every vehicle strictly ahead of xq (lanes are sorted)."""
+    while j < nt and x[order_t[j]] > xq:
+        j += 1
+    return j
+
+
+@nb.njit(cache=True)
+def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, prop_tl, prop_j, prop_a):
+    """Generate phase: humans who reconsider this step propose their best safe, worthwhile change.
+
+    Walking a lane front to back, the insertion index into each neighbour lane only grows, so it
+    is carried along rather than searched. Returns the number of proposals."""
+    p_look = p.LC_FREQ * p.DT
+    length = p.LEN
     n_prop = 0
     for l in range(n_lanes):
-        for k in range(st.count[b, l]):
-            i = st.order[b, l, k]
-            if st.is_av[b, i]:
+        n = count[l]
+        j_r, j_l = 0, 0
+        for k in range(n):
+            i = order[l, k]
+            xi = x[i]
+            if l > 0:
+                j_r = _advance(order[l - 1], count[l - 1], x, j_r, xi)
+            if l + 1 < n_lanes:
+                j_l = _advance(order[l + 1], count[l + 1], x, j_l, xi)
+            if is_av[i]:
                 continue
             if p_look < 1.0 and uniform(rs) >= p_look:
                 continue
+            vi, fi, ci = v[i], free[i], cap[i]
+            # the old follower's gain does not depend on the target lane
+            d_of = 0.0
+            if k + 1 < n:
+                of = order[l, k + 1]
+                gap_o = x[i] - length - x[of]
+                if k > 0:
+                    ol = order[l, k - 1]
+                    a_o_new = human_accel_parts(p, v[of], free[of], cap[of], True, v[ol], x[ol] - length - x[of])
+                else:
+                    a_o_new = human_accel_parts(p, v[of], free[of], cap[of], False, 0.0, 0.0)
+                d_of = a_o_new - human_accel_parts(p, v[of], free[of], cap[of], True, vi, gap_o)
             best, best_tl, best_j, best_a = 0.0, -1, -1, 0.0
-            for tl in (l - 1, l + 1):  # right first: on a tie the keep-right move wins
+            # right first: on a tie the keep-right move wins
+            for side in range(2):
+                tl = l - 1 if side == 0 else l + 1
                 if tl < 0 or tl >= n_lanes:
                     continue
-                margin, j, a_new = mobil(P, b, st, l, k, wk.a_cmd[b, i], tl)
+                j = j_r if side == 0 else j_l
+                nt = count[tl]
+                has_nl, has_nf = j > 0, j < nt
+                nl = order[tl, j - 1] if has_nl else 0
+                nf = order[tl, j] if has_nf else 0
+                x_nl, v_nl = (x[nl], v[nl]) if has_nl else (0.0, 0.0)
+                a_new = human_accel_parts(p, vi, fi, ci, has_nl, v_nl, x_nl - length - xi)
+                margin = mobil(p, a_cmd[i], a_new, d_of, side == 1, has_nl, x_nl, v_nl, xi, vi,
+                               has_nf, x[nf], v[nf], free[nf], cap[nf])
                 if margin > best:
                     best, best_tl, best_j, best_a = margin, tl, j, a_new
             if best_tl >= 0:
-                wk.prop[b, n_prop] = i
-                wk.prop_tl[b, n_prop] = best_tl
-                wk.prop_j[b, n_prop] = best_j
-                wk.prop_a[b, n_prop] = best_a
+                prop[n_prop], prop_tl[n_prop], prop_j[n_prop], prop_a[n_prop] = i, best_tl, best_j, best_a
                 n_prop += 1
-    if n_prop == 0:
-        return
-    eval_window = st.step[b] >= P[b, WARMUP_STEPS]
-    # apply: the first proposal (lane order, front first) to claim a gap (target lane, index) gets it
+    return n_prop
+
+
+@nb.njit(cache=True)
+def resolve(prop, prop_tl, prop_j, prop_a, n_prop):
+    """Apply phase, part 1: the first proposal (lane order, front first) to claim a gap
+    (target lane, insertion index) gets it; the accepted ones are compacted to the front.
+    Returns (accepted, refused)."""
     n_acc = 0
-    for p in range(n_prop):
-        tl, j = wk.prop_tl[b, p], wk.prop_j[b, p]
+    for m in range(n_prop):
+        tl, j = prop_tl[m], prop_j[m]
         taken = False
         for q in range(n_acc):
-            if wk.prop_tl[b, q] == tl and wk.prop_j[b, q] == j:
+            if prop_tl[q] == tl and prop_j[q] == j:
                 taken = True
                 break
         if taken:
-            if eval_window:
-                st.acc[b, ACC.LC_CONFLICTS] += 1.0
             continue
-        wk.prop[b, n_acc] = wk.prop[b, p]
-        wk.prop_tl[b, n_acc] = tl
-        wk.prop_j[b, n_acc] = j
-        wk.prop_a[b, n_acc] = wk.prop_a[b, p]
+        prop[n_acc], prop_tl[n_acc], prop_j[n_acc], prop_a[n_acc] = prop[m], tl, j, prop_a[m]
         n_acc += 1
-    for p in range(n_acc):
-        i = wk.prop[b, p]
-        st.lane[b, i] = wk.prop_tl[b, p]
-        wk.a_cmd[b, i] = wk.prop_a[b, p]
-        wk.a_tot[b, i] = clip_accel(P, b, wk.prop_a[b, p] + wk.noise[b, i])
-    if eval_window:
+    return n_acc, n_prop - n_acc
+
+
+@nb.njit(cache=True)
+def lane_changes(p, b, st, wk, n_lanes):
+    """Generate proposals for humans who reconsider this step, then apply them without conflicts."""
+    x, lane = st.x[b], st.lane[b]
+    prop, prop_tl, prop_a = wk.prop[b], wk.prop_tl[b], wk.prop_a[b]
+    n_prop = propose(p, x, st.v[b], wk.free[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b], st.count[b],
+                     st.rng[b], n_lanes, prop, prop_tl, wk.prop_j[b], prop_a)
+    if n_prop == 0:
+        return
+    n_acc, n_refused = resolve(prop, prop_tl, wk.prop_j[b], prop_a, n_prop)
+    if st.step[b] >= p.WARMUP_STEPS:
         st.acc[b, ACC.LANE_CHANGES] += n_acc
+        st.acc[b, ACC.LC_CONFLICTS] += n_refused
+    for m in range(n_acc):
+        i = prop[m]
+        lane[i] = prop_tl[m]
+        wk.a_cmd[b, i] = prop_a[m]
+        wk.a_tot[b, i] = clip_accel(p, prop_a[m] + wk.noise[b, i])
+    inc = wk.inc[b]
     for l in range(n_lanes):
         n_inc = 0
         touched = False
-        for p in range(n_acc):
-            if wk.prop_tl[b, p] == l:
-                wk.inc[b, n_inc] = wk.prop[b, p]
+        for m in range(n_acc):
+            if prop_tl[m] == l:
+                inc[n_inc] = prop[m]
                 n_inc += 1
-            if wk.prop_tl[b, p] == l or wk.prop_tl[b, p] == l - 1 or wk.prop_tl[b, p] == l + 1:
+            if abs(prop_tl[m] - l) <= 1:
                 touched = True
         if touched:
-            st.count[b, l] = rebuild_lane(st.order[b, l], st.count[b, l], l, st.lane[b], st.x[b],
-                                          wk.inc[b], n_inc, wk.tmp[b])
+            st.count[b, l] = rebuild_lane(st.order[b, l], st.count[b, l], l, lane, x, inc, n_inc, wk.tmp[b])
