@@ -23,7 +23,9 @@ class FollowerStopperParams:
         for name in ("dx10", "dx20", "dx30"):
             check_range(f"av.fs.{name}", getattr(self, name), 0.0, 100.0)
         if not self.dx10 < self.dx20 < self.dx30:
-            raise ConfigError(f"av.fs: dx10 < dx20 < dx30 is required, got {self.dx10}, {self.dx20}, {self.dx30}")
+            bad = "av.fs.dx10" if not self.dx10 < self.dx20 else "av.fs.dx20"
+            raise ConfigError(f"{bad}={getattr(self, bad[6:])!r} breaks dx10 < dx20 < dx30 "
+                              f"(got {self.dx10}, {self.dx20}, {self.dx30})")
         for name in ("d1", "d2", "d3", "a_max"):
             check_range(f"av.fs.{name}", getattr(self, name), 0.0, 20.0, lo_open=True)
         check_range("av.fs.c", self.c, 0.0, 1.0)

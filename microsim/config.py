@@ -1,5 +1,5 @@
 """Frozen, validated, composed scenario configs and dotted-path overrides (`--set idm.a=1.0`)."""
-from dataclasses import dataclass, field, fields, is_dataclass, replace
+from dataclasses import dataclass, field, fields, is_dataclass
 import math
 
 from controllers.follower_stopper import FollowerStopperParams
@@ -226,13 +226,18 @@ def known_keys(cfg=None, prefix=""):
 
 def _parse(key, raw, typ):
     if not isinstance(raw, str):
-        if typ is float and isinstance(raw, (int, float)) and not isinstance(raw, bool):
+        if isinstance(raw, bool):
+            if typ is bool:
+                return raw
+        elif typ is bool and isinstance(raw, int) and raw in (0, 1):
+            return bool(raw)
+        elif typ is float and isinstance(raw, (int, float)):
             return float(raw)
-        if typ is int and isinstance(raw, int) and not isinstance(raw, bool):
+        elif typ is int and isinstance(raw, int):
             return raw
-        if isinstance(raw, typ):
+        elif typ is str and isinstance(raw, str):
             return raw
-        raw = str(raw)
+        raise ConfigError(f"{key}={raw!r} is not a valid {typ.__name__}")
     try:
         if typ is bool:
             low = raw.strip().lower()
@@ -251,27 +256,44 @@ def _parse(key, raw, typ):
 
 
 def apply_overrides(cfg, overrides):
-    """Return cfg with each dotted KEY=VALUE applied; unknown keys and bad values raise ConfigError."""
+    """Return cfg with every dotted KEY=VALUE applied at once, then validated.
+
+    All keys are set before any config is rebuilt, so the order of the overrides never matters
+    (`ring.vehicles=100` with `ring.length=1000` works either way). Unknown keys and bad values
+    raise ConfigError."""
+    tree = _tree(cfg)
     for key, raw in overrides.items():
-        cfg = _set(cfg, key.split("."), key, raw)
-    return cfg
+        node, typ = tree, type(cfg)
+        parts = key.split(".")
+        for depth, part in enumerate(parts):
+            names = {f.name: f for f in fields(typ)}
+            if part not in names:
+                where = ".".join(parts[:depth])
+                raise ConfigError(f"unknown key {key!r}; known keys{' under ' + where if where else ''}: "
+                                  f"{', '.join(sorted(names))}")
+            ftype = names[part].type
+            last = depth == len(parts) - 1
+            if is_dataclass(ftype):
+                if last:
+                    raise ConfigError(f"{key!r} is a group; set one of its fields, e.g. {key}.{fields(ftype)[0].name}")
+                node, typ = node[part], ftype
+            elif not last:
+                raise ConfigError(f"unknown key {key!r}; {'.'.join(parts[:depth + 1])} has no sub-keys")
+            else:
+                node[part] = _parse(key, raw, ftype)
+    return _build(type(cfg), tree)
 
 
-def _set(obj, parts, key, raw):
-    names = {f.name: f for f in fields(obj)}
-    head = parts[0]
-    if head not in names:
-        where = key.rsplit(".", 1)[0] if "." in key else ""
-        known = ", ".join(sorted(names))
-        raise ConfigError(f"unknown key {key!r}; known keys{' under ' + where if where and len(parts) == 1 else ''}: {known}")
-    cur = getattr(obj, head)
-    if len(parts) == 1:
-        if is_dataclass(cur):
-            raise ConfigError(f"{key!r} is a group; set one of its fields, e.g. {key}.{fields(cur)[0].name}")
-        return replace(obj, **{head: _parse(key, raw, names[head].type)})
-    if not is_dataclass(cur):
-        raise ConfigError(f"unknown key {key!r}; {'.'.join(key.split('.')[:-len(parts) + 1])} has no sub-keys")
-    return replace(obj, **{head: _set(cur, parts[1:], key, raw)})
+def _tree(obj):
+    return {f.name: (_tree(getattr(obj, f.name)) if is_dataclass(getattr(obj, f.name)) else getattr(obj, f.name))
+            for f in fields(obj)}
+
+
+def _build(cls, tree):
+    kw = {}
+    for f in fields(cls):
+        kw[f.name] = _build(f.type, tree[f.name]) if is_dataclass(f.type) else tree[f.name]
+    return cls(**kw)
 
 
 def parse_set_args(items):

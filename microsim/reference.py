@@ -283,7 +283,7 @@ def reference_step(P, state):
     sig = p.noise * math.sqrt(p.dt)
     noise = np.zeros(N)
     for i in range(N):
-        if s.active[i] and sig > 0.0:
+        if s.active[i] and sig > 0.0 and not controlled(i):
             noise[i] = sig * normal(rng)
     a_cmd = np.zeros(N)
     a_tot = np.zeros(N)
@@ -377,7 +377,7 @@ def reference_step(P, state):
             if k > 0:
                 ld = (s.x[o[k - 1]], s.v[o[k - 1]])       # already integrated
             elif p.ring:
-                ld = (x0[o[-1]] + p.length, v0[o[-1]])    # not yet integrated: its state before the step
+                ld = (s.x[o[-1]] + p.length, s.v[o[-1]])    # not yet integrated: its state before the step
             else:
                 ld = None
             x, v = x0[i], v0[i]

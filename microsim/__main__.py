@@ -1,0 +1,5 @@
+import sys
+
+from microsim.cli import main
+
+sys.exit(main())

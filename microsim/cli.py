@@ -1,0 +1,221 @@
+"""Command line: `microsim run`, `microsim scenarios`, `microsim demo` (DESIGN.md contract).
+
+Bad input gets one line on stderr naming the key, the value and what is allowed, and exit status 2.
+"""
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from controllers.validation import ConfigError
+from microsim import plots, scenarios
+from microsim.config import CONTROLLERS, apply_overrides, known_keys, parse_set_args, to_dict
+from microsim.io import write_json
+from microsim.metrics import grid_average
+from microsim.simulate import simulate
+from microsim.table import relative_change, render
+
+SUMMARY_KEYS = ("mean_speed", "speed_std", "accel_abs_mean", "mpg", "mpg_paper_code", "outflow_vph_per_lane",
+                "vehicles_final", "vehicles_waiting", "lane_changes", "safety_interventions", "collisions")
+GRID_TABLE_KEYS = ("mpg", "mpg_paper_code", "accel_abs_mean", "outflow_vph_per_lane", "mean_speed", "speed_std")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        sys.exit(2)
+
+
+def build_config(name, sets=(), controller=None, seed=None):
+    """Preset + --set overrides + --controller + --seed, validated."""
+    cfg = scenarios.get(name, parse_set_args(sets))
+    extra = {}
+    if controller is not None:
+        extra["av.controller"] = controller
+    if seed is not None:
+        extra["sim.seed"] = seed
+    return apply_overrides(cfg, extra)
+
+
+def marks(cfg):
+    if cfg.is_ring:
+        return ()
+    return ((cfg.road.entry_length, "section start"), (cfg.road.slow_start, f"slow segment ({cfg.road.end_speed:g} m/s)"))
+
+
+def run_one(cfg, out, plot=True, threads=None, quiet=False):
+    """Simulate one scenario, write metrics.json (and timespace.png), return the metrics."""
+    res = simulate(cfg, record=plot, threads=threads, progress=not quiet)
+    m = dict(scenario=cfg.name, seed=cfg.sim.seed, config=to_dict(cfg), dt=cfg.sim.dt, **res.metrics[0],
+             wall_s=res.wall_s, warmup_wall_s=res.warmup_wall_s, compile_s=res.compile_s,
+             warmup_cached=bool(res.warmups_cached))
+    out = Path(out)
+    write_json(out / "metrics.json", m)
+    if plot and res.trajectories:
+        title = f"{cfg.name}: controller {cfg.av.controller}" + (
+            "" if cfg.is_ring else f", inflow {cfg.inflow.rate:g} veh/h/lane, end speed {cfg.road.end_speed:g} m/s")
+        plots.timespace(res.trajectories[0], out / "timespace.png", title, marks(cfg))
+    if not quiet:
+        print(render(["metric", "value"], [[k, m[k]] for k in SUMMARY_KEYS if k in m],
+                     title=f"{cfg.name} ({cfg.av.controller}), evaluation window {cfg.sim.horizon:g} s"))
+        print(f"simulated {m['vehicle_updates']:,} vehicle-updates; eval loop {res.wall_s:.2f} s, "
+              f"warm-up loop {res.warmup_wall_s:.2f} s{' (cached)' if res.warmups_cached else ''}, "
+              f"compile {res.compile_s:.2f} s -> {out}")
+    return m
+
+
+def run_grid_batch(cfg, threads=None, quiet=False):
+    cells = scenarios.grid(cfg)
+    res = simulate(cells, threads=threads, progress=not quiet)
+    out = []
+    for c, m in zip(cells, res.metrics):
+        out.append(dict(cell=scenarios.cell_name(c), inflow=c.inflow.rate, end_speed=c.road.end_speed,
+                        controller=c.av.controller, seed=c.sim.seed, **m))
+    return out, res
+
+
+def _grid_values(cells, key):
+    vals = np.full((len(scenarios.GRID_END_SPEEDS), len(scenarios.GRID_INFLOWS)), np.nan)
+    for m in cells:
+        r = scenarios.GRID_END_SPEEDS.index(m["end_speed"])
+        c = scenarios.GRID_INFLOWS.index(int(m["inflow"]))
+        vals[r, c] = m.get(key, np.nan)
+    return vals
+
+
+def run_grid(cfg, out, threads=None, quiet=False):
+    """All 27 cells as one batch (and the all-human baseline beside any controller)."""
+    if cfg.is_ring:
+        raise ConfigError(f"--grid applies to open roads; scenario {cfg.name!r} is a ring")
+    out = Path(out)
+    t0 = time.perf_counter()
+    methods = {}
+    if cfg.av.controller != "idm":
+        methods["baseline"], _ = run_grid_batch(replace(cfg, av=replace(cfg.av, controller="idm")), threads, quiet)
+    name = "baseline" if cfg.av.controller == "idm" else cfg.av.controller
+    methods[name], res = run_grid_batch(cfg, threads, quiet)
+    summary = {"scenario": cfg.name, "config": to_dict(cfg), "inflows": scenarios.GRID_INFLOWS,
+               "end_speeds": scenarios.GRID_END_SPEEDS, "methods": {}}
+    for meth, cells in methods.items():
+        for m in cells:
+            write_json(out / "cells" / meth / f"{m['cell']}.json", m)
+        summary["methods"][meth] = {"average": grid_average(cells), "cells": cells}
+    summary["wall_s_total"] = time.perf_counter() - t0
+    write_json(out / "grid.json", summary)
+    for meth, cells in methods.items():
+        plots.heatmaps([
+            ("mean speed [m/s]", _grid_values(cells, "mean_speed"), "viridis", ".1f", None),
+            ("speed std [m/s]", _grid_values(cells, "speed_std"), "magma_r", ".2f", None),
+            ("outflow [veh/h/lane]", _grid_values(cells, "outflow_vph_per_lane"), "cividis", ".0f", None),
+        ], scenarios.GRID_INFLOWS, scenarios.GRID_END_SPEEDS, out / f"heatmap_{meth}.png", suptitle=f"{cfg.name}: {meth}")
+    if len(methods) > 1:
+        _compare_heatmaps(methods, out / "heatmap_compare.png", cfg.name)
+    if not quiet:
+        print(grid_table(summary))
+        print(f"grid of {len(methods[name])} cells x {len(methods)} method(s) in {summary['wall_s_total']:.1f} s -> {out}")
+    return summary
+
+
+def _compare_heatmaps(methods, path, title):
+    metrics = (("mpg", "mpg", "RdYlGn", ".1f"), ("accel_abs_mean", "|accel| [m/s^2]", "RdYlGn_r", ".2f"),
+               ("outflow_vph_per_lane", "outflow [veh/h/lane]", "cividis", ".0f"))
+    for key, label, cmap, f in metrics:
+        allv = np.concatenate([_grid_values(c, key).ravel() for c in methods.values()])
+        lim = (np.nanmin(allv), np.nanmax(allv))
+        plots.heatmaps([(f"{meth}: {label}", _grid_values(c, key), cmap, f, lim) for meth, c in methods.items()],
+                       scenarios.GRID_INFLOWS, scenarios.GRID_END_SPEEDS,
+                       path.with_name(f"{path.stem}_{key}.png"), suptitle=title)
+
+
+def grid_table(summary):
+    meths = list(summary["methods"])
+    base = summary["methods"][meths[0]]["average"]
+    header = ["grid average"] + meths + ([f"{m} vs {meths[0]} [%]" for m in meths[1:]])
+    rows = []
+    for k in GRID_TABLE_KEYS:
+        if k not in base:
+            continue
+        vals = [summary["methods"][m]["average"][k] for m in meths]
+        rows.append([k] + vals + [relative_change(v, vals[0]) for v in vals[1:]])
+    return render(header, rows, title=f"{summary['scenario']}: averages over {len(summary['methods'][meths[0]]['cells'])} cells")
+
+
+def cmd_scenarios(_args):
+    names = scenarios.names()
+    cfgs = [scenarios.get(n) for n in names]
+    for n in names:
+        print(f"{n:14s} {scenarios.describe(n)}")
+    print()
+    rows = []
+    for key in known_keys():
+        vals = []
+        for c in cfgs:
+            obj = c
+            for part in key.split("."):
+                obj = getattr(obj, part)
+            vals.append(obj)
+        rows.append([key] + vals)
+    print(render(["key"] + list(names), rows, title="parameters and their defaults (set any with --set KEY=VALUE)"))
+
+
+def cmd_run(args):
+    cfg = build_config(args.scenario, args.set, args.controller, args.seed)
+    out = args.out or f"out/{cfg.name}" + ("_grid" if args.grid else "")
+    if args.grid:
+        run_grid(cfg, out, args.threads)
+    else:
+        run_one(cfg, out, plot=not args.no_plot, threads=args.threads)
+
+
+def cmd_demo(args):
+    """The short story: a ring with and without one Follower Stopper AV, then one i210 cell, baseline against expert."""
+    out = Path(args.out)
+    print("1/4 ring, all human: stop-and-go waves from noise alone")
+    ring = run_one(build_config("ring"), out / "ring", threads=args.threads)
+    print("\n2/4 ring with one Follower Stopper AV (U = 4 m/s, just under the equilibrium speed)")
+    ring_fs = run_one(build_config("ring", ["av.penetration=0.0455", "av.u=4.0", "av.fs.c=0"], "fs"), out / "ring_fs",
+                      threads=args.threads)
+    print("\n3/4 i210, one cell (2100 veh/h/lane, 5 m/s): all-human baseline (warm-up 3600 s, cached)")
+    base = run_one(build_config("i210"), out / "i210_baseline", threads=args.threads)
+    print("\n4/4 the same cell with 5 % expert Follower Stoppers")
+    exp = run_one(build_config("i210", controller="expert"), out / "i210_expert", threads=args.threads)
+    rows = [[k, ring[k], ring_fs[k], base.get(k, float("nan")), exp.get(k, float("nan"))]
+            for k in ("mean_speed", "speed_std", "accel_abs_mean", "mpg", "mpg_paper_code", "outflow_vph_per_lane")]
+    print()
+    print(render(["metric", "ring", "ring + FS", "i210 baseline", "i210 expert"], rows, title="demo summary"))
+    print(f"time-space diagrams: {out}/*/timespace.png")
+
+
+def main(argv=None):
+    ap = _Parser(prog="microsim", description="Batched numba traffic microsimulator")
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    r = sub.add_parser("run", help="simulate a preset scenario")
+    r.add_argument("scenario", choices=scenarios.names())
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    r.add_argument("--controller", choices=CONTROLLERS, help="AV controller (idm = all-human baseline)")
+    r.add_argument("--seed", type=int)
+    r.add_argument("--out", help="output folder (default out/SCENARIO)")
+    r.add_argument("--no-plot", action="store_true", help="skip the time-space diagram")
+    r.add_argument("--grid", action="store_true", help="all 27 (inflow, end speed) cells as one batch")
+    r.add_argument("--threads", type=int, help="numba threads (default: all cores)")
+    r.set_defaults(fn=cmd_run)
+    s = sub.add_parser("scenarios", help="list presets and their parameters")
+    s.set_defaults(fn=cmd_scenarios)
+    d = sub.add_parser("demo", help="the short end-to-end story")
+    d.add_argument("--out", default="out/demo")
+    d.add_argument("--threads", type=int)
+    d.set_defaults(fn=cmd_demo)
+    args = ap.parse_args(argv)
+    try:
+        args.fn(args)
+    except ConfigError as e:
+        sys.stderr.write(f"microsim: error: {e}\n")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

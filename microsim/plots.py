@@ -1,0 +1,65 @@
+"""Figures users look at first: time-space diagrams and grid heatmaps."""
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from microsim.io import save_figure  # noqa: E402
+
+SPEED_CMAP = "RdYlGn"  # red = stopped, green = free flow
+
+
+def timespace(traj, path, title="", marks=(), vmax=None):
+    """Position against time coloured by speed, one panel per lane (lane 0, the rightmost, at the bottom).
+
+    marks: (position [m], label) pairs drawn as dashed lines, e.g. the control range and slow segment.
+    AV trajectories are overdrawn in black.
+    """
+    lanes = traj.lanes
+    vmax = vmax or max(float(np.nanmax(traj.v[traj.lane >= 0])) if (traj.lane >= 0).any() else 1.0, 1.0)
+    fig, axes = plt.subplots(lanes, 1, figsize=(11, 2.1 * lanes + 0.8), sharex=True, squeeze=False)
+    sc = None
+    for row, lane in enumerate(range(lanes - 1, -1, -1)):
+        ax = axes[row, 0]
+        t, x, v, av = traj.points(lane)
+        sc = ax.scatter(t, x, c=v, s=0.6, cmap=SPEED_CMAP, vmin=0.0, vmax=vmax, rasterized=True, linewidths=0)
+        if av.any():
+            ax.scatter(t[av], x[av], c="k", s=0.8, rasterized=True, linewidths=0, label="AV")
+        for pos, label in marks:
+            ax.axhline(pos, color="0.3", lw=0.7, ls="--")
+            ax.text(traj.t[0] if len(traj.t) else 0, pos, f" {label}", va="bottom", fontsize=7, color="0.3")
+        ax.set_ylim(0, traj.length)
+        ax.set_ylabel(f"lane {lane}\nposition [m]")
+    axes[-1, 0].set_xlabel("time [s]")
+    if title:
+        axes[0, 0].set_title(title)
+    cb = fig.colorbar(sc, ax=axes[:, 0].tolist(), pad=0.01, fraction=0.03)
+    cb.set_label("speed [m/s]")
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def heatmaps(panels, inflows, end_speeds, path, suptitle=""):
+    """A row of grid heatmaps: panels = [(title, values (len(end_speeds), len(inflows)), cmap, fmt), ...]."""
+    n = len(panels)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.2), squeeze=False)
+    for ax, (title, vals, cmap, fmt, vlim) in zip(axes[0], panels):
+        vals = np.asarray(vals, float)
+        vmin, vmax = vlim if vlim else (np.nanmin(vals), np.nanmax(vals))
+        im = ax.imshow(vals, origin="lower", aspect="auto", cmap=cmap, vmin=vmin, vmax=vmax)
+        ax.set_xticks(range(len(inflows)), [str(int(q)) for q in inflows], rotation=60, fontsize=7)
+        ax.set_yticks(range(len(end_speeds)), [f"{u:g}" for u in end_speeds])
+        ax.set_xlabel("inflow [veh/h/lane]")
+        ax.set_ylabel("end speed [m/s]")
+        ax.set_title(title, fontsize=10)
+        for r in range(vals.shape[0]):
+            for c in range(vals.shape[1]):
+                if np.isfinite(vals[r, c]):
+                    ax.text(c, r, format(vals[r, c], fmt), ha="center", va="center", fontsize=6)
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+    if suptitle:
+        fig.suptitle(suptitle)
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
