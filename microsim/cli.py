@@ -182,7 +182,7 @@ def cmd_demo(args):
     base = run_one(build_config("i210"), out / "i210_baseline", threads=args.threads)
     print("\n4/4 the same cell with 5 % expert Follower Stoppers")
     exp = run_one(build_config("i210", controller="expert"), out / "i210_expert", threads=args.threads)
-    rows = [[k, ring[k], ring_fs[k], base.get(k, float("nan")), exp.get(k, float("nan"))]
+    rows = [[k] + [m.get(k, float("nan")) for m in (ring, ring_fs, base, exp)]
             for k in ("mean_speed", "speed_std", "accel_abs_mean", "mpg", "mpg_paper_code", "outflow_vph_per_lane")]
     print()
     print(render(["metric", "ring", "ring + FS", "i210 baseline", "i210 expert"], rows, title="demo summary"))

@@ -42,6 +42,7 @@ def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting):
         "vehicles_waiting": int(vehicles_waiting),
         "collisions": int(acc[ACC.COLLISIONS]),
         "safety_interventions": int(acc[ACC.SAFETY]),
+        "safety_hard_stops": int(acc[ACC.HARD_STOPS]),
         "lane_changes": int(acc[ACC.LANE_CHANGES]),
         "lane_change_conflicts": int(acc[ACC.LC_CONFLICTS]),
         "vehicle_updates": int(acc[ACC.VEH_UPDATES]),

@@ -10,31 +10,50 @@ from microsim.io import save_figure  # noqa: E402
 SPEED_CMAP = "RdYlGn"  # red = stopped, green = free flow
 
 
-def timespace(traj, path, title="", marks=(), vmax=None):
+def _speed_image(t, x, v, t_edges, x_edges):
+    """Mean speed per (time, position) bin; NaN where no vehicle was recorded."""
+    s, _, _ = np.histogram2d(t, x, bins=(t_edges, x_edges), weights=v)
+    n, _, _ = np.histogram2d(t, x, bins=(t_edges, x_edges))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, s / np.maximum(n, 1), np.nan)
+
+
+def timespace(traj, path, title="", marks=(), vmax=None, dx=10.0):
     """Position against time coloured by speed, one panel per lane (lane 0, the rightmost, at the bottom).
 
-    marks: (position [m], label) pairs drawn as dashed lines, e.g. the control range and slow segment.
-    AV trajectories are overdrawn in black.
+    Rings draw every vehicle-frame as a dot; open roads draw the mean speed in bins of one
+    record interval by dx metres, which stays readable with thousands of vehicles. AVs are
+    overdrawn in black. marks: (position [m], label) pairs drawn as dashed lines.
     """
     lanes = traj.lanes
-    vmax = vmax or max(float(np.nanmax(traj.v[traj.lane >= 0])) if (traj.lane >= 0).any() else 1.0, 1.0)
+    occupied = traj.lane >= 0
+    vmax = vmax or max(float(traj.v[occupied].max()) if occupied.any() else 1.0, 1.0)
     fig, axes = plt.subplots(lanes, 1, figsize=(11, 2.1 * lanes + 0.8), sharex=True, squeeze=False)
-    sc = None
+    norm = matplotlib.colors.Normalize(0.0, vmax)
+    rec_dt = traj.t[1] - traj.t[0] if len(traj.t) > 1 else 1.0
+    t_edges = np.append(traj.t, traj.t[-1] + rec_dt) if len(traj.t) else np.array([0.0, 1.0])
+    x_edges = np.arange(0.0, traj.length + dx, dx)
     for row, lane in enumerate(range(lanes - 1, -1, -1)):
         ax = axes[row, 0]
         t, x, v, av = traj.points(lane)
-        sc = ax.scatter(t, x, c=v, s=0.6, cmap=SPEED_CMAP, vmin=0.0, vmax=vmax, rasterized=True, linewidths=0)
+        if traj.ring:
+            ax.scatter(t, x, c=v, s=0.6, cmap=SPEED_CMAP, norm=norm, rasterized=True, linewidths=0)
+        else:
+            img = _speed_image(t, x, v, t_edges, x_edges)
+            ax.imshow(img.T, origin="lower", aspect="auto", cmap=SPEED_CMAP, norm=norm, interpolation="nearest",
+                      extent=(t_edges[0], t_edges[-1], 0.0, x_edges[-1]))
         if av.any():
-            ax.scatter(t[av], x[av], c="k", s=0.8, rasterized=True, linewidths=0, label="AV")
+            ax.scatter(t[av], x[av], c="k", s=0.5, rasterized=True, linewidths=0)
         for pos, label in marks:
-            ax.axhline(pos, color="0.3", lw=0.7, ls="--")
-            ax.text(traj.t[0] if len(traj.t) else 0, pos, f" {label}", va="bottom", fontsize=7, color="0.3")
+            ax.axhline(pos, color="0.2", lw=0.7, ls="--")
+            ax.text(t_edges[-1], pos, f" {label}", va="center", ha="left", fontsize=7, color="0.2")
         ax.set_ylim(0, traj.length)
         ax.set_ylabel(f"lane {lane}\nposition [m]")
     axes[-1, 0].set_xlabel("time [s]")
     if title:
-        axes[0, 0].set_title(title)
-    cb = fig.colorbar(sc, ax=axes[:, 0].tolist(), pad=0.01, fraction=0.03)
+        axes[0, 0].set_title(title + ("   (black: AVs)" if traj.av.any() else ""))
+    sm = matplotlib.cm.ScalarMappable(norm=norm, cmap=SPEED_CMAP)
+    cb = fig.colorbar(sm, ax=axes[:, 0].tolist(), pad=0.12 if marks else 0.01, fraction=0.025)
     cb.set_label("speed [m/s]")
     save_figure(fig, path)
     plt.close(fig)

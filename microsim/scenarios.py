@@ -25,7 +25,7 @@ _PRESETS = {
             name="i210",
             road=RoadConfig(kind="highway", lanes=5, end_speed=5.0),
             inflow=InflowConfig(rate=2100.0),
-            sim=SimConfig(dt=0.4, warmup=3600.0, horizon=600.0, record_every=2.0),
+            sim=SimConfig(dt=0.4, warmup=3600.0, horizon=600.0, record_every=1.2),
         ),
     ),
     "highway-1lane": (

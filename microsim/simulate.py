@@ -7,6 +7,7 @@ import numpy as np
 
 from controllers.validation import ConfigError
 from microsim import snapshot
+from microsim.accumulators import VEH_UPDATES
 from microsim.energy import COEFFS, SETUP_NAMES, setup_arrays
 from microsim.kernels.step import run_batch
 from microsim.metrics import scenario_metrics
@@ -156,6 +157,7 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     B, N = state.x.shape
     rec = RecordBuffers(B, (H + every - 1) // every, N, every) if every else RecordBuffers.none(B, N)
     runner = _Runner(P, state, rec)
+    updates_before = state.acc[:, VEH_UPDATES].copy()
     bar = _progress(H, "evaluate", progress)
     wall = runner.run(H, bar)
     if bar:
@@ -164,6 +166,7 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     for b, c in enumerate(configs):
         m = scenario_metrics(state.acc[b], c, state.active[b].sum(), state.waiting[b].sum())
         m["steps"] = H
+        m["vehicle_updates"] = int(state.acc[b, VEH_UPDATES] - updates_before[b])  # of the evaluation window
         metrics.append(m)
     trajs = []
     if every:

@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from microsim.config import AVConfig, EnergyConfig, to_dict
+from microsim.accumulators import NACC
 from microsim.state import State
 
-SNAPSHOT_VERSION = 1  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
+SNAPSHOT_VERSION = 2  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
 
 
 class SnapshotError(ValueError):
@@ -44,6 +45,8 @@ def load(path):
         raise SnapshotError(f"snapshot {path} is unreadable: {e}") from None
     if meta.get("version") != SNAPSHOT_VERSION:
         raise SnapshotError(f"snapshot {path} has version {meta.get('version')}, this code reads {SNAPSHOT_VERSION}")
+    if arrays["acc"].shape[-1] != NACC:
+        raise SnapshotError(f"snapshot {path} has {arrays['acc'].shape[-1]} accumulators, this code has {NACC}")
     return State(**arrays), meta
 
 

@@ -8,8 +8,10 @@ stop if both braked at the emergency deceleration bE,
 with g' the bumper-to-bumper gap after the step and (x_l', v_l') the leader's state after its
 own update (leaders are integrated first). If the commanded step breaks either condition, the
 largest v' that satisfies both under constant acceleration within the step is taken instead,
-and the intervention is counted. If even stopping within the step at constant deceleration
-cannot keep g' >= 0, the vehicle stops at the leader's bumper and a collision is counted.
+and the intervention is counted. If that means stopping within the step, the vehicle stops
+at the latest where g' >= 0 holds; a stop that needs more than bE is counted as a hard stop
+(the premise of the bound, leaders braking at most at bE, was broken). A collision, a
+vehicle found overlapping its leader, cannot arise from this update and is counted if it does.
 """
 import math
 
@@ -28,7 +30,8 @@ def ballistic(x, v, acc, dt):
 
 @nb.njit(cache=True)
 def safe_step(x, v, acc, dt, has_leader, x_lead_new, v_lead_new, length, b_emerg):
-    """Ballistic step under the safety bound; returns (x', v', code): 0 free, 1 bounded, 2 collision."""
+    """Ballistic step under the safety bound; returns (x', v', code): 0 free, 1 bounded,
+    2 bounded by a stop harder than bE, 3 collision (the vehicle already overlapped its leader)."""
     x_new, v_new = ballistic(x, v, acc, dt)
     if not has_leader:
         return x_new, v_new, 0
@@ -45,5 +48,7 @@ def safe_step(x, v, acc, dt, has_leader, x_lead_new, v_lead_new, length, b_emerg
         return x + 0.5 * (v + v_s) * dt, v_s, 1
     if G >= 0.5 * v * dt:
         return x + 0.5 * v * dt, 0.0, 1
-    # stopping at constant deceleration v/dt overruns: stop at the bumper
-    return x + max(G, 0.0), 0.0, 2
+    # stopping at deceleration v/dt overruns: stop at the leader's bumper, which takes v^2/(2G)
+    if G >= 0.0:
+        return x + G, 0.0, 1 if v * v <= 2.0 * b_emerg * G else 2
+    return x, 0.0, 3

@@ -96,6 +96,8 @@ def integrate(p, eval_window, x, v, a_out, is_av, order, count, a_cmd, a_tot, ac
                 acc[ACC.SAFETY] += 1.0
                 a_metric = min(a_metric, (v_new - vi) / dt)
                 if code == 2:
+                    acc[ACC.HARD_STOPS] += 1.0
+                elif code == 3:
                     acc[ACC.COLLISIONS] += 1.0
             if eval_window:
                 xw = _wrapped(p, xi) if ring else xi

@@ -1,0 +1,257 @@
+"""Invariants of the step kernel (DESIGN.md "Invariants"), checked after every single step.
+
+Small, short roads so that a few hundred steps see waves, lane changes, queues at the entry,
+exits, AV placement and the controllers. Then batch, thread and slot-permutation invariance.
+"""
+from dataclasses import replace
+
+import numba
+import numpy as np
+import pytest
+from numpy.testing import assert_array_equal
+
+from controllers.idm import IDMParams
+from microsim import accumulators as ACC
+from microsim.config import (AVConfig, InflowConfig, LaneChangeParams, RingConfig, RoadConfig, ScenarioConfig,
+                             SimConfig)
+from microsim.energy import COEFFS, setup_arrays
+from microsim.kernels.step import run_batch
+from microsim.params import pack
+from microsim.record import RecordBuffers
+from microsim.state import State, make_state, make_work
+
+MODELS, _ = setup_arrays()
+DT = 0.4
+
+
+def ring(lanes=2, vehicles=14, length=160.0, noise=0.6, controller="fs", pen=0.15, seed=0, perturbation=0.3):
+    return ScenarioConfig(
+        name="ring-inv",
+        road=RoadConfig(kind="ring", lanes=lanes),
+        ring=RingConfig(vehicles=vehicles, length=length, perturbation=perturbation),
+        idm=IDMParams(noise=noise),
+        lane_change=LaneChangeParams(enabled=False),
+        av=AVConfig(penetration=pen, controller=controller, u=4.0),
+        sim=SimConfig(dt=DT, warmup=20.0, horizon=100.0, seed=seed),
+    )
+
+
+def highway(lanes=3, rate=2600.0, end_speed=5.0, freq=1.0, noise=0.3, headways="deterministic",
+            controller="expert", pen=0.2, seed=0, warmup=40.0):
+    return ScenarioConfig(
+        name="highway-inv",
+        road=RoadConfig(kind="highway", lanes=lanes, end_speed=end_speed, entry_length=100.0, section_length=300.0,
+                        slow_length=50.0),
+        idm=IDMParams(noise=noise),
+        lane_change=LaneChangeParams(frequency=freq, politeness=0.1),
+        inflow=InflowConfig(rate=rate, headways=headways),
+        av=AVConfig(penetration=pen, controller=controller),
+        sim=SimConfig(dt=DT, warmup=warmup, horizon=100.0, seed=seed),
+    )
+
+
+class Runner:
+    def __init__(self, cfgs, st=None):
+        self.cfgs = cfgs
+        self.P = np.stack([pack(c) for c in cfgs])
+        self.st = make_state(cfgs) if st is None else st
+        B, N = self.st.x.shape
+        self.wk = make_work(B, N)
+        self.rec = RecordBuffers.none(B, N)
+
+    def step(self, n=1):
+        run_batch(self.P, self.st, self.wk, n, MODELS, COEFFS, 0, self.rec.x, self.rec.v, self.rec.lane, self.rec.av)
+
+
+def lane_lists(st, b):
+    L = st.order.shape[1]
+    return [st.order[b, l, :st.count[b, l]].copy() for l in range(L)]
+
+
+def check_invariants(cfg, st, b, prev_lists, prev_lane, where):
+    x, v, lane, active = st.x[b], st.v[b], st.lane[b], st.active[b]
+    N = x.shape[0]
+    length = cfg.vehicle.length
+    lists = lane_lists(st, b)
+    # lane lists: exactly the active vehicles of each lane, front (largest x) first
+    seen = np.concatenate(lists) if lists else np.zeros(0, int)
+    assert len(seen) == len(set(seen.tolist())), f"{where}: a slot is listed twice"
+    for l, o in enumerate(lists):
+        assert set(o.tolist()) == set(np.flatnonzero(active & (lane == l)).tolist()), f"{where}: lane {l} list"
+        assert np.all(np.diff(x[o]) < 0.0), f"{where}: lane {l} list is not sorted front first"
+        # no overlap, bumper to bumper
+        gaps = x[o[:-1]] - length - x[o[1:]]
+        assert np.all(gaps >= 0.0), f"{where}: overlap in lane {l}, gap {gaps.min()}"
+        if cfg.is_ring and len(o):
+            wrap = x[o[-1]] + cfg.ring.length - length - x[o[0]]
+            assert wrap >= 0.0, f"{where}: overlap across the ring seam in lane {l}, gap {wrap}"
+    # free stack and active slots partition the capacity
+    free = st.free[b, :st.n_free[b]]
+    assert len(set(free.tolist())) == len(free), f"{where}: free stack holds a slot twice"
+    assert not active[free].any(), f"{where}: an active slot is on the free stack"
+    assert len(free) + active.sum() == N, f"{where}: slots lost"
+    # speeds
+    assert np.all(np.isfinite(x[active])) and np.all(np.isfinite(v[active]))
+    assert np.all(v[active] >= 0.0), f"{where}: negative speed {v[active].min()}"
+    # order within a lane is preserved for vehicles that stayed in it
+    if prev_lists is not None:
+        for l, (o0, o1) in enumerate(zip(prev_lists, lists)):
+            stay = set(o0.tolist()) & set(o1.tolist())
+            a = [i for i in o0 if i in stay]
+            c = [i for i in o1 if i in stay]
+            assert a == c, f"{where}: order changed in lane {l}"
+    acc = st.acc[b]
+    assert acc[ACC.COLLISIONS] == 0, f"{where}: collision"
+    assert np.all(st.waiting[b] >= 0)
+    if cfg.is_ring:
+        assert active.sum() == cfg.ring.vehicles * cfg.road.lanes
+        assert acc[ACC.ENTERED] == 0 and acc[ACC.EXITED] == 0
+    else:
+        assert acc[ACC.ENTERED] == acc[ACC.EXITED] + active.sum(), f"{where}: entered != exited + on road"
+    return lists
+
+
+def run_with_invariants(cfgs, n_steps):
+    r = Runner(cfgs)
+    B = len(cfgs)
+    lists = [lane_lists(r.st, b) for b in range(B)]
+    lanes = [r.st.lane[b].copy() for b in range(B)]
+    na0 = r.st.next_arrival.copy()
+    for t in range(n_steps):
+        r.step()
+        for b, c in enumerate(cfgs):
+            lists[b] = check_invariants(c, r.st, b, lists[b], lanes[b], f"scenario {b}, step {t + 1}")
+            lanes[b] = r.st.lane[b].copy()
+            if not c.is_ring and c.inflow.headways == "deterministic":
+                # every arrival is either on the road (entered) or queued: none dropped
+                h = 3600.0 / c.inflow.rate
+                arrivals = np.rint((r.st.next_arrival[b] - na0[b]) / h).sum()
+                assert arrivals == r.st.acc[b, ACC.ENTERED] + r.st.waiting[b].sum(), f"step {t + 1}: arrivals"
+    return r
+
+
+def test_ring_invariants():
+    cfgs = [ring(seed=0), ring(seed=1, controller="expert", noise=1.0), ring(seed=2, controller="idm", pen=0.0),
+            ring(seed=3, length=90.0, noise=1.5, perturbation=0.1)]
+    r = run_with_invariants(cfgs, 300)
+    assert r.st.is_av[0].any() and r.st.is_av[1].any()  # placed at the end of warm-up
+
+
+@pytest.mark.xfail(strict=True, reason="make_state/_place_ring: a valid ring.perturbation larger than "
+                   "(spacing - vehicle.length)/spacing places the displaced vehicle into its neighbour")
+@pytest.mark.parametrize("perturbation", [0.3, -0.3])
+def test_ring_initial_state_has_no_overlap(perturbation):
+    cfg = ring(lanes=1, vehicles=14, length=90.0, perturbation=perturbation)  # spacing 6.43 m, gap 1.43 m
+    st = make_state([cfg])
+    x = np.sort(st.x[0])
+    gaps = np.append(np.diff(x), x[0] + cfg.ring.length - x[-1]) - cfg.vehicle.length
+    assert gaps.min() >= 0.0, f"initial gap {gaps.min():.3f} m"
+
+
+def test_highway_invariants():
+    cfgs = [highway(seed=0), highway(seed=1, freq=5.0, rate=3000.0, end_speed=6.0),
+            highway(seed=2, headways="poisson", rate=3400.0, controller="fs"),
+            highway(seed=3, freq=0.5, controller="idm", pen=0.0, noise=0.0)]
+    r = run_with_invariants(cfgs, 400)
+    acc = r.st.acc
+    assert (acc[:, ACC.LANE_CHANGES] > 0).all()
+    assert (acc[:, ACC.EXITS] > 0).all()
+    assert r.st.is_av[:3].any()
+    assert r.st.waiting.sum() > 0  # the entry is saturated somewhere: queues form and are counted
+
+
+def test_highway_two_lanes_invariants():
+    cfgs = [highway(lanes=2, seed=s, freq=f, rate=q) for s, f, q in ((0, 2.0, 2200.0), (1, 10.0, 3200.0))]
+    run_with_invariants(cfgs, 300)
+
+
+# ---- batch, thread and slot invariance -------------------------------------------------------
+
+def _row(st, b):
+    return {f: getattr(st, f)[b] for f in State._fields}
+
+
+def assert_rows_equal(st1, b1, st2, b2, what):
+    for f, a in _row(st1, b1).items():
+        assert_array_equal(a, getattr(st2, f)[b2], err_msg=f"{what}: field {f}")
+
+
+def _mixed_batch():
+    return [highway(seed=7), highway(seed=8, rate=3000.0, end_speed=7.0, freq=3.0),
+            highway(seed=9, headways="poisson", controller="fs"), highway(seed=10, controller="idm", pen=0.0)]
+
+
+@pytest.mark.parametrize("kind", ["ring", "highway"])
+def test_batch_of_copies_is_identical(kind):
+    cfg = ring(seed=5) if kind == "ring" else highway(seed=5, headways="poisson")
+    r = Runner([cfg] * 4)
+    r.step(250)
+    for b in range(1, 4):
+        assert_rows_equal(r.st, 0, r.st, b, f"copy {b}")
+
+
+def test_scenario_alone_equals_scenario_in_mixed_batch():
+    cfgs = _mixed_batch()
+    batch = Runner(cfgs)
+    batch.step(250)
+    for b in (0, 2):
+        alone = Runner([cfgs[b]])
+        alone.step(250)
+        assert_rows_equal(alone.st, 0, batch.st, b, f"scenario {b}")
+
+
+def test_thread_count_does_not_change_results():
+    n_max = numba.config.NUMBA_NUM_THREADS
+    if n_max < 2:
+        pytest.skip("numba has a single thread")
+    before = numba.get_num_threads()
+    out = []
+    try:
+        for n in (1, 2):
+            numba.set_num_threads(n)
+            r = Runner(_mixed_batch())
+            r.step(250)
+            out.append(r.st)
+    finally:
+        numba.set_num_threads(before)
+    for b in range(4):
+        assert_rows_equal(out[0], b, out[1], b, f"scenario {b}, 1 vs 2 threads")
+
+
+def _permuted(st, pi):
+    """The same scenario with slot i moved to slot pi[i] (lane lists and free stack relabelled)."""
+    new = {}
+    for f in State._fields:
+        a = getattr(st, f)
+        if a.ndim == 2 and a.shape[1] == st.x.shape[1] and f != "free":
+            b = np.empty_like(a)
+            b[:, pi] = a
+            new[f] = b
+        else:
+            new[f] = a.copy()
+    new["order"] = np.where(st.order >= 0, pi[np.maximum(st.order, 0)], -1).astype(st.order.dtype)
+    n = int(st.n_free[0])
+    new["free"][0, :n] = pi[st.free[0, :n]]
+    return State(**new)
+
+
+def test_slot_permutation_invariance():
+    """Without noise and with every human looking at every step, nothing random depends on slots,
+    so relabelling the slots relabels the result and changes nothing else."""
+    cfg = highway(seed=3, noise=0.0, freq=5.0, controller="expert", pen=0.25, warmup=20.0)
+    base = Runner([cfg])
+    base.step(60)
+    pi = np.random.default_rng(0).permutation(base.st.x.shape[1]).astype(np.int32)
+    other = Runner([cfg], _permuted(base.st, pi))
+    base.step(150)
+    other.step(150)
+    expect = _permuted(base.st, pi)
+    act = expect.active[0]
+    for f in ("x", "v", "a", "lane", "is_av"):
+        assert_array_equal(getattr(other.st, f)[0][act], getattr(expect, f)[0][act], err_msg=f)
+    for f in ("active", "count", "acc", "waiting", "next_arrival", "av_credit", "rng", "step"):
+        assert_array_equal(getattr(other.st, f), getattr(expect, f), err_msg=f)
+    for l in range(cfg.road.lanes):
+        n = other.st.count[0, l]
+        assert_array_equal(other.st.order[0, l, :n], expect.order[0, l, :n], err_msg=f"order {l}")
+    assert base.st.acc[0, ACC.LANE_CHANGES] > 0 and base.st.acc[0, ACC.ENTERED] > 0
