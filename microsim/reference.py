@@ -210,8 +210,10 @@ def safe_update(x, v, acc, dt, leader_new, length, b_e):
     """Ballistic step under the safety bound (microsim.kernels.integrate): returns (x', v', code).
 
     After the step the follower must satisfy g' >= 0 and v'^2 <= v_l'^2 + 2 bE g'; otherwise the
-    largest v' meeting both under a constant acceleration within the step is taken (code 1),
-    or, if even that means overrunning, the vehicle stops at the leader's bumper (code 2)."""
+    largest v' meeting both under a constant acceleration within the step is taken (code 1).
+    If that v' is 0, the vehicle stops: after v dt / 2 if that fits (code 1), else at the
+    leader's bumper, which needs v^2 / (2 G): code 1 if that is at most bE, else 2 (hard stop).
+    A vehicle already overlapping its leader (G < 0) stays put: code 3 (collision)."""
     x1, v1 = ballistic(x, v, acc, dt)
     if leader_new is None:
         return x1, v1, 0
@@ -231,7 +233,9 @@ def safe_update(x, v, acc, dt, leader_new, length, b_e):
         return x + (v + vs) * dt / 2.0, vs, 1
     if G >= v * dt / 2.0:
         return x + v * dt / 2.0, 0.0, 1
-    return x + max(G, 0.0), 0.0, 2
+    if G >= 0.0:
+        return x + G, 0.0, (1 if v * v <= 2.0 * b_e * G else 2)
+    return x, 0.0, 3
 
 
 # ---- the step --------------------------------------------------------------------------------
@@ -377,7 +381,7 @@ def reference_step(P, state):
             if k > 0:
                 ld = (s.x[o[k - 1]], s.v[o[k - 1]])       # already integrated
             elif p.ring:
-                ld = (x0[o[-1]] + p.length, v0[o[-1]])    # not yet integrated: its state before the step
+                ld = (s.x[o[-1]] + p.length, s.v[o[-1]])    # not yet integrated: its state before the step
             else:
                 ld = None
             x, v = x0[i], v0[i]
@@ -387,6 +391,8 @@ def reference_step(P, state):
                 s.acc[ACC.SAFETY] += 1.0
                 a_m = min(a_m, (v1 - v) / p.dt)
                 if code == 2:
+                    s.acc[ACC.HARD_STOPS] += 1.0
+                elif code == 3:
                     s.acc[ACC.COLLISIONS] += 1.0
             if eval_window and p.ctrl_start <= (x % p.length if p.ring else x) < p.ctrl_end:
                 is_av = bool(s.is_av[i])

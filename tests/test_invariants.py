@@ -68,7 +68,7 @@ def lane_lists(st, b):
     return [st.order[b, l, :st.count[b, l]].copy() for l in range(L)]
 
 
-def check_invariants(cfg, st, b, prev_lists, prev_lane, where):
+def check_invariants(cfg, st, b, prev_lists, prev_x, where):
     x, v, lane, active = st.x[b], st.v[b], st.lane[b], st.active[b]
     N = x.shape[0]
     length = cfg.vehicle.length
@@ -93,10 +93,11 @@ def check_invariants(cfg, st, b, prev_lists, prev_lane, where):
     # speeds
     assert np.all(np.isfinite(x[active])) and np.all(np.isfinite(v[active]))
     assert np.all(v[active] >= 0.0), f"{where}: negative speed {v[active].min()}"
-    # order within a lane is preserved for vehicles that stayed in it
+    # order within a lane is preserved for vehicles that stayed in it (a slot that was freed at
+    # the exit and refilled at the entry within the step holds a new vehicle, behind the old one)
     if prev_lists is not None:
         for l, (o0, o1) in enumerate(zip(prev_lists, lists)):
-            stay = set(o0.tolist()) & set(o1.tolist())
+            stay = {i for i in set(o0.tolist()) & set(o1.tolist()) if x[i] >= prev_x[i]}
             a = [i for i in o0 if i in stay]
             c = [i for i in o1 if i in stay]
             assert a == c, f"{where}: order changed in lane {l}"
@@ -115,13 +116,13 @@ def run_with_invariants(cfgs, n_steps):
     r = Runner(cfgs)
     B = len(cfgs)
     lists = [lane_lists(r.st, b) for b in range(B)]
-    lanes = [r.st.lane[b].copy() for b in range(B)]
+    xs = [r.st.x[b].copy() for b in range(B)]
     na0 = r.st.next_arrival.copy()
     for t in range(n_steps):
         r.step()
         for b, c in enumerate(cfgs):
-            lists[b] = check_invariants(c, r.st, b, lists[b], lanes[b], f"scenario {b}, step {t + 1}")
-            lanes[b] = r.st.lane[b].copy()
+            lists[b] = check_invariants(c, r.st, b, lists[b], xs[b], f"scenario {b}, step {t + 1}")
+            xs[b] = r.st.x[b].copy()
             if not c.is_ring and c.inflow.headways == "deterministic":
                 # every arrival is either on the road (entered) or queued: none dropped
                 h = 3600.0 / c.inflow.rate
