@@ -381,7 +381,7 @@ def reference_step(P, state):
             if k > 0:
                 ld = (s.x[o[k - 1]], s.v[o[k - 1]])       # already integrated
             elif p.ring:
-                ld = (s.x[o[-1]] + p.length, s.v[o[-1]])    # not yet integrated: its state before the step
+                ld = (x0[o[-1]] + p.length, v0[o[-1]])    # not yet integrated: its state before the step
             else:
                 ld = None
             x, v = x0[i], v0[i]

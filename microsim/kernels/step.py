@@ -19,24 +19,20 @@ from microsim.rng import normal
 
 
 @nb.njit(cache=True)
-def _in_control(p, xw):
-    return p.CTRL_START <= xw < p.CTRL_END
-
-
-@nb.njit(cache=True)
-def _wrapped(p, x):
-    return x % p.LENGTH if p.RING > 0.0 else x
+def _in_control(p, x):
+    """Inside the control range; a ring is one all round, so its unwrapped x needs no modulo."""
+    return p.RING > 0.0 or (p.CTRL_START <= x < p.CTRL_END)
 
 
 @nb.njit(cache=True)
 def draw_noise(p, x, active, is_av, noise, rs):
     """One normal per noisy vehicle (humans, and AVs outside the control range), in slot order."""
     sig = p.NOISE * np.sqrt(p.DT)
-    ring = p.RING > 0.0
+    if sig == 0.0:
+        noise[:] = 0.0
+        return
     for i in range(x.shape[0]):
-        noisy = False
-        if active[i] and sig > 0.0:
-            noisy = not (is_av[i] and _in_control(p, _wrapped(p, x[i]) if ring else x[i]))
+        noisy = active[i] and not (is_av[i] and _in_control(p, x[i]))
         noise[i] = sig * normal(rs) if noisy else 0.0
 
 
@@ -59,11 +55,11 @@ def accelerations(p, x, v, is_av, order, count, noise, free_out, cap_out, a_cmd,
                 off = 0.0 if k > 0 else p.LENGTH
                 v_l = v[j]
                 gap = x[j] + off - length - xi
-            xw = _wrapped(p, xi) if ring else xi
-            free, cap = free_accel(p, xw, vi), cap_accel(p, xw, vi)
+            # posted limits depend on x only on open roads (a ring has no slow segment)
+            free, cap = free_accel(p, xi, vi), cap_accel(p, xi, vi)
             free_out[i], cap_out[i] = free, cap
-            if is_av[i] and _in_control(p, xw):
-                a = av_accel(p, xw, vi, has, v_l, gap)
+            if is_av[i] and _in_control(p, xi):
+                a = av_accel(p, xi, vi, has, v_l, gap)
             else:
                 a = human_accel_parts(p, vi, free, cap, has, v_l, gap)
             a_cmd[i] = a
@@ -72,14 +68,17 @@ def accelerations(p, x, v, is_av, order, count, noise, free_out, cap_out, a_cmd,
 
 @nb.njit(cache=True)
 def integrate(p, eval_window, x, v, a_out, is_av, order, count, a_cmd, a_tot, acc, n_lanes, energy_models, coeffs):
-    """Phase 4: front to back in each lane, safety bound + ballistic update, and the accumulators."""
+    """Phase 4: front to back in each lane, safety bound + ballistic update, and the accumulators
+    (summed in locals and added to acc once, so the loop keeps them in registers)."""
     dt, length, b_e = p.DT, p.LEN, p.B_EMERG
     ring = p.RING > 0.0
-    c_rav4 = coeffs[energy_models[0, 0]], coeffs[energy_models[0, 1]]
-    c_paper = coeffs[energy_models[1, 0]], coeffs[energy_models[1, 1]]
+    c_rav4_h, c_rav4_av = coeffs[energy_models[0, 0]], coeffs[energy_models[0, 1]]
+    c_pap_h, c_pap_av = coeffs[energy_models[1, 0]], coeffs[energy_models[1, 1]]
+    n_upd, n_safe, n_hard, n_coll = 0, 0, 0, 0
+    n_ctrl, n_av, s_v, s_v2, s_d, s_a, s_ar, f_rav4, f_pap = 0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for l in range(n_lanes):
         n = count[l]
-        acc[ACC.VEH_UPDATES] += n
+        n_upd += n
         for k in range(n):
             i = order[l, k]
             xi, vi = x[i], v[i]
@@ -93,26 +92,36 @@ def integrate(p, eval_window, x, v, a_out, is_av, order, count, a_cmd, a_tot, ac
             x_new, v_new, code = safe_step(xi, vi, a_tot[i], dt, has, x_l, v_l, length, b_e)
             a_metric = a_cmd[i]
             if code > 0:
-                acc[ACC.SAFETY] += 1.0
+                n_safe += 1
                 a_metric = min(a_metric, (v_new - vi) / dt)
-                if code == 2:
-                    acc[ACC.HARD_STOPS] += 1.0
-                elif code == 3:
-                    acc[ACC.COLLISIONS] += 1.0
-            if eval_window:
-                xw = _wrapped(p, xi) if ring else xi
-                if _in_control(p, xw):
-                    av = is_av[i]
-                    acc[ACC.VEH_STEPS] += 1.0
-                    acc[ACC.AV_STEPS] += 1.0 if av else 0.0
-                    acc[ACC.SUM_V] += vi
-                    acc[ACC.SUM_V2] += vi * vi
-                    acc[ACC.DIST] += x_new - xi
-                    acc[ACC.SUM_ABS_A] += abs(a_metric)
-                    acc[ACC.SUM_ABS_A_REAL] += abs((v_new - vi) / dt)
-                    acc[ACC.FUEL_RAV4] += fuel_rate_kernel(c_rav4[1] if av else c_rav4[0], vi, a_metric) * dt
-                    acc[ACC.FUEL_PAPER] += fuel_rate_kernel(c_paper[1] if av else c_paper[0], vi, a_metric) * dt
+                n_hard += code == 2
+                n_coll += code == 3
+            if eval_window and _in_control(p, xi):
+                av = is_av[i]
+                n_ctrl += 1
+                n_av += av
+                s_v += vi
+                s_v2 += vi * vi
+                s_d += x_new - xi
+                s_a += abs(a_metric)
+                s_ar += abs((v_new - vi) / dt)
+                f_rav4 += fuel_rate_kernel(c_rav4_av if av else c_rav4_h, vi, a_metric)
+                f_pap += fuel_rate_kernel(c_pap_av if av else c_pap_h, vi, a_metric)
             x[i], v[i], a_out[i] = x_new, v_new, a_metric
+    acc[ACC.VEH_UPDATES] += n_upd
+    acc[ACC.SAFETY] += n_safe
+    acc[ACC.HARD_STOPS] += n_hard
+    acc[ACC.COLLISIONS] += n_coll
+    if eval_window:
+        acc[ACC.VEH_STEPS] += n_ctrl
+        acc[ACC.AV_STEPS] += n_av
+        acc[ACC.SUM_V] += s_v
+        acc[ACC.SUM_V2] += s_v2
+        acc[ACC.DIST] += s_d
+        acc[ACC.SUM_ABS_A] += s_a
+        acc[ACC.SUM_ABS_A_REAL] += s_ar
+        acc[ACC.FUEL_RAV4] += f_rav4 * dt
+        acc[ACC.FUEL_PAPER] += f_pap * dt
 
 
 @nb.njit(cache=True)
@@ -120,7 +129,7 @@ def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
     ring = p.RING > 0.0
     for i in range(st.x.shape[1]):
         if st.active[b, i]:
-            rec_x[b, f, i] = _wrapped(p, st.x[b, i]) if ring else st.x[b, i]
+            rec_x[b, f, i] = st.x[b, i] % p.LENGTH if ring else st.x[b, i]
             rec_v[b, f, i] = st.v[b, i]
             rec_lane[b, f, i] = st.lane[b, i]
             rec_av[b, f, i] = st.is_av[b, i]
