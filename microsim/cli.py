@@ -189,6 +189,17 @@ def cmd_demo(args):
     print(f"time-space diagrams: {out}/*/timespace.png")
 
 
+def cmd_gap_recovery(args):
+    from microsim.gap_recovery import figure
+    out = Path(args.out)
+    summary = figure(out / "gap_recovery.png")
+    write_json(out / "gap_recovery.json", {str(c): v for c, v in summary.items()})
+    rows = [[f"c = {c:g}", v["max_gap_m"], v["gap_end_m"], v["lag_end_m"]] for c, v in summary.items()]
+    print(render(["controller", "max gap [m]", "final gap [m]", "final lag [m]"], rows,
+                 title="Follower Stopper after a gap-opening error (paper Figure 3)"))
+    print(f"-> {out}/gap_recovery.png")
+
+
 def main(argv=None):
     ap = _Parser(prog="microsim", description="Batched numba traffic microsimulator")
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
@@ -208,6 +219,9 @@ def main(argv=None):
     d.add_argument("--out", default="out/demo")
     d.add_argument("--threads", type=int)
     d.set_defaults(fn=cmd_demo)
+    g = sub.add_parser("gap-recovery", help="paper Figure 3: the Follower Stopper with and without gap recovery")
+    g.add_argument("--out", default="out/gap_recovery")
+    g.set_defaults(fn=cmd_gap_recovery)
     args = ap.parse_args(argv)
     try:
         args.fn(args)

@@ -1,6 +1,8 @@
 """Follower Stopper math (controllers/follower_stopper.py) against REFERENCE.md section 5."""
 import math
 
+import numpy as np
+
 import pytest
 from hypothesis import given, strategies as st
 
@@ -170,3 +172,23 @@ def test_unordered_band_error_names_the_dotted_key():
 
 def test_params_accept_original_controller():
     assert FollowerStopperParams(c=0.0).c == 0.0
+
+
+def test_gap_recovery_closes_the_gap_the_original_keeps():
+    """Paper Figure 3: after an error opens a gap, c = 0 keeps it and c = 0.001 closes it."""
+    from microsim.gap_recovery import run
+
+    t, gap0, *_ = run(0.0)
+    t, gap1, *_ = run(0.001)
+    opened = gap0.max()
+    assert opened > 30.0
+    assert gap0[-1] == pytest.approx(opened, abs=0.5)
+    assert gap1[-1] < gap0[0] + 0.25 * (opened - gap0[0])
+    assert np.all(np.diff(gap1[t > 60.0]) <= 1e-9), "recovery is monotone once the error is over"
+
+
+def test_gap_recovery_cli_writes_the_figure(tmp_path):
+    from microsim.cli import main
+
+    assert main(["gap-recovery", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "gap_recovery.png").stat().st_size > 10_000
