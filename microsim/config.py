@@ -7,7 +7,7 @@ from controllers.idm import IDMParams
 from controllers.validation import ConfigError, check_choice, check_range
 
 ROAD_KINDS = ("ring", "highway")
-CONTROLLERS = ("idm", "fs", "expert")  # "policy" arrives with the imitation package
+CONTROLLERS = ("idm", "fs", "expert", "policy")
 HEADWAYS = ("deterministic", "poisson")
 ENERGY_SETUPS = ("rav4", "paper-code")
 
@@ -105,14 +105,28 @@ class InflowConfig:
 @dataclass(frozen=True)
 class AVConfig:
     penetration: float = 0.05      # share of AVs [-]; placed at the end of warm-up and in the inflow
-    controller: str = "idm"        # "idm" = all-human baseline (no vehicle converted), "fs", "expert"
+    controller: str = "idm"        # "idm" = all-human baseline (no vehicle converted), "fs", "expert", "policy"
     u: float = 5.0                 # desired speed U of the "fs" controller [m/s] ("expert" uses road.end_speed)
+    policy: str = ""               # policy file for controller "policy" (imitation.model export)
     fs: FollowerStopperParams = field(default_factory=FollowerStopperParams)
 
     def __post_init__(self):
         check_range("av.penetration", self.penetration, 0.0, 1.0)
         check_choice("av.controller", self.controller, CONTROLLERS)
         check_range("av.u", self.u, 0.0, 100.0)
+        if self.controller == "policy" and not self.policy:
+            raise ConfigError("av.policy='' must name a policy file when av.controller=policy")
+
+
+@dataclass(frozen=True)
+class ObsConfig:
+    """AV observation history (REFERENCE.md section 6): the past `history` observations, one every `every` s."""
+    history: int = 5               # N past observations in the policy input; 0 = current step only [-]
+    every: float = 2.0             # sampling interval of the history [s]
+
+    def __post_init__(self):
+        check_range("obs.history", self.history, 0, 100)
+        check_range("obs.every", self.every, 0.0, 600.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -157,10 +171,14 @@ class ScenarioConfig:
     lane_change: LaneChangeParams = field(default_factory=LaneChangeParams)
     inflow: InflowConfig = field(default_factory=InflowConfig)
     av: AVConfig = field(default_factory=AVConfig)
+    obs: ObsConfig = field(default_factory=ObsConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     energy: EnergyConfig = field(default_factory=EnergyConfig)
 
     def __post_init__(self):
+        every = self.obs.every / self.sim.dt
+        if abs(every - round(every)) > 1e-9:
+            raise ConfigError(f"obs.every={self.obs.every:g} must be a whole number of sim.dt={self.sim.dt:g} s steps")
         if self.road.kind == "ring":
             spacing = self.ring.length / self.ring.vehicles
             if spacing <= self.vehicle.length:

@@ -54,6 +54,10 @@ class Params(NamedTuple):
     FS_D3: float  # FS d3 [m/s^2]
     DT: float  # time step [s]
     WARMUP_STEPS: float  # warm-up length in steps [-]
+    HIST_EVERY: float  # observation history interval in steps [-]
+    COLLECT: float  # 1 to record (observation, expert action) pairs [-]
+    KEEP: float  # fraction of AV-steps whose pair is kept [-]
+    SALT: float  # per-scenario salt of the keep decision (an integer below 2^52) [-]
 
 
 NAMES = Params._fields
@@ -61,18 +65,22 @@ NPARAM = len(NAMES)
 INDEX = {n: i for i, n in enumerate(NAMES)}
 
 # controller codes (the index in config.CONTROLLERS)
-CTRL_IDM, CTRL_FS, CTRL_EXPERT = (CONTROLLERS.index(c) for c in ("idm", "fs", "expert"))
+CTRL_IDM, CTRL_FS, CTRL_EXPERT, CTRL_POLICY = (CONTROLLERS.index(c) for c in ("idm", "fs", "expert", "policy"))
 
 
 @nb.njit(cache=True)
 def read(P, b):
     """The Params of scenario b."""
     r = P[b]
-    return Params(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], r[16], r[17], r[18], r[19], r[20], r[21], r[22], r[23], r[24], r[25], r[26], r[27], r[28], r[29], r[30], r[31], r[32], r[33], r[34], r[35], r[36], r[37], r[38], r[39])
+    return Params(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], r[16], r[17], r[18], r[19], r[20], r[21], r[22], r[23], r[24], r[25], r[26], r[27], r[28], r[29], r[30], r[31], r[32], r[33], r[34], r[35], r[36], r[37], r[38], r[39], r[40], r[41], r[42], r[43])
 
 
-def pack(cfg):
-    """One row of P for a validated ScenarioConfig."""
+def pack(cfg, collect=0.0, salt=0):
+    """One row of P for a validated ScenarioConfig; `collect` > 0 records expert-labelled pairs at that keep fraction."""
+    return _pack(cfg, collect, salt)
+
+
+def _pack(cfg, collect, salt):
     r, idm, veh, lc, inf, av, fs = cfg.road, cfg.idm, cfg.vehicle, cfg.lane_change, cfg.inflow, cfg.av, cfg.av.fs
     ring = cfg.is_ring
     c0, c1 = cfg.control_range()
@@ -90,5 +98,7 @@ def pack(cfg):
         FS_U=av.u, FS_C=fs.c, FS_AMAX=fs.a_max, FS_DX10=fs.dx10, FS_DX20=fs.dx20, FS_DX30=fs.dx30,
         FS_D1=fs.d1, FS_D2=fs.d2, FS_D3=fs.d3,
         DT=cfg.sim.dt, WARMUP_STEPS=float(cfg.sim.warmup_steps),
+        HIST_EVERY=float(round(cfg.obs.every / cfg.sim.dt)), COLLECT=float(collect > 0), KEEP=float(collect),
+        SALT=float(int(salt) % 2**52),
     )
     return np.array(vals, dtype=np.float64)

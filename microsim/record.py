@@ -1,7 +1,17 @@
 """Decimated trajectory record (t, x, lane, v, AV flag) of one scenario, for plots."""
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+
+
+class Record(NamedTuple):
+    """What the kernel writes: a frame every `every` steps of the evaluation window (0 = none)."""
+    every: int
+    x: np.ndarray      # (B, F, N) float32 [m]
+    v: np.ndarray      # (B, F, N) float32 [m/s]
+    lane: np.ndarray   # (B, F, N) int8, -1 = empty slot
+    av: np.ndarray     # (B, F, N) bool
 
 
 @dataclass(frozen=True)
@@ -31,6 +41,9 @@ class RecordBuffers:
         self.v = np.zeros((batch, frames, capacity), np.float32)
         self.lane = np.full((batch, frames, capacity), -1, np.int8)
         self.av = np.zeros((batch, frames, capacity), np.bool_)
+
+    def arrays(self):
+        return Record(int(self.every), self.x, self.v, self.lane, self.av)
 
     @classmethod
     def none(cls, batch, capacity):

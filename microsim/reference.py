@@ -80,6 +80,11 @@ def fuel_rate(model, v, a):
     return max(f, floor)
 
 
+# A vehicle the bound slowed to v^2 = 2 bE g behind a stopped leader reaches the stop-at-bumper
+# case of the next step with v^2 == 2 bE G up to rounding, so whether that stop "needs more than
+# bE" is decided by the last bits; the reference counts such ties, and a comparison must allow them.
+HARD_STOP_TIE_RTOL = 1e-9
+
 # ---- state -----------------------------------------------------------------------------------
 
 @dataclass
@@ -98,6 +103,7 @@ class RefState:
     waiting: np.ndarray
     av_credit: np.ndarray
     acc: np.ndarray
+    hard_stop_ties: int = 0  # hard-stop classifications decided by rounding (see HARD_STOP_TIE_RTOL)
 
     def copy(self):
         return replace(self, **{k: (list(getattr(self, k)) if k == "free" else
@@ -387,6 +393,10 @@ def reference_step(P, state):
             x, v = x0[i], v0[i]
             x1, v1, code = safe_update(x, v, a_tot[i], p.dt, ld, p.len, p.b_emerg)
             a_m = a_cmd[i]
+            if code in (1, 2) and ld is not None and 0.0 <= ld[0] - p.len - x < v * p.dt / 2.0:
+                G = ld[0] - p.len - x
+                if abs(v * v - 2.0 * p.b_emerg * G) <= HARD_STOP_TIE_RTOL * v * v:
+                    s.hard_stop_ties += 1
             if code > 0:
                 s.acc[ACC.SAFETY] += 1.0
                 a_m = min(a_m, (v1 - v) / p.dt)

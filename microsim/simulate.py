@@ -1,10 +1,12 @@
 """The Python edge of the simulator: validate a batch, warm it up (cached), run it, collect metrics."""
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numba
 import numpy as np
 
+from controllers import policy as policy_file
+from controllers.observations import input_dim
 from controllers.validation import ConfigError
 from microsim import snapshot
 from microsim.accumulators import VEH_UPDATES
@@ -13,7 +15,7 @@ from microsim.kernels.step import run_batch
 from microsim.metrics import scenario_metrics
 from microsim.params import pack
 from microsim.record import RecordBuffers
-from microsim.state import make_state, make_work
+from microsim.state import Data, make_state, make_work, no_data
 
 _MODELS, _ = setup_arrays()
 assert SETUP_NAMES == ("rav4", "paper-code")  # the kernel's two fuel columns, in this order
@@ -30,6 +32,7 @@ class Result:
     warmup_wall_s: float = 0.0          # simulation loop of warm-ups actually run [s]
     compile_s: float = 0.0              # JIT compile or cache load [s]
     warmups_cached: int = 0             # scenarios whose warm-up came from the snapshot cache
+    data: object = None                 # Data of (observation, expert action) pairs when collecting
 
 
 def _check_batch(configs):
@@ -37,10 +40,11 @@ def _check_batch(configs):
     for c in configs[1:]:
         for what, get in (("road.kind", lambda c: c.road.kind), ("road.lanes", lambda c: c.road.lanes),
                           ("sim.dt", lambda c: c.sim.dt), ("sim.warmup", lambda c: c.sim.warmup),
-                          ("sim.horizon", lambda c: c.sim.horizon), ("capacity", lambda c: c.capacity())):
+                          ("sim.horizon", lambda c: c.sim.horizon), ("capacity", lambda c: c.capacity()),
+                          ("obs.history", lambda c: c.obs.history), ("av.policy", lambda c: c.av.policy)):
             if get(c) != get(c0):
                 raise ConfigError(f"{what}={get(c)!r} differs within one batch (first scenario has {get(c0)!r}); "
-                                  "a batch shares road kind, lanes, time grid and geometry")
+                                  "a batch shares road kind, lanes, time grid, geometry, observation and policy")
 
 
 def set_threads(threads):
@@ -50,20 +54,36 @@ def set_threads(threads):
     return numba.get_num_threads()
 
 
+def load_policy(cfg):
+    """PolicyArrays for a batch: the file of av.policy when the controller is "policy", else a placeholder."""
+    if cfg.av.controller != "policy":
+        return policy_file.empty()
+    pol, meta = policy_file.load(cfg.av.policy)
+    if meta["history"] != cfg.obs.history or abs(meta["every_s"] - cfg.obs.every) > 1e-9:
+        raise ConfigError(f"obs.history={cfg.obs.history} obs.every={cfg.obs.every:g} do not match the policy "
+                          f"{cfg.av.policy!r}, trained with history={meta['history']} every={meta['every_s']:g}")
+    return pol
+
+
 class _Runner:
     """Holds the batch's parameter rows and buffers, and steps the kernel in chunks (for progress)."""
 
-    def __init__(self, P, state, rec):
-        self.P, self.state, self.rec = P, state, rec
-        self.work = make_work(state.x.shape[0], state.x.shape[1])
+    def __init__(self, P, state, rec, pol=None, data=None):
+        B, N = state.x.shape
+        self.P, self.state, self.rec = P, state, rec.arrays()
+        self.pol = pol if pol is not None else policy_file.empty()
+        self.data = data if data is not None else no_data(B)
+        self.work = make_work(B, N, input_dim(state.hist.shape[2]), max(int(self.pol.sizes.max()), 1))
+
+    def _call(self, k):
+        run_batch(self.P, self.state, self.work, k, _MODELS, COEFFS, self.rec, self.pol, self.data)
 
     def run(self, n_steps, bar=None, chunk=250):
         t0 = time.perf_counter()
         done = 0
         while done < n_steps:
             k = min(chunk, n_steps - done)
-            run_batch(self.P, self.state, self.work, k, _MODELS, COEFFS, self.rec.every,
-                      self.rec.x, self.rec.v, self.rec.lane, self.rec.av)
+            self._call(k)
             done += k
             if bar is not None:
                 bar.update(k)
@@ -71,8 +91,7 @@ class _Runner:
 
     def compile(self):
         t0 = time.perf_counter()
-        run_batch(self.P, self.state, self.work, 0, _MODELS, COEFFS, self.rec.every,
-                  self.rec.x, self.rec.v, self.rec.lane, self.rec.av)
+        self._call(0)
         return time.perf_counter() - t0
 
 
@@ -83,10 +102,19 @@ def _progress(total, desc, enabled):
     return tqdm(total=total, desc=desc, unit="step", leave=False, dynamic_ncols=True)
 
 
+class _ScaledBar:
+    def __init__(self, bar, k):
+        self.bar, self.k = bar, k
+
+    def update(self, n):
+        self.bar.update(n * self.k)
+
+
 def warm_states(configs, use_cache=True, threads=None, progress=False):
     """Batch State at the end of warm-up, from the snapshot cache where possible.
 
     Returns (state, warmup_wall_s, n_cached)."""
+    set_threads(threads)
     P = np.stack([pack(c) for c in configs])
     w = configs[0].sim.warmup_steps
     keys = [snapshot.warmup_key(c) for c in configs]
@@ -102,7 +130,7 @@ def warm_states(configs, use_cache=True, threads=None, progress=False):
     missing = [b for b, s in enumerate(states) if s is None]
     wall = 0.0
     if missing:
-        sub = [configs[b] for b in missing]
+        sub = [replace(configs[b], obs=replace(configs[b].obs, history=0)) for b in missing]
         st = make_state(sub)
         runner = _Runner(P[missing], st, RecordBuffers.none(len(sub), st.x.shape[1]))
         runner.compile()
@@ -114,18 +142,21 @@ def warm_states(configs, use_cache=True, threads=None, progress=False):
             if use_cache:
                 snapshot.save(snapshot.cache_dir() / f"{keys[b]}.npz", st, j, {"key": keys[b]})
             states[b] = snapshot.State(*(getattr(st, f)[j:j + 1].copy() for f in snapshot.State._fields))
-    return snapshot.concat(states), wall, len(configs) - len(missing)
+    state = snapshot.concat(states)
+    # warm-ups are all human, so the AV observation history starts empty at its configured size
+    B, N = state.x.shape
+    state = state._replace(hist=np.zeros((B, N, configs[0].obs.history, 3)), hist_n=np.zeros((B, N), np.int64))
+    return state, wall, len(configs) - len(missing)
 
 
-class _ScaledBar:
-    def __init__(self, bar, k):
-        self.bar, self.k = bar, k
-
-    def update(self, n):
-        self.bar.update(n * self.k)
+def reseed(state, seeds):
+    """Give each scenario of a state a fresh random stream (e.g. many rollouts from one cached warm-up)."""
+    from microsim.rng import make_states
+    state.rng[:] = make_states(seeds)
 
 
-def simulate(configs, *, threads=None, record=False, progress=False, use_cache=None, state=None):
+def simulate(configs, *, threads=None, record=False, progress=False, use_cache=None, state=None,
+             collect=0.0, data_capacity=0, salts=None):
     """Simulate a batch of scenarios through warm-up and the evaluation window.
 
     Parameters
@@ -136,6 +167,10 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     progress : bool           show a progress bar
     use_cache : bool          reuse cached warm-up snapshots (default: on for open roads)
     state : State, optional   start from this end-of-warm-up state instead
+    collect : float           > 0: record (policy input, expert action) pairs for this fraction of
+                              AV-steps in the control range, into `Result.data`
+    data_capacity : int       pairs kept per scenario when collecting (the count beyond is reported)
+    salts : list of int       per-scenario salt of the keep decision (default: the seeds)
     """
     configs = list(configs) if isinstance(configs, (list, tuple)) else [configs]
     _check_batch(configs)
@@ -143,8 +178,10 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     c0 = configs[0]
     if use_cache is None:
         use_cache = not c0.is_ring
-    P = np.stack([pack(c) for c in configs])
-    compile_s = _Runner(P[:1], make_state(configs[:1]), RecordBuffers.none(1, c0.capacity())).compile()
+    pol = load_policy(c0)
+    salts = salts if salts is not None else [c.sim.seed for c in configs]
+    P = np.stack([pack(c, collect, s) for c, s in zip(configs, salts)])
+    compile_s = _Runner(P[:1], make_state(configs[:1]), RecordBuffers.none(1, c0.capacity()), pol).compile()
     n_cached = 0
     warm_wall = 0.0
     if state is None:
@@ -156,7 +193,12 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     every = int(round(c0.sim.record_every / c0.sim.dt)) if record and c0.sim.record_every > 0 else 0
     B, N = state.x.shape
     rec = RecordBuffers(B, (H + every - 1) // every, N, every) if every else RecordBuffers.none(B, N)
-    runner = _Runner(P, state, rec)
+    data = None
+    if collect > 0:
+        D = input_dim(c0.obs.history)
+        data = Data(np.zeros((B, data_capacity, D), np.float32), np.zeros((B, data_capacity), np.float32),
+                    np.zeros(B, np.int64))
+    runner = _Runner(P, state, rec, pol, data)
     updates_before = state.acc[:, VEH_UPDATES].copy()
     bar = _progress(H, "evaluate", progress)
     wall = runner.run(H, bar)
@@ -172,4 +214,4 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     if every:
         length = c0.ring.length if c0.is_ring else c0.road.length
         trajs = [rec.trajectory(b, c0.sim.warmup, c0.sim.dt, c0.road.lanes, length, c0.is_ring) for b in range(B)]
-    return Result(configs, metrics, state, trajs, wall, warm_wall, compile_s, n_cached)
+    return Result(configs, metrics, state, trajs, wall, warm_wall, compile_s, n_cached, data)

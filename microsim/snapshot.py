@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from microsim.config import AVConfig, EnergyConfig, to_dict
+from microsim.config import AVConfig, EnergyConfig, ObsConfig, to_dict
 from microsim.accumulators import NACC
 from microsim.state import State
 
-SNAPSHOT_VERSION = 2  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
+SNAPSHOT_VERSION = 3  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
 
 
 class SnapshotError(ValueError):
@@ -56,8 +56,8 @@ def concat(states):
 
 
 def warmup_key(cfg):
-    """Hash of everything that shapes the warm-up (AV, energy, horizon and record settings do not)."""
-    base = replace(cfg, name="", av=AVConfig(), energy=EnergyConfig(),
+    """Hash of everything that shapes the warm-up (AV, observation, energy, horizon and record settings do not)."""
+    base = replace(cfg, name="", av=AVConfig(), energy=EnergyConfig(), obs=ObsConfig(),
                    sim=replace(cfg.sim, horizon=1.0, record_every=0.0))
     blob = json.dumps({"v": SNAPSHOT_VERSION, "cfg": to_dict(base)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:20]

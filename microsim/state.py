@@ -18,6 +18,8 @@ Fields (B scenarios, L lanes, N vehicle slots per scenario):
     waiting      (B, L)    int64    vehicles queued upstream of the entry, per lane [-]
     av_credit    (B, L)    float64  AV share accumulator per lane (an AV whenever it reaches 1) [-]
     acc          (B, NACC) float64  metric accumulators, see microsim.accumulators
+    hist         (B, N, H, 3) float64  each AV's last H scaled observations, a ring (controllers.observations)
+    hist_n       (B, N)    int64    observations pushed into each slot's ring since it became an AV
 """
 from typing import NamedTuple
 
@@ -44,6 +46,8 @@ class State(NamedTuple):
     waiting: np.ndarray
     av_credit: np.ndarray
     acc: np.ndarray
+    hist: np.ndarray
+    hist_n: np.ndarray
 
 
 class Work(NamedTuple):
@@ -59,9 +63,23 @@ class Work(NamedTuple):
     prop_a: np.ndarray   # float64 acceleration in the target lane [m/s^2]
     tmp: np.ndarray      # int32 merge buffer
     inc: np.ndarray      # int32 incoming slots of one lane
+    obs_in: np.ndarray   # (B, D) float64 policy input of the AV being evaluated
+    mlp_a: np.ndarray    # (B, W) float64 MLP scratch
+    mlp_b: np.ndarray    # (B, W) float64 MLP scratch
 
 
-def empty_state(batch, lanes, capacity):
+class Data(NamedTuple):
+    """(observation, expert action) pairs recorded during rollouts, for imitation."""
+    obs: np.ndarray      # (B, M, D) float32 policy inputs
+    act: np.ndarray      # (B, M) float32 expert accelerations [m/s^2]
+    n: np.ndarray        # (B,) int64 pairs written (may exceed M: the rest were dropped)
+
+
+def no_data(batch):
+    return Data(np.zeros((batch, 0, 1), np.float32), np.zeros((batch, 0), np.float32), np.zeros(batch, np.int64))
+
+
+def empty_state(batch, lanes, capacity, history=0):
     """All-empty state: every slot free, zeroed streams."""
     B, L, N = batch, lanes, capacity
     free = np.empty((B, N), np.int32)
@@ -74,14 +92,17 @@ def empty_state(batch, lanes, capacity):
         rng=np.zeros((B, 4), np.uint64), step=np.zeros(B, np.int64),
         next_arrival=np.zeros((B, L)), waiting=np.zeros((B, L), np.int64), av_credit=np.zeros((B, L)),
         acc=np.zeros((B, A.NACC)),
+        hist=np.zeros((B, N, history, 3)), hist_n=np.zeros((B, N), np.int64),
     )
 
 
-def make_work(batch, capacity):
+def make_work(batch, capacity, input_dim=3, mlp_width=1):
     B, N = batch, capacity
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
-    return Work(a_cmd=f(), a_tot=f(), noise=f(), free=f(), cap=f(), prop=i(), prop_tl=i(), prop_j=i(), prop_a=f(), tmp=i(), inc=i())
+    return Work(a_cmd=f(), a_tot=f(), noise=f(), free=f(), cap=f(), prop=i(), prop_tl=i(), prop_j=i(), prop_a=f(),
+                tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)), mlp_a=np.zeros((B, mlp_width)),
+                mlp_b=np.zeros((B, mlp_width)))
 
 
 def make_state(configs):
@@ -92,7 +113,7 @@ def make_state(configs):
     """
     c0 = configs[0]
     L, N = c0.road.lanes, max(c.capacity() for c in configs)
-    st = empty_state(len(configs), L, N)
+    st = empty_state(len(configs), L, N, c0.obs.history)
     st.rng[:] = _rng.make_states([c.sim.seed for c in configs])
     for b, c in enumerate(configs):
         if c.is_ring:

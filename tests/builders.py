@@ -8,7 +8,7 @@ from microsim import rng
 
 def highway_state(cfg, vehicles, seed=0):
     """Single-scenario State with `vehicles` = [(lane, x [m], v [m/s], is_av), ...]; lane lists sorted front first."""
-    st = empty_state(1, cfg.road.lanes, cfg.capacity())
+    st = empty_state(1, cfg.road.lanes, cfg.capacity(), cfg.obs.history)
     st.rng[:] = rng.make_states([seed])
     st.next_arrival[:] = np.inf
     for lane, x, v, av in vehicles:
@@ -22,3 +22,19 @@ def highway_state(cfg, vehicles, seed=0):
         st.order[0, lane, :len(slots)] = slots
         st.count[0, lane] = len(slots)
     return st, make_work(1, st.x.shape[1]), pack(cfg)[None]
+
+
+def compute_accelerations(st, wk, P, lanes):
+    """Run phase 2 (noise draw + accelerations) of scenario 0 at the state's current step."""
+    from controllers import policy
+    from microsim.kernels.step import accelerations, draw_noise
+    from microsim.params import read
+    from microsim.state import no_data
+    p = read(P, 0)
+    draw_noise(p, st.x[0], st.active[0], st.is_av[0], wk.noise[0], st.rng[0])
+    d = no_data(1)
+    pol = policy.empty()
+    accelerations(p, int(st.step[0]), st.x[0], st.v[0], st.is_av[0], st.order[0], st.count[0], wk.noise[0],
+                  wk.free[0], wk.cap[0], wk.a_cmd[0], wk.a_tot[0], lanes, st.hist[0], st.hist_n[0], pol,
+                  wk.obs_in[0], wk.mlp_a[0], wk.mlp_b[0], d.obs[0], d.act[0], d.n[0:1])
+    return p

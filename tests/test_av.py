@@ -2,11 +2,10 @@
 import numpy as np
 import pytest
 
-from builders import highway_state
+from builders import compute_accelerations, highway_state
 from controllers.follower_stopper import command_speed
 from microsim import scenarios
 from microsim.kernels.longitudinal import human_accel
-from microsim.kernels.step import accelerations, draw_noise
 from microsim.params import read
 from microsim.simulate import simulate
 
@@ -52,10 +51,7 @@ def test_expert_acts_only_in_the_control_range():
     for x in xs:
         veh += [(0, x, 10.0, True), (0, x + 35.0, 8.0, False)]
     st, wk, P = highway_state(cfg, veh)
-    p = read(P, 0)
-    draw_noise(p, st.x[0], st.active[0], st.is_av[0], wk.noise[0], st.rng[0])
-    accelerations(p, st.x[0], st.v[0], st.is_av[0], st.order[0], st.count[0], wk.noise[0], wk.free[0], wk.cap[0],
-                  wk.a_cmd[0], wk.a_tot[0], 1)
+    p = compute_accelerations(st, wk, P, 1)
     for x in xs:
         i = int(np.nonzero(st.active[0] & (st.x[0] == x))[0][0])
         human = human_accel(p, x, 10.0, True, 8.0, 30.0)

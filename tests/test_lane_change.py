@@ -2,11 +2,10 @@
 import numpy as np
 from hypothesis import given, strategies as st_
 
-from builders import highway_state
+from builders import compute_accelerations, highway_state
 from controllers.idm import idm_accel
 from microsim import scenarios
 from microsim.kernels.lane_change import mobil, propose
-from microsim.kernels.step import accelerations, draw_noise
 from microsim.params import pack, read
 
 
@@ -18,10 +17,7 @@ def _cfg(**ov):
 
 def _proposals(cfg, vehicles):
     st, wk, P = highway_state(cfg, vehicles)
-    p = read(P, 0)
-    draw_noise(p, st.x[0], st.active[0], st.is_av[0], wk.noise[0], st.rng[0])
-    accelerations(p, st.x[0], st.v[0], st.is_av[0], st.order[0], st.count[0], wk.noise[0], wk.free[0], wk.cap[0],
-                  wk.a_cmd[0], wk.a_tot[0], cfg.road.lanes)
+    p = compute_accelerations(st, wk, P, cfg.road.lanes)
     n = propose(p, st.x[0], st.v[0], wk.free[0], wk.cap[0], wk.a_cmd[0], st.is_av[0], st.order[0], st.count[0],
                 st.rng[0], cfg.road.lanes, wk.prop[0], wk.prop_tl[0], wk.prop_j[0], wk.prop_a[0])
     return [(int(wk.prop[0, m]), int(wk.prop_tl[0, m])) for m in range(n)], st

@@ -31,6 +31,7 @@ def place_avs(p, b, st, n_lanes):
             if credit >= 1.0 - AV_CREDIT_EPS:
                 credit -= 1.0
                 st.is_av[b, i] = True
+                st.hist_n[b, i] = 0
         st.av_credit[b, l] = credit
 
 
@@ -96,6 +97,7 @@ def inflow(p, b, st, n_lanes, t_next, eval_window):
                 st.av_credit[b, l] -= 1.0
                 is_av = True
         st.is_av[b, i] = is_av
+        st.hist_n[b, i] = 0
         st.order[b, l, st.count[b, l]] = i
         st.count[b, l] += 1
         st.waiting[b, l] -= 1

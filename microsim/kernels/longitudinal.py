@@ -56,17 +56,35 @@ def human_accel(p, x, v, has_leader, v_lead, gap):
 
 
 @nb.njit(cache=True)
+def fs_accel(p, u, x, v, has_leader, v_lead, gap):
+    """Follower Stopper with desired speed u through its lower-level control, posted limits and bounds [m/s^2]."""
+    if not has_leader:
+        v_lead, gap = v, NO_LEADER_GAP
+    v_cmd = fs_command_speed(gap, v, v_lead, u, p.FS_C, p.FS_DX10, p.FS_DX20, p.FS_DX30, p.FS_D1, p.FS_D2, p.FS_D3)
+    # the gap-recovery term is unbounded; keep the command within the road's limit
+    v_cmd = min(v_cmd, p.SPEED_LIMIT)
+    return bounded_av_accel(p, x, v, track_speed(v_cmd, v, p.DT, p.FS_AMAX))
+
+
+@nb.njit(cache=True)
+def bounded_av_accel(p, x, v, acc):
+    """An AV command through the lower-level bound a_max, the posted limits and the vehicle bounds [m/s^2]."""
+    acc = min(max(acc, -p.FS_AMAX), p.FS_AMAX)
+    return clip_accel(p, min(acc, cap_accel(p, x, v)))
+
+
+@nb.njit(cache=True)
+def expert_accel(p, x, v, has_leader, v_lead, gap):
+    """The non-local expert: the Follower Stopper with U = the scenario's end speed [m/s^2]."""
+    return fs_accel(p, p.END_SPEED, x, v, has_leader, v_lead, gap)
+
+
+@nb.njit(cache=True)
 def av_accel(p, x, v, has_leader, v_lead, gap):
-    """Commanded AV acceleration inside the control range, by controller kind [m/s^2]."""
+    """Commanded acceleration of a model-based AV inside the control range, by controller kind [m/s^2]."""
     kind = int(p.CTRL)
-    if kind == CTRL_FS or kind == CTRL_EXPERT:
-        u = p.END_SPEED if kind == CTRL_EXPERT else p.FS_U
-        if not has_leader:
-            v_lead, gap = v, NO_LEADER_GAP
-        v_cmd = fs_command_speed(gap, v, v_lead, u, p.FS_C, p.FS_DX10, p.FS_DX20, p.FS_DX30,
-                                 p.FS_D1, p.FS_D2, p.FS_D3)
-        # the gap-recovery term is unbounded; keep the command within the road's limit
-        v_cmd = min(v_cmd, p.SPEED_LIMIT)
-        acc = track_speed(v_cmd, v, p.DT, p.FS_AMAX)
-        return clip_accel(p, min(acc, cap_accel(p, x, v)))
+    if kind == CTRL_EXPERT:
+        return expert_accel(p, x, v, has_leader, v_lead, gap)
+    if kind == CTRL_FS:
+        return fs_accel(p, p.FS_U, x, v, has_leader, v_lead, gap)
     return human_accel(p, x, v, has_leader, v_lead, gap)

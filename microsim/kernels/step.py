@@ -13,9 +13,12 @@ from microsim.energy import fuel_rate_kernel
 from microsim.kernels.boundaries import av_mode, exits, inflow, place_avs
 from microsim.kernels.integrate import safe_step
 from microsim.kernels.lane_change import lane_changes
-from microsim.kernels.longitudinal import av_accel, cap_accel, clip_accel, free_accel, human_accel_parts
-from microsim.params import read
-from microsim.rng import normal
+from controllers.observations import build_input, observe, push
+from controllers.policy import forward
+from microsim.kernels.longitudinal import (av_accel, bounded_av_accel, cap_accel, clip_accel, expert_accel, free_accel,
+                                           human_accel_parts)
+from microsim.params import CTRL_EXPERT, CTRL_POLICY, read
+from microsim.rng import normal, splitmix64
 
 
 @nb.njit(cache=True)
@@ -37,11 +40,29 @@ def draw_noise(p, x, active, is_av, noise, rs):
 
 
 @nb.njit(cache=True)
-def accelerations(p, x, v, is_av, order, count, noise, free_out, cap_out, a_cmd, a_tot, n_lanes):
+def keep_pair(p, s, i):
+    """Deterministic keep decision for the (step, slot) pair, from a hash: no random stream is consumed,
+    so recording data never changes the dynamics."""
+    h = np.uint64(np.int64(p.SALT)) ^ (np.uint64(s) << np.uint64(21)) ^ np.uint64(i)
+    _, z = splitmix64(h)
+    return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0) < p.KEEP
+
+
+@nb.njit(cache=True)
+def accelerations(p, s, x, v, is_av, order, count, noise, free_out, cap_out, a_cmd, a_tot, n_lanes,
+                  hist, hist_n, pol, obs_in, mlp_a, mlp_b, data_obs, data_act, data_n):
     """Phase 2: commanded noise-free accelerations a_cmd, applied a_tot (noise added for humans),
-    and each vehicle's IDM free term and limit cap, which MOBIL reuses."""
+    and each vehicle's IDM free term and limit cap, which MOBIL reuses.
+
+    AVs also build their local observation: the policy acts on it, the expert's action at that
+    state is recorded with it when collecting, and it enters the AV's history every HIST_EVERY steps.
+    Returns the number of pairs recorded."""
     length = p.LEN
     ring = p.RING > 0.0
+    kind = int(p.CTRL)
+    collect = p.COLLECT > 0.0 and s >= p.WARMUP_STEPS
+    push_now = hist.shape[1] > 0 and s % int(p.HIST_EVERY) == 0
+    n_data = data_n[0]
     for l in range(n_lanes):
         n = count[l]
         for k in range(n):
@@ -58,12 +79,32 @@ def accelerations(p, x, v, is_av, order, count, noise, free_out, cap_out, a_cmd,
             # posted limits depend on x only on open roads (a ring has no slow segment)
             free, cap = free_accel(p, xi, vi), cap_accel(p, xi, vi)
             free_out[i], cap_out[i] = free, cap
-            if is_av[i] and _in_control(p, xi):
-                a = av_accel(p, xi, vi, has, v_l, gap)
+            if is_av[i]:
+                o0, o1, o2 = observe(vi, has, v_l, gap)
+                if _in_control(p, xi):
+                    needs_input = kind == CTRL_POLICY or collect
+                    if needs_input:
+                        build_input(obs_in, o0, o1, o2, hist[i], hist_n[i])
+                    if kind == CTRL_POLICY:
+                        raw = forward(pol.sizes, pol.weights, pol.biases, obs_in, mlp_a, mlp_b)
+                        a = bounded_av_accel(p, xi, vi, raw)
+                    else:
+                        a = av_accel(p, xi, vi, has, v_l, gap)
+                    if collect and keep_pair(p, s, i):
+                        if n_data < data_obs.shape[0]:
+                            for q in range(obs_in.shape[0]):
+                                data_obs[n_data, q] = obs_in[q]
+                            data_act[n_data] = a if kind == CTRL_EXPERT else expert_accel(p, xi, vi, has, v_l, gap)
+                        n_data += 1
+                else:
+                    a = human_accel_parts(p, vi, free, cap, has, v_l, gap)
+                if push_now:
+                    hist_n[i] = push(hist[i], hist_n[i], o0, o1, o2)
             else:
                 a = human_accel_parts(p, vi, free, cap, has, v_l, gap)
             a_cmd[i] = a
             a_tot[i] = clip_accel(p, a + noise[i])
+    data_n[0] = n_data
 
 
 @nb.njit(cache=True)
@@ -138,19 +179,20 @@ def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
 
 
 @nb.njit(cache=True)
-def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec_every, rec_x, rec_v, rec_lane, rec_av):
+def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data):
     p = read(P, b)
     s = st.step[b]
     w = int(p.WARMUP_STEPS)
     if s == w and av_mode(p):
         place_avs(p, b, st, n_lanes)
-    if rec_every > 0 and s >= w and (s - w) % rec_every == 0:
-        f = (s - w) // rec_every
-        if f < rec_x.shape[1]:
-            record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av)
+    if rec.every > 0 and s >= w and (s - w) % rec.every == 0:
+        f = (s - w) // rec.every
+        if f < rec.x.shape[1]:
+            record_frame(p, b, st, f, rec.x, rec.v, rec.lane, rec.av)
     draw_noise(p, st.x[b], st.active[b], st.is_av[b], wk.noise[b], st.rng[b])
-    accelerations(p, st.x[b], st.v[b], st.is_av[b], st.order[b], st.count[b], wk.noise[b], wk.free[b], wk.cap[b],
-                  wk.a_cmd[b], wk.a_tot[b], n_lanes)
+    accelerations(p, s, st.x[b], st.v[b], st.is_av[b], st.order[b], st.count[b], wk.noise[b], wk.free[b], wk.cap[b],
+                  wk.a_cmd[b], wk.a_tot[b], n_lanes, st.hist[b], st.hist_n[b], pol, wk.obs_in[b], wk.mlp_a[b],
+                  wk.mlp_b[b], data.obs[b], data.act[b], data.n[b:b + 1])
     if p.LC_ON > 0.0:
         lane_changes(p, b, st, wk, n_lanes)
     integrate(p, s >= w, st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b], wk.a_cmd[b], wk.a_tot[b],
@@ -163,10 +205,9 @@ def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec_every, rec_x
 
 
 @nb.njit(parallel=True, cache=True)
-def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec_every, rec_x, rec_v, rec_lane, rec_av):
+def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec, pol, data):
     """Advance every scenario of the batch by n_steps; scenarios are independent, so prange is race-free."""
     n_lanes = st.order.shape[1]
     for b in nb.prange(st.x.shape[0]):
         for _ in range(n_steps):
-            step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec_every,
-                          rec_x, rec_v, rec_lane, rec_av)
+            step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data)
