@@ -23,6 +23,12 @@ SUMMARY_KEYS = ("mean_speed", "speed_std", "accel_abs_mean", "mpg", "mpg_paper_c
 GRID_TABLE_KEYS = ("mpg", "mpg_paper_code", "accel_abs_mean", "outflow_vph_per_lane", "mean_speed", "speed_std")
 
 
+def _controller(text):
+    if text in CONTROLLERS and text != "policy" or text.startswith("policy:") and len(text) > 7:
+        return text
+    raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose idm, fs, expert or policy:PATH)")
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
         sys.stderr.write(f"{self.prog}: error: {message}\n")
@@ -33,7 +39,13 @@ def build_config(name, sets=(), controller=None, seed=None):
     """Preset + --set overrides + --controller + --seed, validated."""
     cfg = scenarios.get(name, parse_set_args(sets))
     extra = {}
-    if controller is not None:
+    if controller is not None and controller.startswith("policy:"):
+        from controllers import policy as policy_file
+        path = controller.split(":", 1)[1]
+        _, meta = policy_file.load(path)
+        extra.update({"av.controller": "policy", "av.policy": path, "obs.history": meta["history"],
+                      "obs.every": meta["every_s"]})
+    elif controller is not None:
         extra["av.controller"] = controller
     if seed is not None:
         extra["sim.seed"] = seed
@@ -90,32 +102,41 @@ def run_grid(cfg, out, threads=None, quiet=False):
     """All 27 cells as one batch (and the all-human baseline beside any controller)."""
     if cfg.is_ring:
         raise ConfigError(f"--grid applies to open roads; scenario {cfg.name!r} is a ring")
-    out = Path(out)
-    t0 = time.perf_counter()
     methods = {}
     if cfg.av.controller != "idm":
-        methods["baseline"], _ = run_grid_batch(replace(cfg, av=replace(cfg.av, controller="idm")), threads, quiet)
-    name = "baseline" if cfg.av.controller == "idm" else cfg.av.controller
-    methods[name], res = run_grid_batch(cfg, threads, quiet)
-    summary = {"scenario": cfg.name, "config": to_dict(cfg), "inflows": scenarios.GRID_INFLOWS,
-               "end_speeds": scenarios.GRID_END_SPEEDS, "methods": {}}
-    for meth, cells in methods.items():
+        methods["baseline"] = replace(cfg, av=replace(cfg.av, controller="idm"))
+    methods["baseline" if cfg.av.controller == "idm" else cfg.av.controller] = cfg
+    return run_methods_grid(methods, out, threads, quiet)
+
+
+def run_methods_grid(methods, out, threads=None, quiet=False):
+    """Each method's config over the 27 cells (one batch per method); writes cells/, grid.json,
+    heatmaps and, with several methods, side-by-side comparisons. The first method is the reference."""
+    out = Path(out)
+    t0 = time.perf_counter()
+    results = {name: run_grid_batch(c, threads, quiet)[0] for name, c in methods.items()}
+    first = next(iter(methods.values()))
+    summary = {"scenario": first.name, "configs": {n: to_dict(c) for n, c in methods.items()},
+               "inflows": scenarios.GRID_INFLOWS, "end_speeds": scenarios.GRID_END_SPEEDS, "methods": {}}
+    for meth, cells in results.items():
         for m in cells:
             write_json(out / "cells" / meth / f"{m['cell']}.json", m)
         summary["methods"][meth] = {"average": grid_average(cells), "cells": cells}
     summary["wall_s_total"] = time.perf_counter() - t0
     write_json(out / "grid.json", summary)
-    for meth, cells in methods.items():
+    for meth, cells in results.items():
         plots.heatmaps([
             ("mean speed [m/s]", _grid_values(cells, "mean_speed"), "viridis", ".1f", None),
             ("speed std [m/s]", _grid_values(cells, "speed_std"), "magma_r", ".2f", None),
             ("outflow [veh/h/lane]", _grid_values(cells, "outflow_vph_per_lane"), "cividis", ".0f", None),
-        ], scenarios.GRID_INFLOWS, scenarios.GRID_END_SPEEDS, out / f"heatmap_{meth}.png", suptitle=f"{cfg.name}: {meth}")
-    if len(methods) > 1:
-        _compare_heatmaps(methods, out / "heatmap_compare.png", cfg.name)
+        ], scenarios.GRID_INFLOWS, scenarios.GRID_END_SPEEDS, out / f"heatmap_{meth}.png",
+            suptitle=f"{first.name}: {meth}")
+    if len(results) > 1:
+        _compare_heatmaps(results, out / "heatmap_compare.png", first.name)
     if not quiet:
         print(grid_table(summary))
-        print(f"grid of {len(methods[name])} cells x {len(methods)} method(s) in {summary['wall_s_total']:.1f} s -> {out}")
+        n_cells = len(next(iter(results.values())))
+        print(f"grid of {n_cells} cells x {len(results)} method(s) in {summary['wall_s_total']:.1f} s -> {out}")
     return summary
 
 
@@ -206,7 +227,8 @@ def main(argv=None):
     r = sub.add_parser("run", help="simulate a preset scenario")
     r.add_argument("scenario", choices=scenarios.names())
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
-    r.add_argument("--controller", choices=CONTROLLERS, help="AV controller (idm = all-human baseline)")
+    r.add_argument("--controller", type=_controller, metavar="{idm,fs,expert,policy:PATH}",
+                   help="AV controller (idm = all-human baseline; policy:PATH = a learned policy file)")
     r.add_argument("--seed", type=int)
     r.add_argument("--out", help="output folder (default out/SCENARIO)")
     r.add_argument("--no-plot", action="store_true", help="skip the time-space diagram")

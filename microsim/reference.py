@@ -29,6 +29,9 @@ the kernels, documented in their docstrings):
 - Fuel and |accel| metrics use the commanded noise-free acceleration, lowered to the realized
   one where the safety bound intervened, and the speed at the start of the step.
 
+Not covered: the learned-policy controller (refused below) and the AV observation history and
+data collection (State.hist, hist_n), which never feed back into the dynamics of the others.
+
 Usage::
 
     ref = from_state(state, b)                 # copies row b of a microsim.state.State
@@ -255,6 +258,8 @@ def reference_step(P, state):
     step = s.step
     eval_window = step >= p.warmup_steps
     av_mode = p.ctrl != PP.CTRL_IDM and p.pen > 0.0
+    if p.ctrl == getattr(PP, "CTRL_POLICY", -1) and (av_mode or s.is_av.any()):
+        raise NotImplementedError("the reference step does not evaluate learned policies")
     rng = s.rng
 
     # 0. end of warm-up: every (1/p)-th vehicle upstream of the slow segment becomes an AV

@@ -1,0 +1,95 @@
+"""Command line: `imitation train`, `imitation evaluate` (DESIGN.md contract).
+
+Bad input gets one line on stderr naming the key, the value and what is allowed, and exit status 2.
+"""
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from controllers.validation import ConfigError
+from imitation import config as tconfig
+from imitation.dagger import CheckpointError, train
+from imitation.dataset import DatasetError
+from microsim.cli import _Parser, build_config
+from microsim.config import parse_set_args
+from microsim.table import render
+
+
+def _train_config(args):
+    ov = {}
+    if args.config:
+        try:
+            data = json.loads(Path(args.config).read_text())
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"--config {args.config!r} is not a readable JSON file: {e}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"--config {args.config!r} must hold a JSON object of dotted keys or nested groups")
+        ov.update(_flatten(data))
+    ov.update(parse_set_args(args.set))
+    if args.seed is not None:
+        ov["seed"] = args.seed
+    return tconfig.build(ov)
+
+
+def _flatten(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def cmd_train(args):
+    cfg = _train_config(args)
+    out = args.out or f"out/train_seed{cfg.seed}"
+    s = train(cfg, out, resume=args.resume)
+    last = [e for e in s["log"] if e["kind"] == "policy"][-1:] or s["log"][-1:]
+    rows = [["epochs", s["epoch"]], ["dataset: simulation steps (paper's samples)", s["steps"]],
+            ["dataset: (observation, action) pairs", s["pairs"]], ["rollout time [s]", s["rollout_s"]],
+            ["training time [s]", s["train_s"]]]
+    if last and "val_mpg" in last[0]:
+        rows += [["last imitation MSE [m^2/s^4]", last[0]["imitation_mse"]], ["last validation mpg", last[0]["val_mpg"]]]
+    print(render(["DAgger", "value"], rows))
+    print(f"policy -> {s['policy']}")
+
+
+def cmd_evaluate(args):
+    from imitation.evaluate import evaluate
+    base = build_config(args.scenario, args.set, None, args.seed)
+    evaluate(args.policy, base, grid=args.grid, out=args.out or "out/evaluate", threads=args.threads)
+
+
+def main(argv=None):
+    ap = _Parser(prog="imitation", description="Imitation learning of the non-local expert (DAgger)")
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    t = sub.add_parser("train", help="train a local MLP policy by DAgger")
+    t.add_argument("--config", help="JSON file of training settings (dotted keys or nested groups)")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a setting, e.g. dagger.epochs=10, scenario.obs.history=0, scenario.av.fs.c=0")
+    t.add_argument("--seed", type=int)
+    t.add_argument("--out", help="run folder (default out/train_seedN)")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    t.set_defaults(fn=cmd_train)
+    e = sub.add_parser("evaluate", help="evaluate a policy file beside the baseline and the expert")
+    e.add_argument("policy")
+    e.add_argument("--grid", action="store_true", help="all 27 (inflow, end speed) cells")
+    e.add_argument("--scenario", default="i210")
+    e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    e.add_argument("--seed", type=int)
+    e.add_argument("--out")
+    e.add_argument("--threads", type=int)
+    e.set_defaults(fn=cmd_evaluate)
+    args = ap.parse_args(argv)
+    try:
+        args.fn(args)
+    except (ConfigError, CheckpointError, DatasetError) as e:
+        sys.stderr.write(f"imitation: error: {e}\n")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""Frozen, validated training configs; `--set` overrides by dotted path, as for scenarios.
+
+`preset` picks the scenario preset; `scenario.*` keys then override its fields, e.g.
+`--set preset=highway-1lane --set scenario.sim.horizon=60`.
+"""
+from dataclasses import dataclass, field, replace
+
+from controllers.validation import ConfigError, check_choice, check_range
+from microsim import scenarios
+from microsim.config import ScenarioConfig, apply_overrides, to_dict
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    hidden: str = "32,32,32"       # hidden layer widths, comma-separated [-]
+    dropout: float = 0.5           # dropout probability while training (the authors' code) [-]
+
+    def __post_init__(self):
+        try:
+            widths = self.widths
+        except ValueError:
+            raise ConfigError(f"model.hidden={self.hidden!r} must be comma-separated positive integers") from None
+        if not widths or min(widths) < 1 or max(widths) > 4096:
+            raise ConfigError(f"model.hidden={self.hidden!r} must be 1 to 4096 units per layer")
+        check_range("model.dropout", self.dropout, 0.0, 1.0, hi_open=True)
+
+    @property
+    def widths(self):
+        return tuple(int(w) for w in self.hidden.split(",") if w.strip())
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    initial_rollouts: int = 20     # expert rollouts that seed the dataset [-]
+    epochs: int = 100              # DAgger epochs [-]
+    rollouts_per_epoch: int = 5    # policy rollouts added per epoch [-]
+    steps_per_epoch: int = 1000    # minibatch steps per epoch [-]
+    batch_size: int = 128          # [-]
+    lr: float = 1e-3               # Adam learning rate [-]
+    keep: float = 0.03             # share of AV-steps in the control range kept as (observation, action) pairs [-]
+
+    def __post_init__(self):
+        check_range("dagger.initial_rollouts", self.initial_rollouts, 1, 10_000)
+        check_range("dagger.epochs", self.epochs, 0, 100_000)
+        check_range("dagger.rollouts_per_epoch", self.rollouts_per_epoch, 1, 10_000)
+        check_range("dagger.steps_per_epoch", self.steps_per_epoch, 0, 10_000_000)
+        check_range("dagger.batch_size", self.batch_size, 1, 1_000_000)
+        check_range("dagger.lr", self.lr, 0.0, 1.0, lo_open=True)
+        check_range("dagger.keep", self.keep, 0.0, 1.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    preset: str = "i210"           # scenario preset the rollouts run on
+    scenario: ScenarioConfig = field(default_factory=lambda: scenarios.get("i210"))
+    seed: int = 0                  # seeds cells, rollouts, initial weights and minibatches [-]
+    threads: int = 2               # numba and torch threads; 0 = all cores [-]
+    model: ModelConfig = field(default_factory=ModelConfig)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
+
+    def __post_init__(self):
+        check_choice("preset", self.preset, scenarios.names())
+        check_range("seed", self.seed, 0, 2**62)
+        check_range("threads", self.threads, 0, 256)
+        if self.scenario.is_ring:
+            raise ConfigError(f"preset={self.preset!r} is a ring; imitation trains on open roads")
+
+    @property
+    def history(self):
+        return self.scenario.obs.history
+
+    @property
+    def gap_recovery(self):
+        return self.scenario.av.fs.c
+
+
+def build(overrides=None, base=None):
+    """TrainConfig from dotted overrides; `preset` is applied first, then everything else."""
+    ov = dict(overrides or {})
+    cfg = base or TrainConfig()
+    if "preset" in ov:
+        name = ov.pop("preset")
+        cfg = replace(cfg, preset=name, scenario=scenarios.get(name) if name in scenarios.names() else cfg.scenario)
+        cfg = replace(cfg)  # validates preset
+    return apply_overrides(cfg, ov)
+
+
+def as_dict(cfg):
+    return to_dict(cfg)
