@@ -1,0 +1,126 @@
+"""Imitation: the exported policy in numba matches torch; DAgger learns, resumes exactly, rejects bad input."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from controllers import policy as policy_file
+from controllers.validation import ConfigError
+from imitation import config as tc
+from imitation.dagger import CheckpointError, train
+from imitation.model import export, make_model
+
+TINY = {"preset": "highway-1lane", "scenario.sim.warmup": "300", "scenario.sim.horizon": "60",
+        "scenario.av.penetration": "0.1", "dagger.initial_rollouts": "3", "dagger.epochs": "4",
+        "dagger.rollouts_per_epoch": "2", "dagger.steps_per_epoch": "150", "dagger.keep": "0.5", "threads": "2"}
+
+
+def tiny(**ov):
+    d = dict(TINY)
+    d.update(ov)
+    return tc.build(d)
+
+
+@pytest.mark.parametrize("history", [0, 5])
+def test_numba_forward_matches_torch(tmp_path, history):
+    model = make_model(history, (32, 32, 32), 0.5, seed=3).eval()
+    arr = export(model, tmp_path / "p.npz", history, 2.0)
+    loaded, meta = policy_file.load(tmp_path / "p.npz")
+    assert meta == {"history": history, "every_s": 2.0}
+    x = np.random.default_rng(0).normal(size=(200, arr.sizes[0])) * 2.0
+    with torch.no_grad():
+        want32 = model(torch.from_numpy(x.astype(np.float32))).numpy()
+        want64 = model.double()(torch.from_numpy(x)).numpy()
+    w = int(loaded.sizes.max())
+    a, b = np.zeros(w), np.zeros(w)
+    got = np.array([policy_file.forward(loaded.sizes, loaded.weights, loaded.biases, row, a, b) for row in x])
+    np.testing.assert_allclose(got, want64, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got, want32, rtol=1e-5, atol=1e-6)
+
+
+def test_corrupt_or_mismatched_policy_files_are_rejected(tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"junk")
+    with pytest.raises(ConfigError, match="not a readable policy file"):
+        policy_file.load(bad)
+    model = make_model(5, (8,), 0.0, seed=0)
+    arr = export(model, tmp_path / "p.npz", 5, 2.0)
+    policy_file.save(tmp_path / "short.npz", arr.sizes, arr.weights[:-1], arr.biases, 5, 2.0)
+    with pytest.raises(ConfigError, match="corrupt"):
+        policy_file.load(tmp_path / "short.npz")
+    policy_file.save(tmp_path / "dims.npz", arr.sizes, arr.weights, arr.biases, 2, 2.0)
+    with pytest.raises(ConfigError, match="inputs"):
+        policy_file.load(tmp_path / "dims.npz")
+
+
+def test_dagger_end_to_end_imitation_error_falls(tmp_path):
+    s = train(tiny(**{"dagger.epochs": "5", "dagger.steps_per_epoch": "300"}), tmp_path / "run", progress=False)
+    errs = [e["imitation_mse"] for e in s["log"] if e["kind"] == "policy"]
+    assert len(errs) == 5
+    assert errs[-1] < errs[0], errs
+    assert min(errs[1:]) < 0.8 * errs[0], errs
+    assert s["pairs"] > 0 and s["steps"] == (3 + 5 * 2) * 150
+    assert (tmp_path / "run" / "policy.npz").exists()
+    log = json.loads((tmp_path / "run" / "train_log.json").read_text())
+    assert len(log["log"]) == 6
+
+
+def test_resume_gives_the_same_final_weights(tmp_path):
+    cfg = tiny()
+    whole = train(cfg, tmp_path / "a", progress=False)
+    part = train(cfg, tmp_path / "b", progress=False, stop_after=2)
+    assert part["epoch"] == 2
+    rest = train(cfg, tmp_path / "b", progress=False, resume=True)
+    assert rest["epoch"] == whole["epoch"] == 4
+    wa = np.load(tmp_path / "a" / "policy.npz")
+    wb = np.load(tmp_path / "b" / "policy.npz")
+    np.testing.assert_array_equal(wa["weights"], wb["weights"])
+    np.testing.assert_array_equal(wa["biases"], wb["biases"])
+    assert [e.get("loss") for e in whole["log"]] == [e.get("loss") for e in rest["log"]]
+
+
+def test_resume_refuses_corrupt_or_foreign_checkpoints(tmp_path):
+    cfg = tiny(**{"dagger.epochs": "1"})
+    train(cfg, tmp_path / "r", progress=False)
+    with pytest.raises(ConfigError, match="already holds a training run"):
+        train(cfg, tmp_path / "r", progress=False)
+    with pytest.raises(CheckpointError, match="another configuration"):
+        train(tiny(**{"dagger.epochs": "2", "dagger.lr": "0.01"}), tmp_path / "r", progress=False, resume=True)
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        train(cfg, tmp_path / "nothing", progress=False, resume=True)
+    (tmp_path / "r" / "checkpoint.pt").write_bytes(b"\x00garbage")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        train(cfg, tmp_path / "r", progress=False, resume=True)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["train", "--set", "dagger.lr=-1"], "dagger.lr=-1.0 is out of range"),
+    (["train", "--set", "dagger.bogus=1"], "unknown key 'dagger.bogus'"),
+    (["train", "--set", "preset=ring"], "imitation trains on open roads"),
+    (["train", "--set", "model.hidden=a,b"], "model.hidden"),
+    (["train", "--config", "/nonexistent.json"], "not a readable JSON file"),
+    (["evaluate", "/nonexistent.npz"], "not a readable policy file"),
+])
+def test_cli_bad_input_one_line_exit_2(args, needle, tmp_path):
+    p = subprocess.run([sys.executable, "-m", "imitation", *args, "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], p.stderr
+
+
+def test_evaluate_one_cell_against_baseline_and_expert(tmp_path):
+    from imitation.evaluate import evaluate
+    from microsim import scenarios
+
+    model = make_model(5, (16, 16), 0.0, seed=1)
+    export(model, tmp_path / "p.npz", 5, 2.0)
+    base = scenarios.get("highway-1lane", {"sim.warmup": 300, "sim.horizon": 60})
+    res = evaluate(tmp_path / "p.npz", base, out=tmp_path / "ev", quiet=True)
+    assert set(res) == {"baseline", "expert", "policy"}
+    assert res["policy"]["av_share"] > 0
+    assert res["baseline"]["av_share"] == 0
+    assert (tmp_path / "ev" / "policy" / "metrics.json").exists()
