@@ -28,4 +28,17 @@ def configure():
         return
     import numba
     base = Path(os.environ.get("MICROSIM_JIT_CACHE", Path.home() / ".cache" / "microsim" / "numba"))
-    numba.config.CACHE_DIR = str(base / source_hash())
+    here = base / source_hash()
+    numba.config.CACHE_DIR = str(here)
+    _prune(base, here)
+
+
+def _prune(base, keep, n_keep=4):
+    """Remove all but the n_keep most recently used cache folders (older source versions)."""
+    import shutil
+    try:
+        dirs = sorted((d for d in base.iterdir() if d.is_dir() and d != keep), key=lambda d: d.stat().st_mtime)
+    except OSError:
+        return
+    for d in dirs[:max(0, len(dirs) - (n_keep - 1))]:
+        shutil.rmtree(d, ignore_errors=True)

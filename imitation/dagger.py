@@ -161,8 +161,11 @@ class Trainer:
         if fmt != "microsim-dagger" or ckpt.get("version") != 1:
             raise CheckpointError(f"checkpoint {path} is not a DAgger checkpoint of this version")
         mine = tconfig.as_dict(self.cfg)
-        if ckpt["config"] != mine:
-            diff = sorted(_diff(ckpt["config"], mine))
+        theirs = dict(ckpt["config"])
+        theirs.pop("threads", None)  # results do not depend on the thread count
+        mine.pop("threads", None)
+        if theirs != mine:
+            diff = sorted(_diff(theirs, mine))
             raise CheckpointError(f"checkpoint {path} was made with another configuration: "
                                   f"{', '.join(diff[:6])}{' ...' if len(diff) > 6 else ''}")
         self.model.load_state_dict(ckpt["model"])
@@ -221,6 +224,7 @@ class Trainer:
             t_train += t1 - t0
             t_roll += t2 - t1
             self.save()
+            write_json(self.out / "progress.json", {"epoch": self.epoch, "epochs": dg.epochs})
             if bar is not None:
                 bar.set_postfix(loss=f"{loss:.4f}", mse=f"{err:.4f}", pairs=self.data.n, steps=self.data.steps,
                                 val_mpg=f"{entry['val_mpg']:.1f}")

@@ -60,7 +60,7 @@ class RoadConfig:
 class RingConfig:
     vehicles: int = 22             # vehicles per lane [-]
     length: float = 260.0          # circumference [m]
-    perturbation: float = 0.0      # initial displacement of vehicle 0 of each lane, as a fraction of the spacing [-]
+    perturbation: float = 0.0      # initial displacement of each lane's rearmost vehicle, as a fraction of the spacing [-]
 
     def __post_init__(self):
         check_range("ring.vehicles", self.vehicles, 1, 1_000_000)
@@ -185,6 +185,10 @@ class ScenarioConfig:
                 raise ConfigError(
                     f"ring.length={self.ring.length:g} is too short for ring.vehicles={self.ring.vehicles}: "
                     f"spacing must exceed vehicle.length={self.vehicle.length:g} m")
+            limit = 1.0 - self.vehicle.length / spacing
+            if abs(self.ring.perturbation) >= limit:
+                raise ConfigError(f"ring.perturbation={self.ring.perturbation:g} would overlap a neighbour at this "
+                                  f"density; allowed (-{limit:.3g}, {limit:.3g})")
 
     @property
     def is_ring(self):

@@ -243,7 +243,7 @@ def safe_update(x, v, acc, dt, leader_new, length, b_e):
     if G >= v * dt / 2.0:
         return x + v * dt / 2.0, 0.0, 1
     if G >= 0.0:
-        return x + G, 0.0, (1 if v * v <= 2.0 * b_e * G else 2)
+        return x + G, 0.0, (1 if v * v <= 2.0 * b_e * G + 1e-9 * v * v else 2)  # integrate.HARD_STOP_RTOL
     return x, 0.0, 3
 
 
@@ -329,17 +329,17 @@ def reference_step(P, state):
             nl = min(ahead, key=lambda q: x[q]) if ahead else None
             nf = max(behind, key=lambda q: x[q]) if behind else None
             if nl is not None and x[nl] - p.len - x[i] <= 0.0:
-                return -np.inf, j, 0.0
+                return -np.inf, j, None, 0.0
             if nf is not None and x[i] - p.len - x[nf] <= 0.0:
-                return -np.inf, j, 0.0
+                return -np.inf, j, None, 0.0
             a_new = accel_behind(i, nl)
             if a_new < -p.lc_bsafe:
-                return -np.inf, j, 0.0
+                return -np.inf, j, None, 0.0
             d_n = 0.0
             if nf is not None:
                 a_n_new = accel_behind(nf, i)
                 if a_n_new < -p.lc_bsafe:
-                    return -np.inf, j, 0.0
+                    return -np.inf, j, None, 0.0
                 d_n = a_n_new - accel_behind(nf, nl)
             d_o = 0.0
             if k + 1 < len(o):
@@ -348,7 +348,7 @@ def reference_step(P, state):
                 d_o = accel_behind(of, ol) - accel_behind(of, i)
             incentive = (a_new - a_cmd[i]) + p.lc_polite * (d_n + d_o)
             threshold = p.lc_thresh + (p.lc_bias if tl > l else -p.lc_bias)
-            return incentive - threshold, j, a_new
+            return incentive - threshold, j, nf, a_new
 
         p_look = p.lc_freq * p.dt
         proposals = []
@@ -361,19 +361,23 @@ def reference_step(P, state):
                 best = None
                 for tl in (l - 1, l + 1):  # right first: it wins a tie
                     if 0 <= tl < L:
-                        margin, j, a_new = mobil(l, k, tl)
+                        margin, j, nf, a_new = mobil(l, k, tl)
                         if margin > (0.0 if best is None else best[0]):
-                            best = (margin, tl, j, a_new)
+                            best = (margin, tl, j, nf, a_new)
                 if best is not None:
-                    proposals.append((i, best[1], best[2], best[3]))
-        claimed = set()
+                    proposals.append((i, best[1], best[2], best[3], best[4]))
+        claimed, pinned, moved = set(), set(), set()
         accepted = []
-        for i, tl, j, a_new in proposals:
-            if (tl, j) in claimed:
+        for i, tl, j, nf, a_new in proposals:
+            # a gap once; the new follower a check relied on stays; a change whose new follower left is refused
+            if (tl, j) in claimed or i in pinned or (nf is not None and nf in moved):
                 if eval_window:
                     s.acc[ACC.LC_CONFLICTS] += 1.0
                 continue
             claimed.add((tl, j))
+            moved.add(i)
+            if nf is not None:
+                pinned.add(nf)
             accepted.append((i, tl, a_new))
         for i, tl, a_new in accepted:
             s.lane[i] = tl

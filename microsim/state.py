@@ -60,6 +60,7 @@ class Work(NamedTuple):
     prop: np.ndarray     # int32 proposing slots, in priority order
     prop_tl: np.ndarray  # int32 target lane of each proposal
     prop_j: np.ndarray   # int32 insertion index in the target lane
+    prop_nf: np.ndarray  # int32 new follower slot of the proposal, -1 = none
     prop_a: np.ndarray   # float64 acceleration in the target lane [m/s^2]
     tmp: np.ndarray      # int32 merge buffer
     inc: np.ndarray      # int32 incoming slots of one lane
@@ -100,7 +101,7 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1):
     B, N = batch, capacity
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
-    return Work(a_cmd=f(), a_tot=f(), noise=f(), free=f(), cap=f(), prop=i(), prop_tl=i(), prop_j=i(), prop_a=f(),
+    return Work(a_cmd=f(), a_tot=f(), noise=f(), free=f(), cap=f(), prop=i(), prop_tl=i(), prop_j=i(), prop_nf=i(), prop_a=f(),
                 tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)), mlp_a=np.zeros((B, mlp_width)),
                 mlp_b=np.zeros((B, mlp_width)))
 
@@ -108,8 +109,8 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1):
 def make_state(configs):
     """Initial state for a batch of configs sharing road kind, lanes and capacity.
 
-    Rings start at rest with uniform spacing (DESIGN.md), optionally with vehicle 0 of each lane
-    displaced by `ring.perturbation` spacings. Open roads start empty; the inflow fills them.
+    Rings start at rest with uniform spacing (DESIGN.md), optionally with each lane's rearmost
+    vehicle displaced by `ring.perturbation` spacings. Open roads start empty; the inflow fills them.
     """
     c0 = configs[0]
     L, N = c0.road.lanes, max(c.capacity() for c in configs)

@@ -7,6 +7,8 @@ from dataclasses import replace
 
 import numba
 import numpy as np
+
+from controllers.validation import ConfigError
 import pytest
 from numpy.testing import assert_array_equal
 
@@ -14,13 +16,11 @@ from controllers.idm import IDMParams
 from microsim import accumulators as ACC
 from microsim.config import (AVConfig, InflowConfig, LaneChangeParams, RingConfig, RoadConfig, ScenarioConfig,
                              SimConfig)
-from microsim.energy import COEFFS, setup_arrays
-from microsim.kernels.step import run_batch
 from microsim.params import pack
 from microsim.record import RecordBuffers
-from microsim.state import State, make_state, make_work
+from microsim.simulate import _Runner
+from microsim.state import State, make_state
 
-MODELS, _ = setup_arrays()
 DT = 0.4
 
 
@@ -55,12 +55,10 @@ class Runner:
         self.cfgs = cfgs
         self.P = np.stack([pack(c) for c in cfgs])
         self.st = make_state(cfgs) if st is None else st
-        B, N = self.st.x.shape
-        self.wk = make_work(B, N)
-        self.rec = RecordBuffers.none(B, N)
+        self.kernel = _Runner(self.P, self.st, RecordBuffers.none(*self.st.x.shape))  # as simulate() calls it
 
     def step(self, n=1):
-        run_batch(self.P, self.st, self.wk, n, MODELS, COEFFS, 0, self.rec.x, self.rec.v, self.rec.lane, self.rec.av)
+        self.kernel.run(n)
 
 
 def lane_lists(st, b):
@@ -138,11 +136,15 @@ def test_ring_invariants():
     assert r.st.is_av[0].any() and r.st.is_av[1].any()  # placed at the end of warm-up
 
 
-@pytest.mark.xfail(strict=True, reason="make_state/_place_ring: a valid ring.perturbation larger than "
-                   "(spacing - vehicle.length)/spacing places the displaced vehicle into its neighbour")
 @pytest.mark.parametrize("perturbation", [0.3, -0.3])
+def test_ring_perturbation_that_would_overlap_is_rejected(perturbation):
+    with pytest.raises(ConfigError, match="ring.perturbation"):
+        ring(lanes=1, vehicles=14, length=90.0, perturbation=perturbation)  # spacing 6.43 m, gap 1.43 m
+
+
+@pytest.mark.parametrize("perturbation", [0.2, -0.2])
 def test_ring_initial_state_has_no_overlap(perturbation):
-    cfg = ring(lanes=1, vehicles=14, length=90.0, perturbation=perturbation)  # spacing 6.43 m, gap 1.43 m
+    cfg = ring(lanes=1, vehicles=14, length=90.0, perturbation=perturbation)
     st = make_state([cfg])
     x = np.sort(st.x[0])
     gaps = np.append(np.diff(x), x[0] + cfg.ring.length - x[-1]) - cfg.vehicle.length
@@ -224,7 +226,7 @@ def _permuted(st, pi):
     new = {}
     for f in State._fields:
         a = getattr(st, f)
-        if a.ndim == 2 and a.shape[1] == st.x.shape[1] and f != "free":
+        if a.shape[:2] == st.x.shape and f not in ("free", "acc"):  # per-slot fields (B, N, ...)
             b = np.empty_like(a)
             b[:, pi] = a
             new[f] = b
@@ -256,3 +258,45 @@ def test_slot_permutation_invariance():
         n = other.st.count[0, l]
         assert_array_equal(other.st.order[0, l, :n], expect.order[0, l, :n], err_msg=f"order {l}")
     assert base.st.acc[0, ACC.LANE_CHANGES] > 0 and base.st.acc[0, ACC.ENTERED] > 0
+
+
+# ---- MOBIL's safety criterion under simultaneous changes -------------------------------------
+
+def test_lane_change_never_forces_actual_new_follower_below_bsafe():
+    """3 lanes, no noise, every human looks. Lane 1: S stopped at 170, M (8 m/s) at 130, F (20 m/s)
+    at 100. Lane 2: L stopped at 156, C (6 m/s) at 150. C moves right into lane 1 ahead of M, which
+    MOBIL finds safe for M; M moves right into the empty lane 0 in the same step, so F, not M,
+    ends up behind C, and F's IDM acceleration behind C is -4.5 m/s^2 < -b_safe = -4."""
+    cfg = highway(lanes=3, rate=0.0, noise=0.0, freq=10.0, pen=0.0, controller="idm", warmup=0.0)
+    cfg = replace(cfg, lane_change=LaneChangeParams(frequency=10.0, politeness=0.0, threshold=0.1,
+                                                    keep_right_bias=0.0))
+    st = make_state([cfg])
+    vehicles = {"S": (1, 170.0, 0.0), "M": (1, 130.0, 8.0), "F": (1, 100.0, 20.0),
+                "L": (2, 156.0, 0.0), "C": (2, 150.0, 6.0)}
+    slot = {}
+    for k, (name, (l, x, v)) in enumerate(vehicles.items()):
+        i = int(st.free[0, st.n_free[0] - 1])
+        st.n_free[0] -= 1
+        st.x[0, i], st.v[0, i], st.lane[0, i], st.active[0, i] = x, v, l, True
+        st.order[0, l, st.count[0, l]] = i
+        st.count[0, l] += 1
+        slot[name] = i
+    x0, v0 = st.x[0].copy(), st.v[0].copy()
+    r = Runner([cfg], st)
+    r.step()
+    lane_of = {n: int(r.st.lane[0, i]) for n, i in slot.items()}
+    changed = [n for n in slot if lane_of[n] != vehicles[n][0]]
+    assert changed, "someone changes lane in this situation"
+    assert not ("C" in changed and "M" in changed), "C's new follower M may not leave in the same step"
+    from controllers.idm import idm_accel
+    p = cfg
+    for n in changed:
+        i = slot[n]
+        # the changer's actual follower in its new lane, from the positions before the step
+        behind = [j for m, j in slot.items() if m != n and lane_of[m] == lane_of[n] and x0[j] < x0[i]]
+        if not behind:
+            continue
+        f = max(behind, key=lambda j: x0[j])
+        a_f = max(idm_accel(v0[f], v0[i], x0[i] - p.vehicle.length - x0[f], p.idm.v0, p.idm.T, p.idm.a, p.idm.b,
+                            p.idm.delta, p.idm.s0), p.vehicle.accel_min)
+        assert a_f >= -p.lane_change.safe_decel, f"{n}'s new follower: {a_f:.2f} m/s^2"

@@ -21,13 +21,11 @@ from microsim import reference as R
 from microsim import rng as mrng
 from microsim.config import (AVConfig, InflowConfig, LaneChangeParams, RingConfig, RoadConfig, ScenarioConfig,
                              SimConfig)
-from microsim.energy import COEFFS, setup_arrays
-from microsim.kernels.step import run_batch
 from microsim.params import pack
 from microsim.record import RecordBuffers
-from microsim.state import empty_state, make_work
+from microsim.simulate import _Runner
+from microsim.state import empty_state
 
-MODELS, _ = setup_arrays()
 RTOL, ATOL = 1e-12, 1e-11  # ATOL for quantities that cross 0 (speeds, accelerations) [SI]
 DT = 0.4
 
@@ -67,7 +65,7 @@ def highway_cfg(r, lanes, seed, look_every_step):
 
 # ---- random states ---------------------------------------------------------------------------
 
-def _place(st, b, r, slots, lane_positions, speeds_hi, av_share):
+def _place(st, b, r, lane_positions, speeds_hi, av_share):
     """Put vehicles (positions per lane) into randomly chosen slots; the rest go on the free stack."""
     N = st.x.shape[1]
     perm = [int(s) for s in r.permutation(N)]
@@ -105,7 +103,7 @@ def random_ring_state(cfgs, r):
             gaps = r.dirichlet(np.ones(n)) * room * 0.999 + room * 0.001 / n  # every gap > 0, incl. the wrap
             start = laps + r.uniform(0, Lr)
             lanes.append(start + np.cumsum(gaps + length) - gaps[0] - length)
-        _place(st, b, r, None, lanes, 15.0, c.av.penetration)
+        _place(st, b, r, lanes, 15.0, c.av.penetration)
         st.step[b] = int(r.integers(0, 3))
     return st
 
@@ -121,7 +119,7 @@ def random_highway_state(cfgs, r):
             gaps = r.uniform(0.3, 45.0, n) + c.vehicle.length
             xs = r.uniform(-5.0, 40.0) + np.cumsum(gaps)
             lanes.append(xs[(xs >= 0.0) & (xs <= 405.0)])
-        _place(st, b, r, None, lanes, 30.0, c.av.penetration)
+        _place(st, b, r, lanes, 30.0, c.av.penetration)
         st.step[b] = int(r.integers(0, 3))
         st.next_arrival[b] = r.uniform(0.0, 3.0, L) + st.step[b] * DT
         st.waiting[b] = r.integers(0, 3, L)
@@ -146,6 +144,9 @@ def check_row(st, b, ref, where):
     assert_allclose(st.next_arrival[b], ref.next_arrival, rtol=RTOL, err_msg=f"{where}: next_arrival")
     assert_allclose(st.av_credit[b], ref.av_credit, rtol=RTOL, atol=ATOL, err_msg=f"{where}: av_credit")
     for c, name in enumerate(ACC.NAMES):
+        if c == ACC.HARD_STOPS:  # a hard stop at exactly bE is decided by rounding (R.HARD_STOP_TIE_RTOL)
+            assert abs(st.acc[b, c] - ref.acc[c]) <= ref.hard_stop_ties, f"{where}: acc {name}"
+            continue
         assert_allclose(st.acc[b, c], ref.acc[c], rtol=RTOL, atol=ATOL, err_msg=f"{where}: acc {name}")
     for l in range(st.order.shape[1]):
         want = R.lane_order(ref.x, ref.lane, ref.active, l)
@@ -155,11 +156,10 @@ def check_row(st, b, ref, where):
 def run_and_compare(cfgs, st, n_steps):
     P = np.stack([pack(c) for c in cfgs])
     B, N = st.x.shape
-    wk = make_work(B, N)
-    rec = RecordBuffers.none(B, N)
+    kernel = _Runner(P, st, RecordBuffers.none(B, N))  # the kernel, called as simulate() calls it
     refs = [R.from_state(st, b) for b in range(B)]
     for t in range(n_steps):
-        run_batch(P, st, wk, 1, MODELS, COEFFS, 0, rec.x, rec.v, rec.lane, rec.av)
+        kernel.run(1)
         for b in range(B):
             refs[b] = R.reference_step(P[b], refs[b])
             check_row(st, b, refs[b], f"scenario {b} ({cfgs[b].name}), step {t + 1}")
@@ -184,7 +184,7 @@ def test_highway_matches_reference(lanes, look_every_step, seed):
     r = np.random.default_rng(2000 + 100 * lanes + 10 * look_every_step + seed)
     cfgs = [highway_cfg(r, lanes, seed * 100 + b, look_every_step) for b in range(6)]
     st = random_highway_state(cfgs, r)
-    st, refs = run_and_compare(cfgs, st, 40)
+    run_and_compare(cfgs, st, 40)
 
 
 def test_dense_ring_matches_reference():
@@ -239,7 +239,7 @@ def test_lane_change_tie_goes_right():
     neighbour lanes has two equal MOBIL margins; the right-hand move wins the tie."""
     cfg = small_highway(3)
     st = crafted_state(cfg, [[], [(120.0, 0.0, False), (100.0, 20.0, False)], []])
-    st, refs = run_and_compare([cfg], st, 1)
+    st, _ = run_and_compare([cfg], st, 1)
     moved = [i for i in range(st.x.shape[1]) if st.active[0, i] and st.lane[0, i] != 1]
     assert len(moved) == 1 and st.lane[0, moved[0]] == 0
 
@@ -252,7 +252,7 @@ def test_multiple_exits_then_insertions_reuse_slots_in_stack_order():
     lane1 = [(398.0, 28.0, False), (391.0, 28.0, False), (20.0, 20.0, False)]
     st = crafted_state(cfg, [lane0, lane1], perm_seed=5)
     st.waiting[0] = [3, 2]
-    st, refs = run_and_compare([cfg], st, 12)
+    st, _ = run_and_compare([cfg], st, 12)
     assert st.acc[0, ACC.EXITED] == 5
     assert st.acc[0, ACC.ENTERED] > 2
 
@@ -264,7 +264,7 @@ def test_full_capacity_queues_wait():
     lane0 = [(395.0 - 12.0 * k, 24.0, False) for k in range(6)]
     lane1 = [(380.0 - 15.0 * k, 20.0, False) for k in range(5)]
     st = crafted_state(cfg, [lane0, lane1], capacity=11)
-    st, refs = run_and_compare([cfg], st, 30)
+    st, _ = run_and_compare([cfg], st, 30)
     assert st.acc[0, ACC.ENTERED] == st.acc[0, ACC.EXITED] > 0
     assert st.waiting[0].sum() > 0
 

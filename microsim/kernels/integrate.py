@@ -6,7 +6,9 @@ stop if both braked at the emergency deceleration bE,
     v'^2 <= v_l'^2 + 2*bE*g'     and     g' >= 0,
 
 with g' the bumper-to-bumper gap after the step and (x_l', v_l') the leader's state after its
-own update (leaders are integrated first). If the commanded step breaks either condition, the
+own update (leaders are integrated first; the front vehicle of a ring lane sees its leader,
+the lane's last vehicle, as it was before the step, which is conservative while nobody brakes
+harder than bE). If the commanded step breaks either condition, the
 largest v' that satisfies both under constant acceleration within the step is taken instead,
 and the intervention is counted. If that means stopping within the step, the vehicle stops
 at the latest where g' >= 0 holds; a stop that needs more than bE is counted as a hard stop
@@ -16,6 +18,8 @@ vehicle found overlapping its leader, cannot arise from this update and is count
 import math
 
 import numba as nb
+
+HARD_STOP_RTOL = 1e-9  # [-] relative slack of the hard-stop test v^2 <= 2 bE G
 
 
 @nb.njit(cache=True)
@@ -50,5 +54,6 @@ def safe_step(x, v, acc, dt, has_leader, x_lead_new, v_lead_new, length, b_emerg
         return x + 0.5 * v * dt, 0.0, 1
     # stopping at deceleration v/dt overruns: stop at the leader's bumper, which takes v^2/(2G)
     if G >= 0.0:
-        return x + G, 0.0, 1 if v * v <= 2.0 * b_emerg * G else 2
+        # a relative tolerance keeps a stop at exactly bE from being classified by rounding
+        return x + G, 0.0, 1 if v * v <= 2.0 * b_emerg * G + HARD_STOP_RTOL * v * v else 2
     return x, 0.0, 3

@@ -1,9 +1,12 @@
 """MOBIL-like lane changes (Kesting, Treiber, Helbing 2007), REFERENCE.md section 3.
 
 Two phases, as in pynndescent's generate/apply: proposals are computed from a read-only view
-of the lanes, then applied so that no two vehicles take the same gap in one step. Since the
-only other effect of a step's changes is to remove vehicles from lanes, an accepted change
-keeps the gaps its safety check saw, and can never create an overlap.
+of the lanes, then applied in priority order (lane order, front first) under three rules:
+no two vehicles take the same gap in one step; a vehicle whose presence another accepted
+change's safety check relied on (its new follower) stays in its lane this step; and a change
+whose new follower has already left is refused. Every other effect of a step's changes only
+removes vehicles from lanes, which widens gaps, so an accepted change keeps the safety its
+check saw and can never create an overlap.
 
 Inner functions take one scenario's rows (x, v, ... of shape (N,)) rather than the whole
 State, so that nothing but a few pointers crosses a call.
@@ -52,7 +55,7 @@ def _advance(order_t, nt, x, j, xq):
 
 
 @nb.njit(cache=True)
-def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, prop_tl, prop_j, prop_a):
+def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, prop_tl, prop_j, prop_nf, prop_a):
     """Generate phase: humans who reconsider this step propose their best safe, worthwhile change.
 
     Walking a lane front to back, the insertion index into each neighbour lane only grows, so it
@@ -86,7 +89,7 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
                 else:
                     a_o_new = human_accel_parts(p, v[of], free[of], cap[of], False, 0.0, 0.0)
                 d_of = a_o_new - human_accel_parts(p, v[of], free[of], cap[of], True, vi, gap_o)
-            best, best_tl, best_j, best_a = 0.0, -1, -1, 0.0
+            best, best_tl, best_j, best_nf, best_a = 0.0, -1, -1, -1, 0.0
             # right first: on a tie the keep-right move wins
             for side in range(2):
                 tl = l - 1 if side == 0 else l + 1
@@ -102,29 +105,31 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
                 margin = mobil(p, a_cmd[i], a_new, d_of, side == 1, has_nl, x_nl, v_nl, xi, vi,
                                has_nf, x[nf], v[nf], free[nf], cap[nf])
                 if margin > best:
-                    best, best_tl, best_j, best_a = margin, tl, j, a_new
+                    best, best_tl, best_j, best_nf, best_a = margin, tl, j, (nf if has_nf else -1), a_new
             if best_tl >= 0:
-                prop[n_prop], prop_tl[n_prop], prop_j[n_prop], prop_a[n_prop] = i, best_tl, best_j, best_a
+                prop[n_prop], prop_tl[n_prop], prop_j[n_prop] = i, best_tl, best_j
+                prop_nf[n_prop], prop_a[n_prop] = best_nf, best_a
                 n_prop += 1
     return n_prop
 
 
 @nb.njit(cache=True)
-def resolve(prop, prop_tl, prop_j, prop_a, n_prop):
-    """Apply phase, part 1: the first proposal (lane order, front first) to claim a gap
-    (target lane, insertion index) gets it; the accepted ones are compacted to the front.
+def resolve(prop, prop_tl, prop_j, prop_nf, prop_a, n_prop):
+    """Apply phase, part 1: accept proposals in priority order unless their gap (target lane,
+    insertion index) is already taken, their changer is the new follower of an accepted change,
+    or their new follower has already changed. Accepted ones are compacted to the front.
     Returns (accepted, refused)."""
     n_acc = 0
     for m in range(n_prop):
-        tl, j = prop_tl[m], prop_j[m]
-        taken = False
+        i, tl, j, f = prop[m], prop_tl[m], prop_j[m], prop_nf[m]
+        ok = True
         for q in range(n_acc):
-            if prop_tl[q] == tl and prop_j[q] == j:
-                taken = True
+            if (prop_tl[q] == tl and prop_j[q] == j) or prop_nf[q] == i or (f >= 0 and prop[q] == f):
+                ok = False
                 break
-        if taken:
+        if not ok:
             continue
-        prop[n_acc], prop_tl[n_acc], prop_j[n_acc], prop_a[n_acc] = prop[m], tl, j, prop_a[m]
+        prop[n_acc], prop_tl[n_acc], prop_j[n_acc], prop_nf[n_acc], prop_a[n_acc] = i, tl, j, f, prop_a[m]
         n_acc += 1
     return n_acc, n_prop - n_acc
 
@@ -135,10 +140,10 @@ def lane_changes(p, b, st, wk, n_lanes):
     x, lane = st.x[b], st.lane[b]
     prop, prop_tl, prop_a = wk.prop[b], wk.prop_tl[b], wk.prop_a[b]
     n_prop = propose(p, x, st.v[b], wk.free[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b], st.count[b],
-                     st.rng[b], n_lanes, prop, prop_tl, wk.prop_j[b], prop_a)
+                     st.rng[b], n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a)
     if n_prop == 0:
         return
-    n_acc, n_refused = resolve(prop, prop_tl, wk.prop_j[b], prop_a, n_prop)
+    n_acc, n_refused = resolve(prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, n_prop)
     if st.step[b] >= p.WARMUP_STEPS:
         st.acc[b, ACC.LANE_CHANGES] += n_acc
         st.acc[b, ACC.LC_CONFLICTS] += n_refused

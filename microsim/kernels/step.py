@@ -2,8 +2,9 @@
 
 Phases (DESIGN.md): 1 order (lane lists are kept sorted), 2 accelerations, 3 lane changes,
 4 safety bound + ballistic integration with the online accumulators, 5 boundaries.
-Random draws, in this order each step: one normal per noisy vehicle in slot order, then one
-uniform per human who might reconsider its lane, in lane order front first; then inflow.
+Random draws, in this order each step: at the warm-up step only, one uniform per lane for the
+AV placement offset; one normal per noisy vehicle in slot order; one uniform per human who
+might reconsider its lane, in lane order front first; then inflow (Poisson headways only).
 """
 import numba as nb
 import numpy as np
