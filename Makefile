@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 TORCH  := torch==2.13.0
 OUT    ?= out
 
-.PHONY: demo test bench install install-test clean
+.PHONY: demo test bench reproduce install install-test clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,9 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed-test
 	$(PY) -m pytest
+
+reproduce: $(VENV)/.installed
+	$(PY) -m imitation reproduce --out results
 
 bench: $(VENV)/.installed
 	$(PY) -m benchmarks.sim_speed --out $(OUT)/bench

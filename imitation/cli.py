@@ -62,6 +62,14 @@ def cmd_evaluate(args):
     evaluate(args.policy, base, grid=args.grid, out=args.out or "out/evaluate", threads=args.threads)
 
 
+def cmd_reproduce(args):
+    from imitation.reproduce import reproduce, terminal_summary
+    out = args.out or ("out/reproduce_quick" if args.quick else "results")
+    s = reproduce(out, quick=args.quick)
+    print(terminal_summary(s))
+    print(f"wall time {s['timings_s']['total']:.0f} s; report -> {out}/REPRODUCTION.md, figures -> {out}/figures")
+
+
 def main(argv=None):
     ap = _Parser(prog="imitation", description="Imitation learning of the non-local expert (DAgger)")
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
@@ -82,6 +90,10 @@ def main(argv=None):
     e.add_argument("--out")
     e.add_argument("--threads", type=int)
     e.set_defaults(fn=cmd_evaluate)
+    r = sub.add_parser("reproduce", help="every figure and table of the paper, with REPRODUCTION.md")
+    r.add_argument("--quick", action="store_true", help="a tiny version of every step (smoke test)")
+    r.add_argument("--out", help="output folder (default results/, or out/reproduce_quick with --quick)")
+    r.set_defaults(fn=cmd_reproduce)
     args = ap.parse_args(argv)
     try:
         args.fn(args)

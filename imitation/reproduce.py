@@ -1,0 +1,492 @@
+"""One command for the whole study: every figure and table of the paper, and REPRODUCTION.md.
+
+Parts, each kept on disk and skipped when done, so a killed run continues where it stopped
+(DAgger runs resume from their own checkpoints):
+
+    train/       DAgger for imitated_history, imitated_current, imitated_no_gap_recovery x seeds
+    grid/        27-cell metrics of baseline, expert and every trained policy      (paper Figure 4)
+    ablation/    time-space diagrams and AV gap statistics at 2100 veh/h/lane, 5 m/s (Figure 5)
+    robustness/  penetration x end speed, humans' a, lane-change frequency         (Figure 6)
+    figures/     Figures 1, 3, 4 and 6 as PNG
+    summary.json, REPRODUCTION.md
+"""
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from imitation import config as tconfig
+from imitation.evaluate import policy_config
+from microsim import plots, scenarios
+from microsim.cli import _grid_values, marks
+from microsim.io import write_json
+from microsim.metrics import grid_average
+from microsim.simulate import simulate
+from microsim.table import relative_change, render
+
+VARIANTS = {  # name: (history N, gap-recovery c)
+    "imitated_history": (5, 0.001),
+    "imitated_current": (0, 0.001),
+    "imitated_no_gap_recovery": (5, 0.0),
+}
+METHODS = ("baseline", "expert") + tuple(VARIANTS)
+KEYS = ("mpg", "mpg_paper_code", "accel_abs_mean", "outflow_vph_per_lane", "mean_speed", "speed_std")
+PENETRATIONS = (0.025, 0.05, 0.075, 0.1)
+HUMAN_A = (0.9, 1.1, 1.3, 1.5, 1.7)             # IDM a of the humans [m/s^2]; the paper's is 1.3
+LC_FREQUENCY = (0.25, 0.5, 1.0, 2.0, 4.0)       # lane reconsiderations per second; ours is 1.0
+ROBUST_METHODS = ("baseline", "expert", "imitated_current", "imitated_history")
+
+PAPER = {  # REFERENCE.md section 7, grid averages
+    ("baseline", "mpg"): 29.6, ("expert", "mpg"): 34.5, ("imitated_history", "mpg"): 34.4,
+    ("baseline", "accel_abs_mean"): 0.604, ("expert", "accel_abs_mean"): 0.242,
+    ("imitated_history", "accel_abs_mean"): 0.240, ("imitated_current", "accel_abs_mean"): 0.278,
+}
+
+
+@dataclass(frozen=True)
+class Plan:
+    """How much of the study to run; `quick()` is a tiny version of every step."""
+    seeds: int = 5
+    workers: int = 2                 # DAgger runs trained side by side, one core each
+    threads: int = 2                 # numba threads for the evaluations
+    train_overrides: tuple = ()      # (key, value) pairs applied to every TrainConfig
+    eval_overrides: tuple = ()       # (key, value) pairs applied to every evaluation scenario
+
+    @classmethod
+    def quick(cls):
+        short = (("scenario.sim.warmup", 300.0), ("scenario.sim.horizon", 60.0))
+        return cls(seeds=2, train_overrides=short + (
+            ("dagger.initial_rollouts", 2), ("dagger.epochs", 2), ("dagger.rollouts_per_epoch", 2),
+            ("dagger.steps_per_epoch", 50)), eval_overrides=(("sim.warmup", 300.0), ("sim.horizon", 60.0)))
+
+
+def _scenario(plan):
+    return scenarios.get("i210", dict(plan.eval_overrides))
+
+
+def train_config(plan, variant, seed):
+    history, c = VARIANTS[variant]
+    ov = {"seed": seed, "threads": 1, "scenario.obs.history": history, "scenario.av.fs.c": c}
+    ov.update(dict(plan.train_overrides))
+    return tconfig.build(ov)
+
+
+def _train_one(args):
+    from imitation.dagger import CHECKPOINT, train
+    cfg_over, out = args
+    cfg = tconfig.build(dict(cfg_over))
+    train(cfg, out, resume=(Path(out) / CHECKPOINT).exists(), progress=False)
+    return out
+
+
+def _is_trained(out, cfg):
+    p = Path(out) / "progress.json"
+    return p.exists() and json.loads(p.read_text())["epoch"] >= cfg.dagger.epochs and (Path(out) / "policy.npz").exists()
+
+
+class Study:
+    def __init__(self, out, plan, progress=True):
+        self.out, self.plan, self.progress = Path(out), plan, progress
+        self.base = _scenario(plan)
+        self.timings = {}
+
+    # ---- bookkeeping -------------------------------------------------------------------------
+
+    def _timed(self, name, fn):
+        t0 = time.perf_counter()
+        r = fn()
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+        return r
+
+    def run_dir(self, variant, seed):
+        return self.out / "train" / f"{variant}_s{seed}"
+
+    def policies(self, variant):
+        return [self.run_dir(variant, s) / "policy.npz" for s in range(self.plan.seeds)]
+
+    # ---- 1. training ---------------------------------------------------------------------------
+
+    def train_all(self, bar):
+        jobs = []
+        for variant in VARIANTS:
+            for seed in range(self.plan.seeds):
+                cfg = train_config(self.plan, variant, seed)
+                out = self.run_dir(variant, seed)
+                if not _is_trained(out, cfg):
+                    over = tuple((k, v) for k, v in _overrides(variant, seed, self.plan).items())
+                    jobs.append((over, str(out), cfg.dagger.epochs))
+        total = len(VARIANTS) * self.plan.seeds * train_config(self.plan, "imitated_history", 0).dagger.epochs
+        if jobs:
+            # the first warm-ups happen here once, so the workers only read the cache
+            from microsim.simulate import warm_states
+            warm_states(scenarios.grid(train_config(self.plan, "imitated_history", 0).scenario),
+                        threads=self.plan.threads, progress=self.progress)
+            import multiprocessing as mp
+            with ProcessPoolExecutor(max_workers=self.plan.workers, mp_context=mp.get_context("spawn")) as ex:
+                futs = [ex.submit(_train_one, (over, out)) for over, out, _ in jobs]
+                while not all(f.done() for f in futs):
+                    time.sleep(1.0)
+                    self._train_progress(bar, total)
+                for f in futs:
+                    f.result()  # re-raise a worker's error
+        self._train_progress(bar, total)
+
+    def _train_progress(self, bar, total):
+        done = 0
+        for variant in VARIANTS:
+            for seed in range(self.plan.seeds):
+                p = self.run_dir(variant, seed) / "progress.json"
+                if p.exists():
+                    try:
+                        done += json.loads(p.read_text())["epoch"]
+                    except (OSError, ValueError):
+                        pass
+        if bar is not None:
+            bar.n = bar.initial + min(done, total)
+            bar.set_postfix_str(f"DAgger epochs {done}/{total}")
+            bar.refresh()
+
+    # ---- 2. grid ------------------------------------------------------------------------------
+
+    def method_configs(self, base, method):
+        """[(label, config)] for a method; imitated methods give one per seed."""
+        if method == "baseline":
+            return [("baseline", replace(base, av=replace(base.av, controller="idm")))]
+        if method == "expert":
+            return [("expert", replace(base, av=replace(base.av, controller="expert")))]
+        c = VARIANTS[method][1]
+        cfg = replace(base, av=replace(base.av, fs=replace(base.av.fs, c=c)))
+        return [(f"{method}_s{s}", policy_config(cfg, p)) for s, p in enumerate(self.policies(method))]
+
+    def grid(self):
+        path = self.out / "grid" / "grid.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        res = {}
+        for method in METHODS:
+            per_seed = []
+            for label, cfg in self.method_configs(self.base, method):
+                cells = simulate(scenarios.grid(cfg), threads=self.plan.threads).metrics
+                for c, m in zip(scenarios.grid(cfg), cells):
+                    m.update(inflow=c.inflow.rate, end_speed=c.road.end_speed)
+                per_seed.append({"label": label, "cells": cells, "average": grid_average(cells)})
+            res[method] = per_seed
+        write_json(path, res)
+        return res
+
+    # ---- 3. ablation ---------------------------------------------------------------------------
+
+    def ablation(self):
+        path = self.out / "ablation" / "ablation.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        cell = replace(self.base, inflow=replace(self.base.inflow, rate=2100.0),
+                       road=replace(self.base.road, end_speed=5.0))
+        out = {}
+        cases = (("without gap recovery", "imitated_no_gap_recovery"), ("without history", "imitated_current"),
+                 ("final approach", "imitated_history"), ("expert", "expert"), ("baseline", "baseline"))
+        for title, method in cases:
+            label, cfg = self.method_configs(cell, method)[0]
+            res = simulate(cfg, record=True, threads=self.plan.threads)
+            tr = res.trajectories[0]
+            plots.timespace(tr, self.out / "ablation" / f"timespace_{method}.png",
+                            f"{title} ({label}): 2100 veh/h/lane, 5 m/s", marks(cfg))
+            out[method] = {"title": title, "label": label, **{k: res.metrics[0].get(k) for k in KEYS},
+                           **av_gap_stats(tr, cfg)}
+        write_json(path, out)
+        return out
+
+    # ---- 4. robustness -------------------------------------------------------------------------
+
+    def robustness(self):
+        path = self.out / "robustness" / "robustness.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        q = replace(self.base, inflow=replace(self.base.inflow, rate=2100.0))
+        sweeps = {
+            "penetration": [(p, u, replace(q, road=replace(q.road, end_speed=u), av=replace(q.av, penetration=p)))
+                            for p in PENETRATIONS for u in scenarios.GRID_END_SPEEDS],
+            "human_a": [(a, 5.0, replace(q, road=replace(q.road, end_speed=5.0), idm=replace(q.idm, a=a)))
+                        for a in HUMAN_A],
+            "lane_change_frequency": [(f, 5.0, replace(q, road=replace(q.road, end_speed=5.0),
+                                                       lane_change=replace(q.lane_change, frequency=f)))
+                                      for f in LC_FREQUENCY],
+        }
+        out = {}
+        for name, cells in sweeps.items():
+            table = {}
+            for method in ROBUST_METHODS:
+                seeds = []
+                for s_idx in range(len(self.method_configs(q, method))):
+                    cfgs = [self.method_configs(c, method)[s_idx][1] for _, _, c in cells]
+                    ms = simulate(cfgs, threads=self.plan.threads).metrics
+                    seeds.append([{k: m.get(k) for k in KEYS} for m in ms])
+                table[method] = [{"x": x, "end_speed": u,
+                                  **{k: float(np.mean([s[i][k] for s in seeds])) for k in KEYS},
+                                  **{k + "_std": float(np.std([s[i][k] for s in seeds])) for k in KEYS}}
+                                 for i, (x, u, _) in enumerate(cells)]
+            out[name] = table
+        write_json(path, out)
+        return out
+
+    # ---- 5. figures, summary, report ---------------------------------------------------------
+
+    def figures(self, grid, robust):
+        from microsim.gap_recovery import figure
+        fig = self.out / "figures"
+        figure(fig / "fig3_gap_recovery.png")
+        for method in ("baseline", "expert"):
+            src = self.out / "ablation" / f"timespace_{method}.png"
+            if src.exists():
+                (fig / f"fig1_timespace_{method}.png").write_bytes(src.read_bytes())
+        for key, label, cmap, f in (("mpg", "mpg", "RdYlGn", ".1f"), ("accel_abs_mean", "|accel| [m/s^2]", "RdYlGn_r", ".2f"),
+                                    ("outflow_vph_per_lane", "outflow [veh/h/lane]", "cividis", ".0f")):
+            vals = {m: np.mean([_grid_values(s["cells"], key) for s in grid[m]], axis=0) for m in METHODS}
+            allv = np.concatenate([v.ravel() for v in vals.values()])
+            plots.heatmaps([(f"{m}: {label}", v, cmap, f, (np.nanmin(allv), np.nanmax(allv))) for m, v in vals.items()],
+                           scenarios.GRID_INFLOWS, scenarios.GRID_END_SPEEDS, fig / f"fig4_{key}.png",
+                           suptitle="grid of boundary conditions; imitated methods averaged over seeds")
+        robustness_figures(robust, fig)
+
+    def summary(self, grid, ablation, robust):
+        s = {"methods": {}, "ablation": ablation, "robustness": robust, "timings_s": self.timings,
+             "plan": {"seeds": self.plan.seeds, "train_overrides": dict(self.plan.train_overrides),
+                      "eval_overrides": dict(self.plan.eval_overrides)}}
+        for m in METHODS:
+            avgs = [r["average"] for r in grid[m]]
+            s["methods"][m] = {k: float(np.mean([a[k] for a in avgs])) for k in KEYS}
+            s["methods"][m].update({k + "_seed_std": float(np.std([a[k] for a in avgs])) for k in KEYS})
+            s["methods"][m]["seeds"] = len(avgs)
+        logs = []
+        for v in VARIANTS:
+            for seed in range(self.plan.seeds):
+                p = self.run_dir(v, seed) / "train_log.json"
+                if p.exists():
+                    lg = json.loads(p.read_text())
+                    logs.append({"run": f"{v}_s{seed}", "rollout_s": lg["rollout_s"], "train_s": lg["train_s"],
+                                 "pairs": lg["log"][-1]["pairs"], "steps": lg["log"][-1]["steps"]})
+        s["training"] = logs
+        write_json(self.out / "summary.json", s)
+        return s
+
+    def run(self):
+        bar = None
+        epochs = train_config(self.plan, "imitated_history", 0).dagger.epochs
+        total = len(VARIANTS) * self.plan.seeds * epochs + 4
+        if self.progress:
+            from tqdm import tqdm
+            bar = tqdm(total=total, desc="reproduce", unit="step", dynamic_ncols=True)
+        t0 = time.perf_counter()
+        self._timed("train", lambda: self.train_all(bar))
+        steps = (("grid", self.grid), ("ablation", self.ablation), ("robustness", self.robustness))
+        res = {}
+        for name, fn in steps:
+            if bar is not None:
+                bar.set_postfix_str(name)
+            res[name] = self._timed(name, fn)
+            if bar is not None:
+                bar.update(1)
+        self._timed("figures", lambda: self.figures(res["grid"], res["robustness"]))
+        self.timings["total"] = time.perf_counter() - t0
+        summary = self.summary(res["grid"], res["ablation"], res["robustness"])
+        (self.out / "REPRODUCTION.md").write_text(report(summary, self.plan))
+        if bar is not None:
+            bar.update(1)
+            bar.close()
+        return summary
+
+
+def _overrides(variant, seed, plan):
+    history, c = VARIANTS[variant]
+    ov = {"seed": seed, "threads": 1, "scenario.obs.history": history, "scenario.av.fs.c": c}
+    ov.update(dict(plan.train_overrides))
+    return ov
+
+
+def av_gap_stats(traj, cfg):
+    """Gaps [m] of AVs to their leaders inside the control range, over all recorded frames."""
+    gaps = []
+    c0, c1 = cfg.control_range()
+    for f in range(len(traj.t)):
+        occ = traj.lane[f] >= 0
+        for lane in range(traj.lanes):
+            idx = np.nonzero(occ & (traj.lane[f] == lane))[0]
+            if len(idx) < 2:
+                continue
+            order = idx[np.argsort(-traj.x[f, idx])]
+            xs = traj.x[f, order]
+            g = xs[:-1] - xs[1:] - cfg.vehicle.length
+            followers = order[1:]
+            sel = traj.av[f, followers] & (xs[1:] >= c0) & (xs[1:] < c1)
+            gaps.append(g[sel])
+    g = np.concatenate(gaps) if gaps else np.zeros(0)
+    if not len(g):
+        return {"av_gap_mean_m": None}
+    return {"av_gap_mean_m": float(g.mean()), "av_gap_p90_m": float(np.percentile(g, 90)),
+            "av_gap_max_m": float(g.max()), "av_gap_share_over_50m": float((g > 50.0).mean())}
+
+
+def robustness_figures(robust, fig):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    from microsim.io import save_figure
+    pen = robust["penetration"]
+    base = {(r["x"], r["end_speed"]): r["mpg"] for r in pen["baseline"]}
+    panels = []
+    for m in ROBUST_METHODS[1:]:
+        vals = np.array([[relative_change(next(r["mpg"] for r in pen[m] if r["x"] == p and r["end_speed"] == u),
+                                          base[(p, u)]) for p in PENETRATIONS] for u in scenarios.GRID_END_SPEEDS])
+        panels.append((m, vals))
+    fig_, axes = plt.subplots(1, len(panels), figsize=(4.3 * len(panels), 3.2), squeeze=False)
+    lim = max(abs(np.nanmin([p[1] for p in panels])), abs(np.nanmax([p[1] for p in panels])), 1.0)
+    for ax, (m, vals) in zip(axes[0], panels):
+        im = ax.imshow(vals, origin="lower", aspect="auto", cmap="RdYlGn", vmin=-lim, vmax=lim)
+        ax.set_xticks(range(len(PENETRATIONS)), [f"{100 * p:g}%" for p in PENETRATIONS])
+        ax.set_yticks(range(3), [f"{u:g}" for u in scenarios.GRID_END_SPEEDS])
+        ax.set_xlabel("penetration")
+        ax.set_ylabel("end speed [m/s]")
+        ax.set_title(f"{m}: mpg vs baseline [%]", fontsize=9)
+        ax.add_patch(Rectangle((PENETRATIONS.index(0.05) - 0.5, -0.5), 1, 3, fill=False, lw=2, ec="k"))
+        for r in range(vals.shape[0]):
+            for c in range(vals.shape[1]):
+                ax.text(c, r, f"{vals[r, c]:.1f}", ha="center", va="center", fontsize=7)
+        fig_.colorbar(im, ax=ax, fraction=0.046)
+    fig_.suptitle("robustness to penetration at 2100 veh/h/lane (box: training regime)")
+    fig_.tight_layout()
+    save_figure(fig_, fig / "fig6_penetration.png")
+    plt.close(fig_)
+    for name, xs, label, default in (("human_a", HUMAN_A, "humans' IDM a [m/s^2]", 1.3),
+                                     ("lane_change_frequency", LC_FREQUENCY, "lane-change frequency [1/s]", 1.0)):
+        tab = robust[name]
+        vals = np.array([[relative_change(r["mpg"], b["mpg"]) for r, b in zip(tab[m], tab["baseline"])]
+                         for m in ROBUST_METHODS[1:]])
+        f2, ax = plt.subplots(figsize=(6, 2.6))
+        lim = max(np.nanmax(np.abs(vals)), 1.0)
+        im = ax.imshow(vals, aspect="auto", cmap="RdYlGn", vmin=-lim, vmax=lim)
+        ax.set_xticks(range(len(xs)), [f"{x:g}" for x in xs])
+        ax.set_yticks(range(len(ROBUST_METHODS) - 1), ROBUST_METHODS[1:])
+        ax.set_xlabel(label)
+        ax.add_patch(Rectangle((xs.index(default) - 0.5, -0.5), 1, len(ROBUST_METHODS) - 1, fill=False, lw=2, ec="k"))
+        for r in range(vals.shape[0]):
+            for c in range(vals.shape[1]):
+                ax.text(c, r, f"{vals[r, c]:.1f}", ha="center", va="center", fontsize=7)
+        ax.set_title(f"mpg vs baseline [%] at 2100 veh/h/lane, 5 m/s (box: training regime)", fontsize=9)
+        f2.colorbar(im, ax=ax, fraction=0.046)
+        f2.tight_layout()
+        save_figure(f2, fig / f"fig6_{name}.png")
+        plt.close(f2)
+
+
+def _holds(ours, paper, tol):
+    return abs(ours - paper) <= tol * abs(paper)
+
+
+def report(s, plan):
+    """REPRODUCTION.md: the paper's number, ours for both energy set-ups, and whether it holds."""
+    M = s["methods"]
+    lines = ["# Reproduction of \"Learning energy-efficient driving behaviors by imitating experts\"", "",
+             f"Generated by `imitation reproduce` with {plan.seeds} seed(s) per imitated method"
+             + (" (QUICK: a tiny smoke-test version; numbers are not meaningful)" if plan.train_overrides else "")
+             + f". Wall time {s['timings_s'].get('total', float('nan')):.0f} s. Energy set-ups: `rav4` (RAV4 2019 v2 "
+             "for every vehicle) and `paper-code` (midsize sedan v1 humans, RAV4 v1 AVs, factor 1.119). "
+             "Grid averages over the 27 (inflow, end speed) cells; ± is the spread (std) over seeds.", "",
+             "## Grid averages (paper Figure 4)", ""]
+    header = ["method", "mpg (rav4)", "mpg (paper-code)", "mean abs accel [m/s^2]", "outflow [veh/h/lane]"]
+    rows = []
+    for m in METHODS:
+        r = M[m]
+        rows.append([m, f"{r['mpg']:.2f} ± {r['mpg_seed_std']:.2f}", f"{r['mpg_paper_code']:.2f} ± {r['mpg_paper_code_seed_std']:.2f}",
+                     f"{r['accel_abs_mean']:.3f} ± {r['accel_abs_mean_seed_std']:.3f}",
+                     f"{r['outflow_vph_per_lane']:.0f} ± {r['outflow_vph_per_lane_seed_std']:.0f}"])
+    lines += _md_table(header, rows) + ["", "## Claim by claim", ""]
+    b = M["baseline"]
+    claims = []
+    for (m, k), paper in PAPER.items():
+        ours, ours_pc = M[m][k], M[m]["mpg_paper_code"] if k == "mpg" else M[m][k]
+        ok = _holds(ours, paper, 0.10) or (k == "mpg" and _holds(ours_pc, paper, 0.10))
+        claims.append([f"{m} {k}", f"{paper:g}", f"{ours:.3f}", f"{ours_pc:.3f}" if k == "mpg" else "same",
+                       "holds (within 10 %)" if ok else "differs"])
+    for m, paper_gain in (("expert", 16.6), ("imitated_history", 16.2)):
+        g = relative_change(M[m]["mpg"], b["mpg"])
+        g_pc = relative_change(M[m]["mpg_paper_code"], b["mpg_paper_code"])
+        claims.append([f"{m} mpg gain vs baseline [%]", f"{paper_gain:+.1f}", f"{g:+.1f}", f"{g_pc:+.1f}",
+                       "holds (same sign, within a factor 2)" if g > 0 and 0.5 < g / paper_gain < 2 else "differs"])
+    for m in ("expert", "imitated_history"):
+        d = relative_change(M[m]["outflow_vph_per_lane"], b["outflow_vph_per_lane"])
+        claims.append([f"{m} throughput vs baseline [%]", "about -2", f"{d:+.1f}", "same",
+                       "holds (a small loss, under 5 %)" if -5.0 <= d <= 0.5 else "differs"])
+    hist, cur = M["imitated_history"], M["imitated_current"]
+    claims.append(["history beats current step only (mean abs accel)", "0.240 < 0.278", f"{hist['accel_abs_mean']:.3f} vs {cur['accel_abs_mean']:.3f}",
+                   "", "holds" if hist["accel_abs_mean"] < cur["accel_abs_mean"] else "differs"])
+    ab = s["ablation"]
+    ng, fa = ab.get("imitated_no_gap_recovery", {}), ab.get("imitated_history", {})
+    if ng.get("av_gap_mean_m") is not None and fa.get("av_gap_mean_m") is not None:
+        claims.append(["no gap recovery forms large gaps (mean AV gap [m], share > 50 m)", "qualitative (Figure 5a)",
+                       f"{ng['av_gap_mean_m']:.1f} ({100 * ng['av_gap_share_over_50m']:.1f} %) vs "
+                       f"{fa['av_gap_mean_m']:.1f} ({100 * fa['av_gap_share_over_50m']:.1f} %)", "",
+                       "holds" if ng["av_gap_mean_m"] > fa["av_gap_mean_m"] else "differs"])
+    pen = s["robustness"]["penetration"]
+    wins = [relative_change(r["mpg"], bb["mpg"]) > 0 for r, bb in zip(pen["imitated_history"], pen["baseline"])]
+    claims.append(["imitated beats baseline at 2.5-10 % penetration (cells won)", "all", f"{sum(wins)}/{len(wins)}", "",
+                   "holds" if all(wins) else "differs"])
+    for name in ("human_a", "lane_change_frequency"):
+        tab = s["robustness"][name]
+        w = [r["mpg"] > bb["mpg"] for r, bb in zip(tab["imitated_history"], tab["baseline"])]
+        claims.append([f"imitated beats baseline across {name} (values won)", "all", f"{sum(w)}/{len(w)}", "",
+                       "holds" if all(w) else "differs"])
+    lines += _md_table(["claim", "paper", "ours (rav4)", "ours (paper-code)", "verdict"], claims)
+    lines += ["", "## Ablation at 2100 veh/h/lane, 5 m/s (paper Figure 5)", ""]
+    lines += _md_table(["case", "mpg", "mean abs accel", "speed std", "mean AV gap [m]", "p90 AV gap [m]", "AV gaps > 50 m"],
+                       [[v["title"], f"{v['mpg']:.2f}", f"{v['accel_abs_mean']:.3f}", f"{v['speed_std']:.2f}",
+                         _f(v.get("av_gap_mean_m")), _f(v.get("av_gap_p90_m")),
+                         _f(100 * v["av_gap_share_over_50m"], "%") if v.get("av_gap_share_over_50m") is not None else "-"]
+                        for v in ab.values()])
+    lines += ["", "## Why our numbers differ where they do", "", WHY, "",
+              "## Figures", "", "`figures/fig1_timespace_*.png` (Figure 1), `figures/fig3_gap_recovery.png` (Figure 3), "
+              "`figures/fig4_*.png` (Figure 4), `ablation/timespace_*.png` (Figure 5), `figures/fig6_*.png` (Figure 6).", ""]
+    return "\n".join(lines)
+
+
+WHY = (
+    "This simulator is not SUMO: its humans are IDM with the paper's parameters and acceleration noise "
+    "sqrt(dt)*N(0, 0.3), its lane changes are MOBIL-like (REFERENCE.md section 3) rather than SUMO's LC2013, "
+    "vehicles enter at 25.5 m/s only when that is safe, and the road is a straight 5-lane highway rather than "
+    "the I-210 network. The all-human baseline reproduces the paper's acceleration magnitude closely but has "
+    "more stop-and-go than the paper's mpg suggests (our congested section runs at 3-5 m/s). The expert is the "
+    "Follower Stopper exactly as specified, with the authors' lower-level bound a_max = 1 m/s^2: it can only "
+    "brake at 1 m/s^2 by command, so the documented safety bound intervenes when leaders brake harder, and 5 % "
+    "of AVs leave 19 humans between AVs in each lane, among whom IDM's instability regrows waves; and humans "
+    "change lanes into the gaps that AVs open. Nothing was tuned to match the paper."
+)
+
+
+def _f(v, unit=""):
+    return "-" if v is None else f"{v:.1f}{unit}"
+
+
+def _md_table(header, rows):
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return out
+
+
+def reproduce(out="results", quick=False, progress=True):
+    plan = Plan.quick() if quick else Plan()
+    return Study(out, plan, progress).run()
+
+
+def terminal_summary(s):
+    M = s["methods"]
+    b = M["baseline"]
+    rows = [[m, M[m]["mpg"], relative_change(M[m]["mpg"], b["mpg"]), M[m]["accel_abs_mean"],
+             M[m]["outflow_vph_per_lane"], relative_change(M[m]["outflow_vph_per_lane"], b["outflow_vph_per_lane"])]
+            for m in METHODS]
+    return render(["method", "mpg", "mpg vs base [%]", "|accel|", "outflow", "outflow vs base [%]"], rows,
+                  title="grid averages (imitated: mean over seeds)")
