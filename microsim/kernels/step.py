@@ -28,6 +28,19 @@ def _in_control(p, x):
     return p.RING > 0.0 or (p.CTRL_START <= x < p.CTRL_END)
 
 
+@nb.njit(cache=True, inline="always")
+def leader_state(p, ring, order, l, k, n, x, v):
+    """(has leader, leader position, leader speed) of position k in lane l: the vehicle ahead; on a
+    ring the front vehicle follows the lane's last one, a lap ahead."""
+    if k > 0:
+        j = order[l, k - 1]
+        return True, x[j], v[j]
+    if ring:
+        j = order[l, n - 1]
+        return True, x[j] + p.LENGTH, v[j]
+    return False, 0.0, 0.0
+
+
 @nb.njit(cache=True)
 def draw_noise(p, x, active, is_av, noise, rs):
     """One normal per noisy vehicle (humans, and AVs outside the control range), in slot order."""
@@ -69,14 +82,8 @@ def accelerations(p, s, x, v, is_av, order, count, noise, free_out, cap_out, a_c
         for k in range(n):
             i = order[l, k]
             xi, vi = x[i], v[i]
-            # leader: the vehicle ahead; on a ring the front one follows the last one a lap ahead
-            has = k > 0 or ring
-            v_l, gap = 0.0, 0.0
-            if has:
-                j = order[l, k - 1] if k > 0 else order[l, n - 1]
-                off = 0.0 if k > 0 else p.LENGTH
-                v_l = v[j]
-                gap = x[j] + off - length - xi
+            has, x_l, v_l = leader_state(p, ring, order, l, k, n, x, v)
+            gap = x_l - length - xi
             # posted limits depend on x only on open roads (a ring has no slow segment)
             free, cap = free_accel(p, xi, vi), cap_accel(p, xi, vi)
             free_out[i], cap_out[i] = free, cap
@@ -124,13 +131,8 @@ def integrate(p, eval_window, x, v, a_out, is_av, order, count, a_cmd, a_tot, ac
         for k in range(n):
             i = order[l, k]
             xi, vi = x[i], v[i]
-            has = k > 0 or ring
-            x_l, v_l = 0.0, 0.0
-            if has:
-                # leaders are already integrated; on a ring the last vehicle is not yet, which is conservative
-                j = order[l, k - 1] if k > 0 else order[l, n - 1]
-                x_l = x[j] + (0.0 if k > 0 else p.LENGTH)
-                v_l = v[j]
+            # leaders are already integrated; on a ring the last vehicle is not yet, which is conservative
+            has, x_l, v_l = leader_state(p, ring, order, l, k, n, x, v)
             x_new, v_new, code = safe_step(xi, vi, a_tot[i], dt, has, x_l, v_l, length, b_e)
             a_metric = a_cmd[i]
             if code > 0:
