@@ -233,7 +233,23 @@ class Study:
         write_json(path, out)
         return out
 
-    # ---- 5. figures, summary, report ---------------------------------------------------------
+    # ---- 5. diagnostics: what drives the differences from the paper -------------------------
+
+    def diagnostics(self):
+        """Baseline and expert over the grid without lane changes, and without human noise."""
+        path = self.out / "diagnostics" / "diagnostics.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        out = {}
+        for name, change in (("no_lane_changes", lambda c: replace(c, lane_change=replace(c.lane_change, enabled=False))),
+                             ("no_noise", lambda c: replace(c, idm=replace(c.idm, noise=0.0)))):
+            for method in ("baseline", "expert"):
+                cfg = change(self.method_configs(self.base, method)[0][1])
+                out[f"{method}_{name}"] = grid_average(simulate(scenarios.grid(cfg), threads=self.plan.threads).metrics)
+        write_json(path, out)
+        return out
+
+    # ---- 6. figures, summary, report ---------------------------------------------------------
 
     def figures(self, grid, robust):
         from microsim.gap_recovery import figure
@@ -252,8 +268,9 @@ class Study:
                            suptitle="grid of boundary conditions; imitated methods averaged over seeds")
         robustness_figures(robust, fig)
 
-    def summary(self, grid, ablation, robust):
-        s = {"methods": {}, "ablation": ablation, "robustness": robust, "timings_s": self.timings,
+    def summary(self, grid, ablation, robust, diagnostics):
+        s = {"methods": {}, "ablation": ablation, "robustness": robust, "diagnostics": diagnostics,
+             "timings_s": self.timings,
              "plan": {"seeds": self.plan.seeds, "train_overrides": dict(self.plan.train_overrides),
                       "eval_overrides": dict(self.plan.eval_overrides)}}
         for m in METHODS:
@@ -276,13 +293,14 @@ class Study:
     def run(self):
         bar = None
         epochs = train_config(self.plan, "imitated_history", 0).dagger.epochs
-        total = len(VARIANTS) * self.plan.seeds * epochs + 4
+        total = len(VARIANTS) * self.plan.seeds * epochs + 5
         if self.progress:
             from tqdm import tqdm
             bar = tqdm(total=total, desc="reproduce", unit="step", dynamic_ncols=True)
         t0 = time.perf_counter()
         self._timed("train", lambda: self.train_all(bar))
-        steps = (("grid", self.grid), ("ablation", self.ablation), ("robustness", self.robustness))
+        steps = (("grid", self.grid), ("ablation", self.ablation), ("robustness", self.robustness),
+                 ("diagnostics", self.diagnostics))
         res = {}
         for name, fn in steps:
             if bar is not None:
@@ -292,7 +310,7 @@ class Study:
                 bar.update(1)
         self._timed("figures", lambda: self.figures(res["grid"], res["robustness"]))
         self.timings["total"] = time.perf_counter() - t0
-        summary = self.summary(res["grid"], res["ablation"], res["robustness"])
+        summary = self.summary(res["grid"], res["ablation"], res["robustness"], res["diagnostics"])
         (self.out / "REPRODUCTION.md").write_text(report(summary, self.plan))
         if bar is not None:
             bar.update(1)
@@ -448,23 +466,34 @@ def report(s, plan):
                          _f(v.get("av_gap_mean_m")), _f(v.get("av_gap_p90_m")),
                          _f(100 * v["av_gap_share_over_50m"], "%") if v.get("av_gap_share_over_50m") is not None else "-"]
                         for v in ab.values()])
-    lines += ["", "## Why our numbers differ where they do", "", WHY, "",
+    lines += ["", "## Why our numbers differ where they do", "", why(s), "",
               "## Figures", "", "`figures/fig1_timespace_*.png` (Figure 1), `figures/fig3_gap_recovery.png` (Figure 3), "
               "`figures/fig4_*.png` (Figure 4), `ablation/timespace_*.png` (Figure 5), `figures/fig6_*.png` (Figure 6).", ""]
     return "\n".join(lines)
 
 
-WHY = (
-    "This simulator is not SUMO: its humans are IDM with the paper's parameters and acceleration noise "
-    "sqrt(dt)*N(0, 0.3), its lane changes are MOBIL-like (REFERENCE.md section 3) rather than SUMO's LC2013, "
-    "vehicles enter at 25.5 m/s only when that is safe, and the road is a straight 5-lane highway rather than "
-    "the I-210 network. The all-human baseline reproduces the paper's acceleration magnitude closely but has "
-    "more stop-and-go than the paper's mpg suggests (our congested section runs at 3-5 m/s). The expert is the "
-    "Follower Stopper exactly as specified, with the authors' lower-level bound a_max = 1 m/s^2: it can only "
-    "brake at 1 m/s^2 by command, so the documented safety bound intervenes when leaders brake harder, and 5 % "
-    "of AVs leave 19 humans between AVs in each lane, among whom IDM's instability regrows waves; and humans "
-    "change lanes into the gaps that AVs open. Nothing was tuned to match the paper."
-)
+def why(s):
+    """The differences from the paper, with this run's own diagnostic numbers."""
+    M, D = s["methods"], s["diagnostics"]
+    b, e = M["baseline"], M["expert"]
+    g = lambda new, old: relative_change(new["mpg"], old["mpg"])
+    bl, el = D["baseline_no_lane_changes"], D["expert_no_lane_changes"]
+    bn, en = D["baseline_no_noise"], D["expert_no_noise"]
+    return (
+        "This simulator is not SUMO: humans are IDM with the paper's parameters and acceleration noise "
+        "sqrt(dt)*N(0, 0.3); lane changes are MOBIL-like (REFERENCE.md section 3), not SUMO's LC2013; vehicles "
+        "enter at 25.5 m/s only when that is safe; the road is a straight 5-lane highway, not the I-210 network. "
+        f"Our all-human baseline has a mean |accel| of {b['accel_abs_mean']:.3f} m/s^2 (paper 0.604) and "
+        f"{b['mpg']:.1f} mpg (rav4) / {b['mpg_paper_code']:.1f} mpg (paper-code) against the paper's 29.6; "
+        f"the congested section runs at {b['mean_speed']:.1f} m/s on average, speed std {b['speed_std']:.2f} m/s. "
+        f"The waves come from the humans' noise: without it the baseline's |accel| is "
+        f"{bn['accel_abs_mean']:.3f} m/s^2 and its mpg {bn['mpg']:.1f}, and the expert gains "
+        f"{g(en, bn):+.1f} % there instead of {g(e, b):+.1f} %. Lane changes cost the expert part of its effect, "
+        f"as humans cut into the gaps AVs open: without lane changes the expert gains {g(el, bl):+.1f} % over the "
+        f"matching baseline (|accel| {el['accel_abs_mean']:.3f} vs {bl['accel_abs_mean']:.3f}). The Follower "
+        "Stopper is implemented exactly, with the authors' lower-level bound a_max = 1 m/s^2, so when a leader "
+        "brakes harder the documented safety bound slows the AV, and is counted. Nothing was tuned to match the paper."
+    )
 
 
 def _f(v, unit=""):
