@@ -26,6 +26,10 @@ from microsim.table import render
 
 DEFAULT_OUT = Path("out") / "bench"
 RING_SPACING = 260.0 / 22.0   # ring length per vehicle of the Sugiyama ring [m]
+# settings that change how numba's threads behave (OMP_WAIT_POLICY=passive, for one, stops idle
+# OpenMP workers spinning, which matters on a loaded machine)
+ENV_KEYS = ("NUMBA_NUM_THREADS", "NUMBA_THREADING_LAYER", "OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT",
+            "KMP_BLOCKTIME", "NUMBA_DISABLE_JIT")
 
 
 # ---- machine and threads -------------------------------------------------------------------
@@ -57,9 +61,26 @@ def load_average():
         return None
 
 
+def git_revision():
+    """(commit, has uncommitted changes) of the working tree, or (None, None) outside git."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None, None
+    if rev.returncode != 0:
+        return None, None
+    return rev.stdout.strip(), bool(dirty.stdout.strip())
+
+
 def machine_info(threads_measured=()):
     """CPU, cores, library versions and thread settings, for the JSON header."""
     model, physical = _cpuinfo()
+    commit, dirty = git_revision()
     try:
         layer = numba.threading_layer()
     except ValueError:  # no parallel region has run yet
@@ -81,6 +102,9 @@ def machine_info(threads_measured=()):
         "numba_threading_layer": layer,
         "threads_measured": sorted(set(int(t) for t in threads_measured)),
         "load_average_1_5_15min": load_average(),
+        "env": {k: os.environ[k] for k in ENV_KEYS if k in os.environ},
+        "git_commit": commit,
+        "git_dirty": dirty,
     }
 
 
@@ -304,3 +328,34 @@ def header_line(m):
 __all__ = ["Budget", "DEFAULT_OUT", "measure", "public", "machine_info", "set_threads", "thread_counts",
            "ring_config", "highway_config", "filled_highway_state", "copy_state", "state_bytes",
            "warm_up", "parser", "finish", "render", "fmt_rate", "header_line"]
+
+
+# ---- figures -------------------------------------------------------------------------------
+
+def line_plot(path, series, xlabel, ylabel, title, logx=True, logy=False):
+    """series: [(label, xs, ys), ...] drawn as marked lines; saved atomically as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from microsim.io import save_figure
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for label, xs, ys in series:
+        pts = [(x, y) for x, y in zip(xs, ys) if y is not None and y == y]
+        if pts:
+            ax.plot(*zip(*pts), marker="o", ms=3, label=label)
+    if logx:
+        ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.set_ylim(bottom=0 if not logy else None)
+    if series:
+        ax.legend(fontsize=7)
+    save_figure(fig, path)
+    plt.close(fig)

@@ -6,6 +6,7 @@ index) would silently reuse stale machine code. Keying the cache folder by every
 of controllers/, microsim/ and imitation/ makes any edit recompile everything once.
 An explicit NUMBA_CACHE_DIR from the user is respected.
 """
+import functools
 import hashlib
 import os
 from pathlib import Path
@@ -13,6 +14,7 @@ from pathlib import Path
 _PACKAGES = ("controllers", "microsim", "imitation")
 
 
+@functools.lru_cache(maxsize=1)
 def source_hash():
     root = Path(__file__).resolve().parent.parent
     h = hashlib.sha256()
@@ -24,6 +26,8 @@ def source_hash():
 
 
 def configure():
+    # idle OpenMP workers otherwise spin, which starves other processes on a 2-core machine
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     if os.environ.get("NUMBA_CACHE_DIR"):
         return
     import numba

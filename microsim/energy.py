@@ -46,13 +46,21 @@ def setup_arrays():
 
 @nb.njit(cache=True)
 def fuel_rate_kernel(c, v, a):
-    """Fuel rate [g/s] of one coefficient row c at speed v [m/s] and acceleration a [m/s^2]."""
+    """Fuel rate [g/s] of one coefficient row c (array or coeff_tuple) at speed v [m/s] and acceleration a [m/s^2]."""
     ap = max(a, 0.0)
     f = (c[0] + v * (c[1] + v * (c[2] + v * c[3]))
          + a * (c[4] + v * (c[5] + v * c[6]))
          + ap * ap * (c[7] + c[8] * v))
     floor = c[9] if v <= c[10] else 0.0
     return max(f, floor)
+
+
+@nb.njit(cache=True)
+def coeff_tuple(coeffs, model):
+    """One model's coefficient row as a tuple of scalars: a loop then keeps them in registers,
+    where loads from an array would be repeated for every vehicle."""
+    r = coeffs[model]
+    return (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10])
 
 
 @nb.njit(cache=True)

@@ -297,14 +297,13 @@ def reference_step(P, state):
     # 2. accelerations
     sig = p.noise * math.sqrt(p.dt)
     noise = np.zeros(N)
-    for i in range(N):
-        if s.active[i] and sig > 0.0 and not controlled(i):
-            noise[i] = sig * normal(rng)
     a_cmd = np.zeros(N)
     a_tot = np.zeros(N)
     for l in range(L):
         o = orders[l]
         for k, i in enumerate(o):
+            if sig > 0.0 and not controlled(i):  # one normal per noisy vehicle, in lane order, front first
+                noise[i] = sig * normal(rng)
             ld = leader_of(o, k, s.x, s.v)
             leader = None if ld is None else (ld[1], ld[0] - p.len - s.x[i])
             a_cmd[i] = av(p, pos(i), s.v[i], leader) if controlled(i) else human(p, pos(i), s.v[i], leader)

@@ -47,10 +47,13 @@ def _check_batch(configs):
                                   "a batch shares road kind, lanes, time grid, geometry, observation and policy")
 
 
-def set_threads(threads):
-    if threads is not None:
-        n = max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS))
-        numba.set_num_threads(n)
+def set_threads(threads, batch=None):
+    """numba threads for the next runs: `threads` (default all), and never more than the batch,
+    since parallelism is over scenarios only and idle workers only cost."""
+    n = numba.config.NUMBA_NUM_THREADS if threads is None else int(threads)
+    if batch is not None:
+        n = min(n, batch)
+    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
     return numba.get_num_threads()
 
 
@@ -114,7 +117,7 @@ def warm_states(configs, use_cache=True, threads=None, progress=False):
     """Batch State at the end of warm-up, from the snapshot cache where possible.
 
     Returns (state, warmup_wall_s, n_cached)."""
-    set_threads(threads)
+    set_threads(threads, len(configs))
     P = np.stack([pack(c) for c in configs])
     w = configs[0].sim.warmup_steps
     keys = [snapshot.warmup_key(c) for c in configs]
@@ -174,7 +177,7 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     """
     configs = list(configs) if isinstance(configs, (list, tuple)) else [configs]
     _check_batch(configs)
-    set_threads(threads)
+    set_threads(threads, len(configs))
     c0 = configs[0]
     if use_cache is None:
         use_cache = not c0.is_ring

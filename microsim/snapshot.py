@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from microsim.config import AVConfig, EnergyConfig, ObsConfig, to_dict
+from controllers.jit_cache import source_hash
 from microsim.accumulators import NACC
 from microsim.state import State
 
@@ -59,7 +60,8 @@ def warmup_key(cfg):
     """Hash of everything that shapes the warm-up (AV, observation, energy, horizon and record settings do not)."""
     base = replace(cfg, name="", av=AVConfig(), energy=EnergyConfig(), obs=ObsConfig(),
                    sim=replace(cfg.sim, horizon=1.0, record_every=0.0))
-    blob = json.dumps({"v": SNAPSHOT_VERSION, "cfg": to_dict(base)}, sort_keys=True)
+    # the source hash retires every cached warm-up whenever the simulator's code changes
+    blob = json.dumps({"v": SNAPSHOT_VERSION, "code": source_hash(), "cfg": to_dict(base)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 

@@ -25,16 +25,15 @@ def highway_state(cfg, vehicles, seed=0):
 
 
 def compute_accelerations(st, wk, P, lanes):
-    """Run phase 2 (noise draw + accelerations) of scenario 0 at the state's current step."""
+    """Run phase 2 (accelerations, noise drawn inside) of scenario 0 at the state's current step."""
     from controllers import policy
-    from microsim.kernels.step import accelerations, draw_noise
+    from microsim.kernels.step import accelerations
     from microsim.params import read
     from microsim.state import no_data
     p = read(P, 0)
-    draw_noise(p, st.x[0], st.active[0], st.is_av[0], wk.noise[0], st.rng[0])
     d = no_data(1)
     pol = policy.empty()
-    accelerations(p, int(st.step[0]), st.x[0], st.v[0], st.is_av[0], st.order[0], st.count[0], wk.noise[0],
+    accelerations(p, int(st.step[0]), st.x[0], st.v[0], st.is_av[0], st.order[0], st.count[0], st.rng[0], wk.noise[0],
                   wk.free[0], wk.cap[0], wk.a_cmd[0], wk.a_tot[0], lanes, st.hist[0], st.hist_n[0], pol,
                   wk.obs_in[0], wk.mlp_a[0], wk.mlp_b[0], d.obs[0], d.act[0], d.n[0:1])
     return p

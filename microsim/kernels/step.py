@@ -3,14 +3,14 @@
 Phases (DESIGN.md): 1 order (lane lists are kept sorted), 2 accelerations, 3 lane changes,
 4 safety bound + ballistic integration with the online accumulators, 5 boundaries.
 Random draws, in this order each step: at the warm-up step only, one uniform per lane for the
-AV placement offset; one normal per noisy vehicle in slot order; one uniform per human who
-might reconsider its lane, in lane order front first; then inflow (Poisson headways only).
+AV placement offset; one normal per noisy vehicle, in lane order front first; one uniform per
+human who might reconsider its lane, in the same order; then inflow (Poisson headways only).
 """
 import numba as nb
 import numpy as np
 
 from microsim import accumulators as ACC
-from microsim.energy import fuel_rate_kernel
+from microsim.energy import coeff_tuple, fuel_rate_kernel
 from microsim.kernels.boundaries import av_mode, exits, inflow, place_avs
 from microsim.kernels.integrate import safe_step
 from microsim.kernels.lane_change import lane_changes
@@ -28,31 +28,6 @@ def _in_control(p, x):
     return p.RING > 0.0 or (p.CTRL_START <= x < p.CTRL_END)
 
 
-@nb.njit(cache=True, inline="always")
-def leader_state(p, ring, order, l, k, n, x, v):
-    """(has leader, leader position, leader speed) of position k in lane l: the vehicle ahead; on a
-    ring the front vehicle follows the lane's last one, a lap ahead."""
-    if k > 0:
-        j = order[l, k - 1]
-        return True, x[j], v[j]
-    if ring:
-        j = order[l, n - 1]
-        return True, x[j] + p.LENGTH, v[j]
-    return False, 0.0, 0.0
-
-
-@nb.njit(cache=True)
-def draw_noise(p, x, active, is_av, noise, rs):
-    """One normal per noisy vehicle (humans, and AVs outside the control range), in slot order."""
-    sig = p.NOISE * np.sqrt(p.DT)
-    if sig == 0.0:
-        noise[:] = 0.0
-        return
-    for i in range(x.shape[0]):
-        noisy = active[i] and not (is_av[i] and _in_control(p, x[i]))
-        noise[i] = sig * normal(rs) if noisy else 0.0
-
-
 @nb.njit(cache=True)
 def keep_pair(p, s, i):
     """Deterministic keep decision for the (step, slot) pair, from a hash: no random stream is consumed,
@@ -63,16 +38,18 @@ def keep_pair(p, s, i):
 
 
 @nb.njit(cache=True)
-def accelerations(p, s, x, v, is_av, order, count, noise, free_out, cap_out, a_cmd, a_tot, n_lanes,
+def accelerations(p, s, x, v, is_av, order, count, rs, noise, free_out, cap_out, a_cmd, a_tot, n_lanes,
                   hist, hist_n, pol, obs_in, mlp_a, mlp_b, data_obs, data_act, data_n):
-    """Phase 2: commanded noise-free accelerations a_cmd, applied a_tot (noise added for humans),
-    and each vehicle's IDM free term and limit cap, which MOBIL reuses.
+    """Phase 2: commanded noise-free accelerations a_cmd, applied a_tot (noise sqrt(dt)*N(0, sigma)
+    drawn here, in lane order, for humans and for AVs outside the control range), and each
+    vehicle's IDM free term and limit cap, which MOBIL reuses.
 
     AVs also build their local observation: the policy acts on it, the expert's action at that
     state is recorded with it when collecting, and it enters the AV's history every HIST_EVERY steps.
     Returns the number of pairs recorded."""
     length = p.LEN
     ring = p.RING > 0.0
+    sig = p.NOISE * np.sqrt(p.DT)
     kind = int(p.CTRL)
     collect = p.COLLECT > 0.0 and s >= p.WARMUP_STEPS
     push_now = hist.shape[1] > 0 and s % int(p.HIST_EVERY) == 0
@@ -82,8 +59,16 @@ def accelerations(p, s, x, v, is_av, order, count, noise, free_out, cap_out, a_c
         for k in range(n):
             i = order[l, k]
             xi, vi = x[i], v[i]
-            has, x_l, v_l = leader_state(p, ring, order, l, k, n, x, v)
-            gap = x_l - length - xi
+            # leader: the vehicle ahead; on a ring the front one follows the last one a lap ahead.
+            # (Written out here and in integrate: a shared helper taking the arrays, inlined by
+            # numba, measured 30 % slower end to end and 3x slower per phase.)
+            has = k > 0 or ring
+            v_l, gap = 0.0, 0.0
+            if has:
+                j = order[l, k - 1] if k > 0 else order[l, n - 1]
+                off = 0.0 if k > 0 else p.LENGTH
+                v_l = v[j]
+                gap = x[j] + off - length - xi
             # posted limits depend on x only on open roads (a ring has no slow segment)
             free, cap = free_accel(p, xi, vi), cap_accel(p, xi, vi)
             free_out[i], cap_out[i] = free, cap
@@ -110,8 +95,12 @@ def accelerations(p, s, x, v, is_av, order, count, noise, free_out, cap_out, a_c
                     hist_n[i] = push(hist[i], hist_n[i], o0, o1, o2)
             else:
                 a = human_accel_parts(p, vi, free, cap, has, v_l, gap)
+            eps = 0.0
+            if sig > 0.0 and not (is_av[i] and _in_control(p, xi)):
+                eps = sig * normal(rs)
+            noise[i] = eps
             a_cmd[i] = a
-            a_tot[i] = clip_accel(p, a + noise[i])
+            a_tot[i] = clip_accel(p, a + eps)
     data_n[0] = n_data
 
 
@@ -121,8 +110,8 @@ def integrate(p, eval_window, x, v, a_out, is_av, order, count, a_cmd, a_tot, ac
     (summed in locals and added to acc once, so the loop keeps them in registers)."""
     dt, length, b_e = p.DT, p.LEN, p.B_EMERG
     ring = p.RING > 0.0
-    c_rav4_h, c_rav4_av = coeffs[energy_models[0, 0]], coeffs[energy_models[0, 1]]
-    c_pap_h, c_pap_av = coeffs[energy_models[1, 0]], coeffs[energy_models[1, 1]]
+    c_rav4_h, c_rav4_av = coeff_tuple(coeffs, energy_models[0, 0]), coeff_tuple(coeffs, energy_models[0, 1])
+    c_pap_h, c_pap_av = coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1])
     n_upd, n_safe, n_hard, n_coll = 0, 0, 0, 0
     n_ctrl, n_av, s_v, s_v2, s_d, s_a, s_ar, f_rav4, f_pap = 0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for l in range(n_lanes):
@@ -131,8 +120,13 @@ def integrate(p, eval_window, x, v, a_out, is_av, order, count, a_cmd, a_tot, ac
         for k in range(n):
             i = order[l, k]
             xi, vi = x[i], v[i]
-            # leaders are already integrated; on a ring the last vehicle is not yet, which is conservative
-            has, x_l, v_l = leader_state(p, ring, order, l, k, n, x, v)
+            has = k > 0 or ring
+            x_l, v_l = 0.0, 0.0
+            if has:
+                # leaders are already integrated; on a ring the last vehicle is not yet, which is conservative
+                j = order[l, k - 1] if k > 0 else order[l, n - 1]
+                x_l = x[j] + (0.0 if k > 0 else p.LENGTH)
+                v_l = v[j]
             x_new, v_new, code = safe_step(xi, vi, a_tot[i], dt, has, x_l, v_l, length, b_e)
             a_metric = a_cmd[i]
             if code > 0:
@@ -192,8 +186,8 @@ def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data):
         f = (s - w) // rec.every
         if f < rec.x.shape[1]:
             record_frame(p, b, st, f, rec.x, rec.v, rec.lane, rec.av)
-    draw_noise(p, st.x[b], st.active[b], st.is_av[b], wk.noise[b], st.rng[b])
-    accelerations(p, s, st.x[b], st.v[b], st.is_av[b], st.order[b], st.count[b], wk.noise[b], wk.free[b], wk.cap[b],
+    accelerations(p, s, st.x[b], st.v[b], st.is_av[b], st.order[b], st.count[b], st.rng[b], wk.noise[b],
+                  wk.free[b], wk.cap[b],
                   wk.a_cmd[b], wk.a_tot[b], n_lanes, st.hist[b], st.hist_n[b], pol, wk.obs_in[b], wk.mlp_a[b],
                   wk.mlp_b[b], data.obs[b], data.act[b], data.n[b:b + 1])
     if p.LC_ON > 0.0:

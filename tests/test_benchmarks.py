@@ -1,0 +1,81 @@
+"""Smoke tests of the benchmark scripts: `--quick` runs write the JSON, tables and figures they promise."""
+import json
+import math
+
+import numba
+import pytest
+
+from benchmarks import scaling, sim_speed
+
+
+def _positive(x):
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+@pytest.fixture(autouse=True)
+def _isolated(tmp_path, monkeypatch):
+    # the quick runs bypass the warm-up cache; this keeps any slip out of the user's cache too
+    monkeypatch.setenv("MICROSIM_CACHE", str(tmp_path / "cache"))
+    threads = numba.get_num_threads()  # the benchmarks set numba's thread count; give it back
+    yield
+    numba.set_num_threads(threads)
+
+
+def _machine_ok(m):
+    for k in ("cpu_model", "logical_cores", "numba", "numpy", "numba_num_threads_max", "threads_measured",
+              "numba_threading_layer"):
+        assert k in m, k
+    assert m["threads_measured"] and all(t >= 1 for t in m["threads_measured"])
+
+
+def test_sim_speed_quick(tmp_path):
+    out = tmp_path / "bench"
+    sim_speed.main(["--quick", "--out", str(out)])
+    d = json.loads((out / "sim_speed.json").read_text())
+    assert (out / "sim_speed.txt").read_text().strip()
+    assert (out / "sim_speed.png").stat().st_size > 0
+    assert d["benchmark"] == "sim_speed" and d["quick"] is True
+    _machine_ok(d["machine"])
+    threads = d["settings"]["threads"]
+    combos = {(r["vehicles"], r["batch"], r["threads"]) for r in d["ring"]}
+    assert combos == {(n, B, t) for n in sim_speed.QUICK["vehicles"] for B in sim_speed.QUICK["batches"]
+                      for t in threads}
+    for r in d["ring"]:
+        for k in ("vups", "vups_median", "wall_s", "steps", "vehicle_updates", "ns_per_update"):
+            assert _positive(r[k]), (k, r)
+        assert r["noise"] == 0.3
+        assert r["vehicle_updates"] == r["vehicles"] * r["batch"] * r["steps"]  # a ring keeps its vehicles
+        assert r["steps"] >= sim_speed.QUICK["budget"].min_steps
+    assert {(r["batch"], r["threads"]) for r in d["i210_eval"]} == {(B, t) for B in (1, 27) for t in threads}
+    for r in d["i210_eval"]:
+        assert _positive(r["vups"]) and _positive(r["wall_s"]) and r["collisions"] == 0
+    w = d["i210_warmup"]
+    assert w["batch"] == 27 and _positive(w["vups"]) and _positive(w["wall_s"])
+    assert w["vehicles_on_road"]["total"] > 0 and w["vehicles_waiting"]["total"] >= 0
+    assert len(w["per_cell"]) == 27
+    assert d["i210_start"]["matches_uncached_warmup"] is True
+
+
+def test_scaling_quick(tmp_path):
+    out = tmp_path / "bench"
+    scaling.main(["--quick", "--out", str(out)])
+    d = json.loads((out / "scaling.json").read_text())
+    assert (out / "scaling.txt").read_text().strip()
+    for name in ("vehicles", "lanes", "batch", "phases"):
+        assert (out / f"scaling_{name}.png").stat().st_size > 0
+    _machine_ok(d["machine"])
+    for part in ("vehicles", "lanes", "batch", "threads"):
+        assert d[part], part
+        for r in d[part]:
+            assert _positive(r["vups"]) and _positive(r["wall_s"]) and _positive(r["vehicle_updates"]), (part, r)
+    assert {r["series"].split(",")[0] for r in d["vehicles"]} == {"ring", "highway"}
+    assert {r["lanes"] for r in d["lanes"]} == set(scaling.QUICK["lanes"])
+    assert {r["threads"] for r in d["batch"]} == set(d["settings"]["threads"])
+    e = d["phases"]
+    assert [r["phase"] for r in e["phases"]] == list(scaling.PHASES)
+    assert all(r["ns_per_vehicle"] >= 0 for r in e["phases"])
+    assert _positive(e["sum_ns_per_vehicle"]) and _positive(e["kernel_ns_per_vehicle"])
+    assert e["phase_loop_matches_kernel"] is True  # the Python phase loop is the compiled step, bit for bit
+    for r in d["bytes"]:
+        assert _positive(r["bytes_per_slot"]) and r["bytes_per_slot"] == pytest.approx(
+            r["state_bytes_per_slot"] + r["work_bytes_per_slot"])
