@@ -62,6 +62,34 @@ def cmd_evaluate(args):
     evaluate(args.policy, base, grid=args.grid, out=args.out or "out/evaluate", threads=args.threads)
 
 
+def cmd_demo(args):
+    """The short story on one cell: warm it up, baseline against expert, a briefly trained
+    imitated policy, then a table and time-space diagrams."""
+    from imitation.dagger import CHECKPOINT, POLICY
+    from imitation.evaluate import methods_for
+    from microsim.cli import run_one
+    out = Path(args.out)
+    cell = build_config("i210")
+    print(f"i210 cell: {cell.inflow.rate:g} veh/h/lane, end speed {cell.road.end_speed:g} m/s; warm-up "
+          f"{cell.sim.warmup:g} s (cached after the first run)")
+    print("\n1/3 a briefly trained imitated policy (DAgger on this cell, 12 short epochs)")
+    tcfg = tconfig.build({"dagger.cells": "single", "dagger.initial_rollouts": 4, "dagger.epochs": 12,
+                          "dagger.rollouts_per_epoch": 2, "dagger.steps_per_epoch": 400, "dagger.keep": 0.1})
+    run = out / "train"
+    done = (run / "progress.json").exists() and json.loads((run / "progress.json").read_text())["epoch"] >= 12
+    if not done:
+        train(tcfg, run, resume=(run / CHECKPOINT).exists())
+    methods = methods_for(cell, {"imitated": run / POLICY})
+    print(f"\n2/3 {', '.join(methods)} on the cell, with time-space diagrams")
+    res = {name: run_one(cfg, out / name, threads=args.threads, quiet=True) for name, cfg in methods.items()}
+    keys = ("mpg", "mpg_paper_code", "accel_abs_mean", "speed_std", "outflow_vph_per_lane", "safety_interventions")
+    rows = [[k] + [res[m].get(k, float("nan")) for m in methods] for k in keys]
+    print("\n3/3 results")
+    print(render(["metric"] + list(methods), rows,
+                 title=f"one i210 cell, {cell.sim.horizon:g} s after warm-up, 5 % AVs (imitated: briefly trained)"))
+    print(f"time-space diagrams: {', '.join(str(out / m / 'timespace.png') for m in methods)}")
+
+
 def cmd_reproduce(args):
     from imitation.reproduce import reproduce, terminal_summary
     out = args.out or ("out/reproduce_quick" if args.quick else "results")
@@ -90,6 +118,10 @@ def main(argv=None):
     e.add_argument("--out")
     e.add_argument("--threads", type=int)
     e.set_defaults(fn=cmd_evaluate)
+    d = sub.add_parser("demo", help="the short end-to-end story on one cell")
+    d.add_argument("--out", default="out/demo")
+    d.add_argument("--threads", type=int)
+    d.set_defaults(fn=cmd_demo)
     r = sub.add_parser("reproduce", help="every figure and table of the paper, with REPRODUCTION.md")
     r.add_argument("--quick", action="store_true", help="a tiny version of every step (smoke test)")
     r.add_argument("--out", help="output folder (default results/, or out/reproduce_quick with --quick)")

@@ -38,6 +38,7 @@ class DaggerConfig:
     batch_size: int = 128          # [-]
     lr: float = 1e-3               # Adam learning rate [-]
     keep: float = 0.03             # share of AV-steps in the control range kept as (observation, action) pairs [-]
+    cells: str = "grid"            # rollout cells: "grid" (random among the 27) or "single" (the scenario's own)
 
     def __post_init__(self):
         check_range("dagger.initial_rollouts", self.initial_rollouts, 1, 10_000)
@@ -47,6 +48,7 @@ class DaggerConfig:
         check_range("dagger.batch_size", self.batch_size, 1, 1_000_000)
         check_range("dagger.lr", self.lr, 0.0, 1.0, lo_open=True)
         check_range("dagger.keep", self.keep, 0.0, 1.0, lo_open=True)
+        check_choice("dagger.cells", self.cells, ("grid", "single"))
 
 
 @dataclass(frozen=True)

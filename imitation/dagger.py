@@ -47,7 +47,7 @@ class Trainer:
 
     def __init__(self, cfg, out, progress=True):
         self.cfg, self.out, self.progress = cfg, Path(out), progress
-        self.cells = scenarios.grid(cfg.scenario)
+        self.cells = scenarios.grid(cfg.scenario) if cfg.dagger.cells == "grid" else [cfg.scenario]
         self.dim = input_dim(cfg.history)
         self.data = Dataset(self.dim)
         self.rng = np.random.default_rng(cfg.seed)
@@ -63,7 +63,7 @@ class Trainer:
     # ---- rollouts ---------------------------------------------------------------------------
 
     def warm(self):
-        """End-of-warm-up states of the 27 cells, from the snapshot cache (warmed once)."""
+        """End-of-warm-up states of the rollout cells, from the snapshot cache (warmed once)."""
         if self._warm is None:
             st, wall, cached = warm_states(self.cells, use_cache=True, threads=_threads(self.cfg),
                                            progress=self.progress)

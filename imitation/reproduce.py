@@ -92,14 +92,20 @@ class Study:
     def __init__(self, out, plan, progress=True):
         self.out, self.plan, self.progress = Path(out), plan, progress
         self.base = _scenario(plan)
-        self.timings = {}
+        path = self.out / "timings.json"
+        # wall seconds each part took when it actually ran, accumulated over resumed invocations
+        self.timings = json.loads(path.read_text()) if path.exists() else {}
 
     # ---- bookkeeping -------------------------------------------------------------------------
 
-    def _timed(self, name, fn):
+    def _timed(self, name, fn, done_before):
+        """Run a part; its time counts only if it was not already done on disk."""
         t0 = time.perf_counter()
         r = fn()
-        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+        if not done_before:
+            self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+            self.timings["total"] = sum(v for k, v in self.timings.items() if k != "total")
+            write_json(self.out / "timings.json", self.timings)
         return r
 
     def run_dir(self, variant, seed):
@@ -297,19 +303,19 @@ class Study:
         if self.progress:
             from tqdm import tqdm
             bar = tqdm(total=total, desc="reproduce", unit="step", dynamic_ncols=True)
-        t0 = time.perf_counter()
-        self._timed("train", lambda: self.train_all(bar))
+        trained = all(_is_trained(self.run_dir(v, sd), train_config(self.plan, v, sd))
+                      for v in VARIANTS for sd in range(self.plan.seeds))
+        self._timed("train", lambda: self.train_all(bar), trained)
         steps = (("grid", self.grid), ("ablation", self.ablation), ("robustness", self.robustness),
                  ("diagnostics", self.diagnostics))
         res = {}
         for name, fn in steps:
             if bar is not None:
                 bar.set_postfix_str(name)
-            res[name] = self._timed(name, fn)
+            res[name] = self._timed(name, fn, (self.out / name / f"{name}.json").exists())
             if bar is not None:
                 bar.update(1)
-        self._timed("figures", lambda: self.figures(res["grid"], res["robustness"]))
-        self.timings["total"] = time.perf_counter() - t0
+        self._timed("figures", lambda: self.figures(res["grid"], res["robustness"]), "figures" in self.timings)
         summary = self.summary(res["grid"], res["ablation"], res["robustness"], res["diagnostics"])
         (self.out / "REPRODUCTION.md").write_text(report(summary, self.plan))
         if bar is not None:
@@ -441,15 +447,22 @@ def report(s, plan):
         claims.append([f"{m} throughput vs baseline [%]", "about -2", f"{d:+.1f}", "same",
                        "holds (a small loss, under 5 %)" if -5.0 <= d <= 0.5 else "differs"])
     hist, cur = M["imitated_history"], M["imitated_current"]
-    claims.append(["history beats current step only (mean abs accel)", "0.240 < 0.278", f"{hist['accel_abs_mean']:.3f} vs {cur['accel_abs_mean']:.3f}",
-                   "", "holds" if hist["accel_abs_mean"] < cur["accel_abs_mean"] else "differs"])
+    spread = max(hist["accel_abs_mean_seed_std"], cur["accel_abs_mean_seed_std"])
+    margin = cur["accel_abs_mean"] - hist["accel_abs_mean"]
+    claims.append(["history beats current step only (mean abs accel)", "0.240 < 0.278",
+                   f"{hist['accel_abs_mean']:.3f} ± {hist['accel_abs_mean_seed_std']:.3f} vs "
+                   f"{cur['accel_abs_mean']:.3f} ± {cur['accel_abs_mean_seed_std']:.3f}", "",
+                   "holds" if margin > spread else
+                   ("differs: no difference beyond the seed spread" if margin > -spread else "differs: reversed")])
     ab = s["ablation"]
     ng, fa = ab.get("imitated_no_gap_recovery", {}), ab.get("imitated_history", {})
     if ng.get("av_gap_mean_m") is not None and fa.get("av_gap_mean_m") is not None:
         claims.append(["no gap recovery forms large gaps (mean AV gap [m], share > 50 m)", "qualitative (Figure 5a)",
                        f"{ng['av_gap_mean_m']:.1f} ({100 * ng['av_gap_share_over_50m']:.1f} %) vs "
                        f"{fa['av_gap_mean_m']:.1f} ({100 * fa['av_gap_share_over_50m']:.1f} %)", "",
-                       "holds" if ng["av_gap_mean_m"] > fa["av_gap_mean_m"] else "differs"])
+                       "holds" if (ng["av_gap_mean_m"] > 1.5 * fa["av_gap_mean_m"]
+                                   or ng["av_gap_share_over_50m"] > fa["av_gap_share_over_50m"] + 0.05)
+                       else "differs: no large gaps form without gap recovery"])
     pen = s["robustness"]["penetration"]
     wins = [relative_change(r["mpg"], bb["mpg"]) > 0 for r, bb in zip(pen["imitated_history"], pen["baseline"])]
     claims.append(["imitated beats baseline at 2.5-10 % penetration (cells won)", "all", f"{sum(wins)}/{len(wins)}", "",

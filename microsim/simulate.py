@@ -195,6 +195,9 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     H = c0.sim.horizon_steps
     every = int(round(c0.sim.record_every / c0.sim.dt)) if record and c0.sim.record_every > 0 else 0
     B, N = state.x.shape
+    if c0.av.controller != "policy" and collect <= 0 and state.hist.shape[2] > 0 and not state.hist_n.any():
+        # only a policy's input or recorded pairs read the observation history: skip its memory
+        state = state._replace(hist=np.zeros((B, N, 0, 3)))
     rec = RecordBuffers(B, (H + every - 1) // every, N, every) if every else RecordBuffers.none(B, N)
     data = None
     if collect > 0:
