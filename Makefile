@@ -24,7 +24,7 @@ install: $(VENV)/.installed
 install-test: $(VENV)/.installed-test
 
 demo: $(VENV)/.installed
-	$(PY) -m microsim demo --out $(OUT)/demo
+	$(PY) -m imitation demo --out $(OUT)/demo
 
 test: $(VENV)/.installed-test
 	$(PY) -m pytest
