@@ -232,8 +232,9 @@ def phases(plan, log):
         vehicles += int(ph.st.active.sum())
         ph.step(times)
     t_kernel, kernel_state = _run_kernel(cfgs, kernel_state, steps)
+    # simulate() drops the (unused) observation history of runs without a policy, so it is not compared
     same = all(np.array_equal(getattr(ph.st, f), getattr(kernel_state, f), equal_nan=True)
-               for f in ph.st._fields)
+               for f in ph.st._fields if f != "hist")
     total = sum(times.values())
     rows = [{"phase": k, "s": times[k], "ns_per_vehicle": times[k] / vehicles * 1e9, "share": times[k] / total,
              "dispatch_us_per_call": dispatch_us[k]} for k in PHASES]

@@ -79,7 +79,10 @@ class _Runner:
         self.work = make_work(B, N, input_dim(state.hist.shape[2]), max(int(self.pol.sizes.max()), 1))
 
     def _call(self, k):
-        run_batch(self.P, self.state, self.work, k, _MODELS, COEFFS, self.rec, self.pol, self.data)
+        # hand scenarios to threads one at a time: cells of a grid differ in cost (their vehicle
+        # counts), and static halves left one thread idle at the end of every chunk of steps
+        with numba.parallel_chunksize(1):
+            run_batch(self.P, self.state, self.work, k, _MODELS, COEFFS, self.rec, self.pol, self.data)
 
     def run(self, n_steps, bar=None, chunk=250):
         t0 = time.perf_counter()
