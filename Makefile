@@ -34,6 +34,8 @@ reproduce: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) -m benchmarks.sim_speed --out $(OUT)/bench
+	$(PY) -m benchmarks.scaling --out $(OUT)/bench
+	@echo "SUMO race: pip install -e '.[bench]' then python -m benchmarks.vs_sumo --out $(OUT)/bench"
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache .hypothesis

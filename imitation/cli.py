@@ -69,8 +69,14 @@ def cmd_demo(args):
     from imitation.evaluate import methods_for
     from microsim.cli import run_one
     out = Path(args.out)
+    print("0/3 the ring: 22 humans on 260 m form stop-and-go waves; one Follower Stopper AV removes them")
+    ring = {name: run_one(build_config("ring", sets, ctrl), out / name, threads=args.threads, quiet=True)
+            for name, sets, ctrl in (("ring", [], None),
+                                     ("ring_fs", ["av.penetration=0.0455", "av.u=4.0", "av.fs.c=0"], "fs"))}
+    print(render(["ring", "all human", "one FS AV"],
+                 [[k, ring["ring"][k], ring["ring_fs"][k]] for k in ("speed_std", "accel_abs_mean", "mpg")]))
     cell = build_config("i210")
-    print(f"i210 cell: {cell.inflow.rate:g} veh/h/lane, end speed {cell.road.end_speed:g} m/s; warm-up "
+    print(f"\ni210 cell: {cell.inflow.rate:g} veh/h/lane, end speed {cell.road.end_speed:g} m/s; warm-up "
           f"{cell.sim.warmup:g} s (cached after the first run)")
     print("\n1/3 a briefly trained imitated policy (DAgger on this cell, 12 short epochs)")
     tcfg = tconfig.build({"dagger.cells": "single", "dagger.initial_rollouts": 4, "dagger.epochs": 12,
@@ -87,7 +93,7 @@ def cmd_demo(args):
     print("\n3/3 results")
     print(render(["metric"] + list(methods), rows,
                  title=f"one i210 cell, {cell.sim.horizon:g} s after warm-up, 5 % AVs (imitated: briefly trained)"))
-    print(f"time-space diagrams: {', '.join(str(out / m / 'timespace.png') for m in methods)}")
+    print(f"time-space diagrams: {', '.join(str(out / m / 'timespace.png') for m in ('ring', 'ring_fs', *methods))}")
 
 
 def cmd_reproduce(args):
