@@ -50,6 +50,7 @@ def accelerations(p, s, x, v, is_av, order, count, rs, noise, free_out, cap_out,
     length = p.LEN
     ring = p.RING > 0.0
     sig = p.NOISE * np.sqrt(p.DT)
+    lc_on = p.LC_ON > 0.0
     kind = int(p.CTRL)
     collect = p.COLLECT > 0.0 and s >= p.WARMUP_STEPS
     push_now = hist.shape[1] > 0 and s % int(p.HIST_EVERY) == 0
@@ -71,7 +72,8 @@ def accelerations(p, s, x, v, is_av, order, count, rs, noise, free_out, cap_out,
                 gap = x[j] + off - length - xi
             # posted limits depend on x only on open roads (a ring has no slow segment)
             free, cap = free_accel(p, xi, vi), cap_accel(p, xi, vi)
-            free_out[i], cap_out[i] = free, cap
+            if lc_on:  # only MOBIL reads them back
+                free_out[i], cap_out[i] = free, cap
             if is_av[i]:
                 o0, o1, o2 = observe(vi, has, v_l, gap)
                 if _in_control(p, xi):
@@ -98,7 +100,8 @@ def accelerations(p, s, x, v, is_av, order, count, rs, noise, free_out, cap_out,
             eps = 0.0
             if sig > 0.0 and not (is_av[i] and _in_control(p, xi)):
                 eps = sig * normal(rs)
-            noise[i] = eps
+            if lc_on:
+                noise[i] = eps
             a_cmd[i] = a
             a_tot[i] = clip_accel(p, a + eps)
     data_n[0] = n_data
