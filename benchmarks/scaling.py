@@ -183,7 +183,7 @@ class _Phases:
                             wk.mlp_a[b], wk.mlp_b[b], data.obs[b], data.act[b], data.n[b:b + 1])
             t2 = pc()
             if p.LC_ON > 0.0:
-                K.lane_changes(p, b, st, wk, L)
+                K.lane_changes(p, b, st, wk, L, st.rng[b])
             t3 = pc()
             K.integrate(p, ev, st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b], wk.a_cmd[b],
                         wk.a_tot[b], st.acc[b], L, self.models, COEFFS)
@@ -192,7 +192,7 @@ class _Phases:
             if p.RING == 0.0:
                 K.exits(p, b, st, L, ev)
                 t5 = pc()
-                K.inflow(p, b, st, L, (s + 1) * p.DT, ev)
+                K.inflow(p, b, st, L, (s + 1) * p.DT, ev, st.rng[b])
                 t6 = pc()
             st.step[b] = s + 1
             for name, dt in zip(PHASES, (t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):

@@ -16,10 +16,9 @@ def av_mode(p):
 
 
 @nb.njit(cache=True)
-def place_avs(p, b, st, n_lanes):
+def place_avs(p, b, st, n_lanes, rs):
     """End of warm-up: in each lane, every (1/p)-th vehicle upstream of the slow segment becomes an AV,
     counted front to back from a random offset; the same per-lane credit then drives the inflow."""
-    rs = st.rng[b]
     pen = p.PEN
     for l in range(n_lanes):
         credit = uniform(rs)
@@ -70,13 +69,12 @@ def insertion_safe(p, b, st, l, v_in):
 
 
 @nb.njit(cache=True)
-def inflow(p, b, st, n_lanes, t_next, eval_window):
+def inflow(p, b, st, n_lanes, t_next, eval_window, rs):
     """Arrivals up to time t_next join per-lane queues; each lane inserts at most one vehicle per step."""
     rate = p.RATE
     if rate <= 0.0:
         return
     headway = 3600.0 / rate
-    rs = st.rng[b]
     v_in = p.DEPART_SPEED
     avs = av_mode(p) and st.step[b] + 1 > p.WARMUP_STEPS
     for l in range(n_lanes):

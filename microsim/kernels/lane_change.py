@@ -135,12 +135,12 @@ def resolve(prop, prop_tl, prop_j, prop_nf, prop_a, n_prop):
 
 
 @nb.njit(cache=True)
-def lane_changes(p, b, st, wk, n_lanes):
+def lane_changes(p, b, st, wk, n_lanes, rs):
     """Generate proposals for humans who reconsider this step, then apply them without conflicts."""
     x, lane = st.x[b], st.lane[b]
     prop, prop_tl, prop_a = wk.prop[b], wk.prop_tl[b], wk.prop_a[b]
     n_prop = propose(p, x, st.v[b], wk.free[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b], st.count[b],
-                     st.rng[b], n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a)
+                     rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a)
     if n_prop == 0:
         return
     n_acc, n_refused = resolve(prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, n_prop)

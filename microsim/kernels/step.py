@@ -179,28 +179,28 @@ def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
 
 
 @nb.njit(cache=True)
-def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data):
+def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data, rs):
     p = read(P, b)
     s = st.step[b]
     w = int(p.WARMUP_STEPS)
     if s == w and av_mode(p):
-        place_avs(p, b, st, n_lanes)
+        place_avs(p, b, st, n_lanes, rs)
     if rec.every > 0 and s >= w and (s - w) % rec.every == 0:
         f = (s - w) // rec.every
         if f < rec.x.shape[1]:
             record_frame(p, b, st, f, rec.x, rec.v, rec.lane, rec.av)
-    accelerations(p, s, st.x[b], st.v[b], st.is_av[b], st.order[b], st.count[b], st.rng[b], wk.noise[b],
+    accelerations(p, s, st.x[b], st.v[b], st.is_av[b], st.order[b], st.count[b], rs, wk.noise[b],
                   wk.free[b], wk.cap[b],
                   wk.a_cmd[b], wk.a_tot[b], n_lanes, st.hist[b], st.hist_n[b], pol, wk.obs_in[b], wk.mlp_a[b],
                   wk.mlp_b[b], data.obs[b], data.act[b], data.n[b:b + 1])
     if p.LC_ON > 0.0:
-        lane_changes(p, b, st, wk, n_lanes)
+        lane_changes(p, b, st, wk, n_lanes, rs)
     integrate(p, s >= w, st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b], wk.a_cmd[b], wk.a_tot[b],
               st.acc[b], n_lanes, energy_models, coeffs)
     if p.RING == 0.0:
         eval_window = s >= w
         exits(p, b, st, n_lanes, eval_window)
-        inflow(p, b, st, n_lanes, (s + 1) * p.DT, eval_window)
+        inflow(p, b, st, n_lanes, (s + 1) * p.DT, eval_window, rs)
     st.step[b] = s + 1
 
 
@@ -209,5 +209,9 @@ def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec, pol, data):
     """Advance every scenario of the batch by n_steps; scenarios are independent, so prange is race-free."""
     n_lanes = st.order.shape[1]
     for b in nb.prange(st.x.shape[0]):
+        # the stream lives in a thread-local copy while stepping: rows of st.rng share cache
+        # lines, and two threads drawing from neighbouring scenarios would fight over them
+        rs = st.rng[b].copy()
         for _ in range(n_steps):
-            step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data)
+            step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data, rs)
+        st.rng[b, :] = rs
