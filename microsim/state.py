@@ -50,6 +50,9 @@ class State(NamedTuple):
     hist_n: np.ndarray
 
 
+RNG_PAD = 8  # uint64 words before (and after) each scenario's stream copy in Work.rng_pad: 128-byte rows
+
+
 class Work(NamedTuple):
     """Per-step scratch buffers (B, N); never part of a snapshot."""
     a_cmd: np.ndarray    # float64 commanded noise-free acceleration [m/s^2]
@@ -67,6 +70,7 @@ class Work(NamedTuple):
     obs_in: np.ndarray   # (B, D) float64 policy input of the AV being evaluated
     mlp_a: np.ndarray    # (B, W) float64 MLP scratch
     mlp_b: np.ndarray    # (B, W) float64 MLP scratch
+    rng_pad: np.ndarray  # (B, 16) uint64 the stream being stepped, at words 8..11, away from its neighbours' lines
 
 
 class Data(NamedTuple):
@@ -103,7 +107,7 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1):
     i = lambda: np.zeros((B, N), np.int32)
     return Work(a_cmd=f(), a_tot=f(), noise=f(), free=f(), cap=f(), prop=i(), prop_tl=i(), prop_j=i(), prop_nf=i(), prop_a=f(),
                 tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)), mlp_a=np.zeros((B, mlp_width)),
-                mlp_b=np.zeros((B, mlp_width)))
+                mlp_b=np.zeros((B, mlp_width)), rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64))
 
 
 def make_state(configs):

@@ -20,6 +20,7 @@ from microsim.kernels.longitudinal import (av_accel, bounded_av_accel, cap_accel
                                            human_accel_parts)
 from microsim.params import CTRL_EXPERT, CTRL_POLICY, read
 from microsim.rng import normal, splitmix64
+from microsim.state import RNG_PAD
 
 
 @nb.njit(cache=True)
@@ -204,14 +205,23 @@ def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data, 
     st.step[b] = s + 1
 
 
+@nb.njit(cache=True)
+def _copy_words(src, dst):
+    # an explicit loop in its own function: a slice assignment into st.rng written directly in
+    # the prange body was silently dropped (numba 0.68 parfor lowering)
+    for q in range(src.shape[0]):
+        dst[q] = src[q]
+
+
 @nb.njit(parallel=True, cache=True)
 def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec, pol, data):
     """Advance every scenario of the batch by n_steps; scenarios are independent, so prange is race-free."""
     n_lanes = st.order.shape[1]
     for b in nb.prange(st.x.shape[0]):
-        # the stream lives in a thread-local copy while stepping: rows of st.rng share cache
-        # lines, and two threads drawing from neighbouring scenarios would fight over them
-        rs = st.rng[b].copy()
+        # the stream lives in a padded copy while stepping: rows of st.rng share cache lines,
+        # and two threads drawing from neighbouring scenarios would fight over them
+        rs = wk.rng_pad[b, RNG_PAD:RNG_PAD + 4]
+        _copy_words(st.rng[b], rs)
         for _ in range(n_steps):
             step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data, rs)
-        st.rng[b, :] = rs
+        _copy_words(rs, st.rng[b])
