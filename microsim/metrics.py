@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from microsim import accumulators as ACC
-from microsim.energy import METERS_PER_MILE, SETUPS
+from microsim.energy import mpg
 
 FUEL_COLUMNS = {"rav4": ACC.FUEL_RAV4, "paper-code": ACC.FUEL_PAPER}
 GRID_KEYS = ("mpg", "mpg_paper_code", "accel_abs_mean", "accel_abs_mean_realized", "mean_speed", "speed_std",
@@ -18,8 +18,7 @@ GRID_KEYS = ("mpg", "mpg_paper_code", "accel_abs_mean", "accel_abs_mean_realized
 
 def network_mpg(distance_m, fuel_g, setup):
     """Miles travelled over gallons burnt, with the set-up's gallon conversion."""
-    gallons = fuel_g * SETUPS[setup][2] / 3600.0
-    return (distance_m / METERS_PER_MILE) / gallons if gallons > 0 else float("nan")
+    return mpg(distance_m, fuel_g, setup)
 
 
 def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting):
