@@ -11,7 +11,6 @@ Parts, each kept on disk and skipped when done, so a killed run continues where 
     summary.json, REPRODUCTION.md
 """
 import json
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
@@ -69,10 +68,7 @@ def _scenario(plan):
 
 
 def train_config(plan, variant, seed):
-    history, c = VARIANTS[variant]
-    ov = {"seed": seed, "threads": 1, "scenario.obs.history": history, "scenario.av.fs.c": c}
-    ov.update(dict(plan.train_overrides))
-    return tconfig.build(ov)
+    return tconfig.build(_overrides(variant, seed, plan))
 
 
 def _train_one(args):
@@ -169,9 +165,6 @@ class Study:
         return [(f"{method}_s{s}", policy_config(cfg, p)) for s, p in enumerate(self.policies(method))]
 
     def grid(self):
-        path = self.out / "grid" / "grid.json"
-        if path.exists():
-            return json.loads(path.read_text())
         res = {}
         for method in METHODS:
             per_seed = []
@@ -181,15 +174,11 @@ class Study:
                     m.update(inflow=c.inflow.rate, end_speed=c.road.end_speed)
                 per_seed.append({"label": label, "cells": cells, "average": grid_average(cells)})
             res[method] = per_seed
-        write_json(path, res)
         return res
 
     # ---- 3. ablation ---------------------------------------------------------------------------
 
     def ablation(self):
-        path = self.out / "ablation" / "ablation.json"
-        if path.exists():
-            return json.loads(path.read_text())
         cell = replace(self.base, inflow=replace(self.base.inflow, rate=2100.0),
                        road=replace(self.base.road, end_speed=5.0))
         out = {}
@@ -203,15 +192,11 @@ class Study:
                             f"{title} ({label}): 2100 veh/h/lane, 5 m/s", marks(cfg))
             out[method] = {"title": title, "label": label, **{k: res.metrics[0].get(k) for k in KEYS},
                            **av_gap_stats(tr, cfg)}
-        write_json(path, out)
         return out
 
     # ---- 4. robustness -------------------------------------------------------------------------
 
     def robustness(self):
-        path = self.out / "robustness" / "robustness.json"
-        if path.exists():
-            return json.loads(path.read_text())
         q = replace(self.base, inflow=replace(self.base.inflow, rate=2100.0))
         sweeps = {
             "penetration": [(p, u, replace(q, road=replace(q.road, end_speed=u), av=replace(q.av, penetration=p)))
@@ -236,23 +221,18 @@ class Study:
                                   **{k + "_std": float(np.std([s[i][k] for s in seeds])) for k in KEYS}}
                                  for i, (x, u, _) in enumerate(cells)]
             out[name] = table
-        write_json(path, out)
         return out
 
     # ---- 5. diagnostics: what drives the differences from the paper -------------------------
 
     def diagnostics(self):
         """Baseline and expert over the grid without lane changes, and without human noise."""
-        path = self.out / "diagnostics" / "diagnostics.json"
-        if path.exists():
-            return json.loads(path.read_text())
         out = {}
         for name, change in (("no_lane_changes", lambda c: replace(c, lane_change=replace(c.lane_change, enabled=False))),
                              ("no_noise", lambda c: replace(c, idm=replace(c.idm, noise=0.0)))):
             for method in ("baseline", "expert"):
                 cfg = change(self.method_configs(self.base, method)[0][1])
                 out[f"{method}_{name}"] = grid_average(simulate(scenarios.grid(cfg), threads=self.plan.threads).metrics)
-        write_json(path, out)
         return out
 
     # ---- 6. figures, summary, report ---------------------------------------------------------
@@ -312,7 +292,8 @@ class Study:
         for name, fn in steps:
             if bar is not None:
                 bar.set_postfix_str(name)
-            res[name] = self._timed(name, fn, (self.out / name / f"{name}.json").exists())
+            path = self.out / name / f"{name}.json"
+            res[name] = self._timed(name, lambda: _kept(path, fn), path.exists())
             if bar is not None:
                 bar.update(1)
         self._timed("figures", lambda: self.figures(res["grid"], res["robustness"]), "figures" in self.timings)
@@ -322,6 +303,15 @@ class Study:
             bar.update(1)
             bar.close()
         return summary
+
+
+def _kept(path, compute):
+    """A part's result from disk if a run already wrote it, else computed and written atomically."""
+    if path.exists():
+        return json.loads(path.read_text())
+    out = compute()
+    write_json(path, out)
+    return out
 
 
 def _overrides(variant, seed, plan):

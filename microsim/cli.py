@@ -1,4 +1,4 @@
-"""Command line: `microsim run`, `microsim scenarios`, `microsim demo` (DESIGN.md contract).
+"""Command line: `microsim run`, `microsim scenarios`, `microsim gap-recovery` (DESIGN.md contract; the demo is `imitation demo`).
 
 Bad input gets one line on stderr naming the key, the value and what is allowed, and exit status 2.
 """
@@ -191,25 +191,6 @@ def cmd_run(args):
         run_one(cfg, out, plot=not args.no_plot, threads=args.threads)
 
 
-def cmd_demo(args):
-    """The short story: a ring with and without one Follower Stopper AV, then one i210 cell, baseline against expert."""
-    out = Path(args.out)
-    print("1/4 ring, all human: stop-and-go waves from noise alone")
-    ring = run_one(build_config("ring"), out / "ring", threads=args.threads)
-    print("\n2/4 ring with one Follower Stopper AV (U = 4 m/s, just under the equilibrium speed)")
-    ring_fs = run_one(build_config("ring", ["av.penetration=0.0455", "av.u=4.0", "av.fs.c=0"], "fs"), out / "ring_fs",
-                      threads=args.threads)
-    print("\n3/4 i210, one cell (2100 veh/h/lane, 5 m/s): all-human baseline (warm-up 3600 s, cached)")
-    base = run_one(build_config("i210"), out / "i210_baseline", threads=args.threads)
-    print("\n4/4 the same cell with 5 % expert Follower Stoppers")
-    exp = run_one(build_config("i210", controller="expert"), out / "i210_expert", threads=args.threads)
-    rows = [[k] + [m.get(k, float("nan")) for m in (ring, ring_fs, base, exp)]
-            for k in ("mean_speed", "speed_std", "accel_abs_mean", "mpg", "mpg_paper_code", "outflow_vph_per_lane")]
-    print()
-    print(render(["metric", "ring", "ring + FS", "i210 baseline", "i210 expert"], rows, title="demo summary"))
-    print(f"time-space diagrams: {out}/*/timespace.png")
-
-
 def cmd_gap_recovery(args):
     from microsim.gap_recovery import figure
     out = Path(args.out)
@@ -237,10 +218,6 @@ def main(argv=None):
     r.set_defaults(fn=cmd_run)
     s = sub.add_parser("scenarios", help="list presets and their parameters")
     s.set_defaults(fn=cmd_scenarios)
-    d = sub.add_parser("demo", help="the short end-to-end story")
-    d.add_argument("--out", default="out/demo")
-    d.add_argument("--threads", type=int)
-    d.set_defaults(fn=cmd_demo)
     g = sub.add_parser("gap-recovery", help="paper Figure 3: the Follower Stopper with and without gap recovery")
     g.add_argument("--out", default="out/gap_recovery")
     g.set_defaults(fn=cmd_gap_recovery)
