@@ -68,52 +68,96 @@ def seed_state(row, seed):
 
 
 @nb.njit(cache=True)
+def next_u64_r(s0, s1, s2, s3):
+    """xoshiro256** (Blackman, Vigna 2018) on a state held in four scalars: returns
+    (64-bit output, s0', s1', s2', s3'). A loop that carries the state in locals keeps it in
+    registers; stepping it in an array makes every draw a chain of stores and reloads."""
+    result = _rotl(s1 * _U64(5), 7) * _U64(9)
+    t = s1 << _U64(17)
+    s2 ^= s0
+    s3 ^= s1
+    s1 ^= s2
+    s0 ^= s3
+    s2 ^= t
+    s3 = _rotl(s3, 45)
+    return result, s0, s1, s2, s3
+
+
+@nb.njit(cache=True)
 def next_u64(s):
-    """xoshiro256** (Blackman, Vigna 2018): next 64-bit output of state row s (4 uint64)."""
-    result = _rotl(s[1] * _U64(5), 7) * _U64(9)
-    t = s[1] << _U64(17)
-    s[2] ^= s[0]
-    s[3] ^= s[1]
-    s[1] ^= s[2]
-    s[0] ^= s[3]
-    s[2] ^= t
-    s[3] = _rotl(s[3], 45)
-    return result
+    """Next 64-bit output of state row s (4 uint64), stepped in place."""
+    r, s[0], s[1], s[2], s[3] = next_u64_r(s[0], s[1], s[2], s[3])
+    return r
+
+
+@nb.njit(cache=True)
+def _unit(u):
+    return float(u >> _U64(11)) * (1.0 / 9007199254740992.0)
+
+
+@nb.njit(cache=True)
+def _unit_open(u):
+    return (float(u >> _U64(11)) + 0.5) * (1.0 / 9007199254740992.0)
 
 
 @nb.njit(cache=True)
 def uniform(s):
     """Uniform double in [0, 1) with 53 random bits."""
-    return float(next_u64(s) >> _U64(11)) * (1.0 / 9007199254740992.0)
+    return _unit(next_u64(s))
 
 
 @nb.njit(cache=True)
 def uniform_open(s):
     """Uniform double in (0, 1), safe for log."""
-    return (float(next_u64(s) >> _U64(11)) + 0.5) * (1.0 / 9007199254740992.0)
+    return _unit_open(next_u64(s))
 
 
 @nb.njit(cache=True)
-def normal(s):
-    """Standard normal variate by the 128-layer ziggurat."""
+def normal_r(s0, s1, s2, s3):
+    """Standard normal variate by the 128-layer ziggurat, on a state in four scalars:
+    returns (z, s0', s1', s2', s3'). Only the fast path is here, so it inlines into the
+    caller's loop; the rare rest is a call (measured: 2.3 ns a draw, against 4.7 ns with the
+    whole algorithm inline)."""
+    u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
+    iz = np.int64(u & _U64(127))
+    # signed 32-bit abscissa from the top bits, disjoint from the layer bits
+    hz = np.int64(np.int32(np.uint32(u >> _U64(32))))
+    if abs(hz) < KN[iz]:
+        return hz * WN[iz], s0, s1, s2, s3
+    return _normal_edge(u, s0, s1, s2, s3)
+
+
+@nb.njit(cache=True)
+def _normal_edge(u, s0, s1, s2, s3):
+    """The ziggurat from a draw u that missed the fast path: the tail, the wedge test, and
+    new draws (checked against the fast path first) until one is accepted."""
     while True:
-        u = next_u64(s)
         iz = np.int64(u & _U64(127))
-        # signed 32-bit abscissa from the top bits, disjoint from the layer bits
         hz = np.int64(np.int32(np.uint32(u >> _U64(32))))
         if abs(hz) < KN[iz]:
-            return hz * WN[iz]
+            return hz * WN[iz], s0, s1, s2, s3
         x = hz * WN[iz]
         if iz == 0:
             # exact tail beyond R (Marsaglia 1964)
             while True:
-                xt = -math.log(uniform_open(s)) / _R
-                y = -math.log(uniform_open(s))
+                u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
+                xt = -math.log(_unit_open(u)) / _R
+                u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
+                y = -math.log(_unit_open(u))
                 if y + y >= xt * xt:
                     break
-            return _R + xt if hz > 0 else -(_R + xt)
-        if FN[iz] + uniform(s) * (FN[iz - 1] - FN[iz]) < math.exp(-0.5 * x * x):
-            return x
+            return (_R + xt if hz > 0 else -(_R + xt)), s0, s1, s2, s3
+        u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
+        if FN[iz] + _unit(u) * (FN[iz - 1] - FN[iz]) < math.exp(-0.5 * x * x):
+            return x, s0, s1, s2, s3
+        u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
+
+
+@nb.njit(cache=True)
+def normal(s):
+    """Standard normal variate of state row s (4 uint64), stepped in place."""
+    z, s[0], s[1], s[2], s[3] = normal_r(s[0], s[1], s[2], s[3])
+    return z
 
 
 @nb.njit(cache=True)

@@ -19,7 +19,7 @@ from controllers.policy import forward
 from microsim.kernels.longitudinal import (av_accel, bounded_av_accel, cap_accel, clip_accel, expert_accel, free_accel,
                                            human_accel_parts)
 from microsim.params import CTRL_EXPERT, CTRL_POLICY, read
-from microsim.rng import normal, splitmix64
+from microsim.rng import normal_r, splitmix64
 from microsim.state import RNG_PAD
 
 
@@ -56,6 +56,7 @@ def accelerations(p, s, x, v, is_av, order, count, rs, noise, free_out, cap_out,
     collect = p.COLLECT > 0.0 and s >= p.WARMUP_STEPS
     push_now = hist.shape[1] > 0 and s % int(p.HIST_EVERY) == 0
     n_data = data_n[0]
+    r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]  # the stream, in registers for the loop
     for l in range(n_lanes):
         n = count[l]
         for k in range(n):
@@ -100,11 +101,13 @@ def accelerations(p, s, x, v, is_av, order, count, rs, noise, free_out, cap_out,
                 a = human_accel_parts(p, vi, free, cap, has, v_l, gap)
             eps = 0.0
             if sig > 0.0 and not (is_av[i] and _in_control(p, xi)):
-                eps = sig * normal(rs)
+                z, r0, r1, r2, r3 = normal_r(r0, r1, r2, r3)
+                eps = sig * z
             if lc_on:
                 noise[i] = eps
             a_cmd[i] = a
             a_tot[i] = clip_accel(p, a + eps)
+    rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     data_n[0] = n_data
 
 
