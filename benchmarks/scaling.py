@@ -186,7 +186,8 @@ class _Phases:
                 K.lane_changes(p, b, st, wk, L, st.rng[b])
             t3 = pc()
             K.integrate(p, ev, st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b], wk.a_cmd[b],
-                        wk.a_tot[b], st.acc[b], L, self.models, COEFFS)
+                        wk.a_tot[b], st.acc[b], L, self.models, COEFFS, wk.eval_v[b], wk.eval_a[b], wk.eval_av[b],
+                        wk.eval_f[b])
             t4 = pc()
             t5 = t6 = t4
             if p.RING == 0.0:

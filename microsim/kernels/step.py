@@ -10,7 +10,7 @@ import numba as nb
 import numpy as np
 
 from microsim import accumulators as ACC
-from microsim.energy import coeff_tuple, fuel_rate_kernel
+from microsim.energy import coeff_tuple, fuel_rates
 from microsim.kernels.boundaries import av_mode, exits, inflow, place_avs
 from microsim.kernels.integrate import safe_step
 from microsim.kernels.lane_change import lane_changes
@@ -112,15 +112,17 @@ def accelerations(p, s, x, v, is_av, order, count, rs, noise, free_out, cap_out,
 
 
 @nb.njit(cache=True)
-def integrate(p, eval_window, x, v, a_out, is_av, order, count, a_cmd, a_tot, acc, n_lanes, energy_models, coeffs):
+def integrate(p, eval_window, x, v, a_out, is_av, order, count, a_cmd, a_tot, acc, n_lanes, energy_models, coeffs,
+              ev_v, ev_a, ev_av, ev_f):
     """Phase 4: front to back in each lane, safety bound + ballistic update, and the accumulators
-    (summed in locals and added to acc once, so the loop keeps them in registers)."""
+    (summed in locals and added to acc once, so the loop keeps them in registers). The evaluated
+    vehicles' (v, a, AV) go to the ev_ buffers, and their fuel is summed from there afterwards."""
     dt, length, b_e = p.DT, p.LEN, p.B_EMERG
     ring = p.RING > 0.0
     c_rav4_h, c_rav4_av = coeff_tuple(coeffs, energy_models[0, 0]), coeff_tuple(coeffs, energy_models[0, 1])
     c_pap_h, c_pap_av = coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1])
     n_upd, n_safe, n_hard, n_coll = 0, 0, 0, 0
-    n_ctrl, n_av, s_v, s_v2, s_d, s_a, s_ar, f_rav4, f_pap = 0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    n_ctrl, n_av, s_d, s_ar = 0, 0, 0.0, 0.0
     for l in range(n_lanes):
         n = count[l]
         n_upd += n
@@ -145,13 +147,9 @@ def integrate(p, eval_window, x, v, a_out, is_av, order, count, a_cmd, a_tot, ac
                 av = is_av[i]
                 n_ctrl += 1
                 n_av += av
-                s_v += vi
-                s_v2 += vi * vi
                 s_d += x_new - xi
-                s_a += abs(a_metric)
                 s_ar += abs((v_new - vi) / dt)
-                f_rav4 += fuel_rate_kernel(c_rav4_av if av else c_rav4_h, vi, a_metric)
-                f_pap += fuel_rate_kernel(c_pap_av if av else c_pap_h, vi, a_metric)
+                ev_v[n_ctrl - 1], ev_a[n_ctrl - 1], ev_av[n_ctrl - 1] = vi, a_metric, av
             x[i], v[i], a_out[i] = x_new, v_new, a_metric
     acc[ACC.VEH_UPDATES] += n_upd
     acc[ACC.SAFETY] += n_safe
@@ -160,11 +158,21 @@ def integrate(p, eval_window, x, v, a_out, is_av, order, count, a_cmd, a_tot, ac
     if eval_window:
         acc[ACC.VEH_STEPS] += n_ctrl
         acc[ACC.AV_STEPS] += n_av
+        acc[ACC.DIST] += s_d
+        acc[ACC.SUM_ABS_A_REAL] += s_ar
+        fuel_rates(c_rav4_h, c_rav4_av, ev_v, ev_a, ev_av, n_ctrl, ev_f[0])
+        fuel_rates(c_pap_h, c_pap_av, ev_v, ev_a, ev_av, n_ctrl, ev_f[1])
+        s_v, s_v2, s_a, f_rav4, f_pap = 0.0, 0.0, 0.0, 0.0, 0.0
+        for k in range(n_ctrl):  # in the order of the integration, as if summed there
+            vk = ev_v[k]
+            s_v += vk
+            s_v2 += vk * vk
+            s_a += abs(ev_a[k])
+            f_rav4 += ev_f[0, k]
+            f_pap += ev_f[1, k]
         acc[ACC.SUM_V] += s_v
         acc[ACC.SUM_V2] += s_v2
-        acc[ACC.DIST] += s_d
         acc[ACC.SUM_ABS_A] += s_a
-        acc[ACC.SUM_ABS_A_REAL] += s_ar
         acc[ACC.FUEL_RAV4] += f_rav4 * dt
         acc[ACC.FUEL_PAPER] += f_pap * dt
 
@@ -200,7 +208,7 @@ def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data, 
     if p.LC_ON > 0.0:
         lane_changes(p, b, st, wk, n_lanes, rs)
     integrate(p, s >= w, st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b], wk.a_cmd[b], wk.a_tot[b],
-              st.acc[b], n_lanes, energy_models, coeffs)
+              st.acc[b], n_lanes, energy_models, coeffs, wk.eval_v[b], wk.eval_a[b], wk.eval_av[b], wk.eval_f[b])
     if p.RING == 0.0:
         eval_window = s >= w
         exits(p, b, st, n_lanes, eval_window)
