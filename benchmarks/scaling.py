@@ -178,16 +178,12 @@ class _Phases:
             s = int(st.step[b])
             ev = s >= int(p.WARMUP_STEPS)
             t1 = pc()
-            K.accelerations(p, s, st.x[b], st.v[b], st.is_av[b], st.order[b], st.count[b], st.rng[b], wk.noise[b], wk.free[b],
-                            wk.cap[b], wk.a_cmd[b], wk.a_tot[b], L, st.hist[b], st.hist_n[b], pol, wk.obs_in[b],
-                            wk.mlp_a[b], wk.mlp_b[b], data.obs[b], data.act[b], data.n[b:b + 1])
+            K.sweep(p, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, True, False)
             t2 = pc()
             if p.LC_ON > 0.0:
                 K.lane_changes(p, b, st, wk, L, st.rng[b])
             t3 = pc()
-            K.integrate(p, ev, st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b], wk.a_cmd[b],
-                        wk.a_tot[b], st.acc[b], L, self.models, COEFFS, wk.eval_v[b], wk.eval_a[b], wk.eval_av[b],
-                        wk.eval_f[b])
+            K.sweep(p, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, False, True)
             t4 = pc()
             t5 = t6 = t4
             if p.RING == 0.0:

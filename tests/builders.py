@@ -27,13 +27,11 @@ def highway_state(cfg, vehicles, seed=0):
 def compute_accelerations(st, wk, P, lanes):
     """Run phase 2 (accelerations, noise drawn inside) of scenario 0 at the state's current step."""
     from controllers import policy
-    from microsim.kernels.step import accelerations
+    from microsim.energy import COEFFS, setup_arrays
+    from microsim.kernels.step import sweep
     from microsim.params import read
     from microsim.state import no_data
     p = read(P, 0)
-    d = no_data(1)
-    pol = policy.empty()
-    accelerations(p, int(st.step[0]), st.x[0], st.v[0], st.is_av[0], st.order[0], st.count[0], st.rng[0], wk.noise[0],
-                  wk.free[0], wk.cap[0], wk.a_cmd[0], wk.a_tot[0], lanes, st.hist[0], st.hist_n[0], pol,
-                  wk.obs_in[0], wk.mlp_a[0], wk.mlp_b[0], d.obs[0], d.act[0], d.n[0:1])
+    sweep(p, 0, int(st.step[0]), st, wk, lanes, st.rng[0], policy.empty(), no_data(1), setup_arrays()[0], COEFFS,
+          True, False)
     return p

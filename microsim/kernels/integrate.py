@@ -26,10 +26,12 @@ HARD_STOP_RTOL = 1e-9  # [-] relative slack of the hard-stop test v^2 <= 2 bE G
 def ballistic(x, v, acc, dt):
     """(x', v') of one ballistic step; a vehicle whose speed would turn negative stops inside the step."""
     v_new = v + acc * dt
-    if v_new < 0.0:
-        # acc < 0 here: stop at x - v^2/(2 acc)
-        return x - v * v / (2.0 * acc), 0.0
-    return x + v * dt + 0.5 * acc * dt * dt, v_new
+    stops = v_new < 0.0  # then acc < 0: the vehicle stops at x - v^2/(2 acc)
+    # both outcomes are worked out and one is selected, with no branch: a stopped vehicle in a
+    # jam stops or creeps on the sign of its noise, which no branch predictor can guess
+    x_stop = x - v * v / (2.0 * (acc if stops else -1.0))
+    x_go = x + v * dt + 0.5 * acc * dt * dt
+    return (x_stop if stops else x_go), (0.0 if stops else v_new)
 
 
 @nb.njit(cache=True)

@@ -1,7 +1,8 @@
 """One simulation step of one scenario, and the batched run loop (prange over scenarios only).
 
 Phases (DESIGN.md): 1 order (lane lists are kept sorted), 2 accelerations, 3 lane changes,
-4 safety bound + ballistic integration with the online accumulators, 5 boundaries.
+4 safety bound + ballistic integration with the online accumulators, 5 boundaries. Without
+lane changes, 2 and 4 run in one pass over the lanes (`sweep`).
 Random draws, in this order each step: at the warm-up step only, one uniform per lane for the
 AV placement offset; one normal per noisy vehicle, in lane order front first; one uniform per
 human who might reconsider its lane, in the same order; then inflow (Poisson headways only).
@@ -39,142 +40,151 @@ def keep_pair(p, s, i):
 
 
 @nb.njit(cache=True)
-def accelerations(p, s, x, v, is_av, order, count, rs, noise, free_out, cap_out, a_cmd, a_tot, n_lanes,
-                  hist, hist_n, pol, obs_in, mlp_a, mlp_b, data_obs, data_act, data_n):
-    """Phase 2: commanded noise-free accelerations a_cmd, applied a_tot (noise sqrt(dt)*N(0, sigma)
-    drawn here, in lane order, for humans and for AVs outside the control range), and each
-    vehicle's IDM free term and limit cap, which MOBIL reuses.
+def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_accel, do_move):
+    """One pass over every lane, front to back, doing phase 2 (do_accel), phase 4 (do_move) or
+    both in one go, which is how a step runs when no lane changes sit between them.
 
-    AVs also build their local observation: the policy acts on it, the expert's action at that
-    state is recorded with it when collecting, and it enters the AV's history every HIST_EVERY steps.
-    Returns the number of pairs recorded."""
-    length = p.LEN
+    Phase 2: commanded noise-free accelerations, and applied ones with the noise
+    sqrt(dt)*N(0, sigma) drawn here, in lane order, for humans and for AVs outside the control
+    range. AVs build their local observation: the policy acts on it, the expert's action at that
+    state is recorded with it when collecting, and it enters the AV's history every HIST_EVERY
+    steps. With lane changes to come, it stores the accelerations in wk (and each vehicle's IDM
+    free term, limit cap and noise, which MOBIL reuses).
+
+    Phase 4: the safety bound and the ballistic update, and the online accumulators, summed in
+    locals and added to st.acc once; the evaluated vehicles' (v, a, AV) go to wk.eval_* and the
+    sums over them are taken afterwards (`_add_evaluation`).
+
+    Each vehicle's leader is the one before it in the lane, so the loop carries the leader's
+    state before and after its update instead of looking it up; on a ring the front vehicle
+    follows the lane's last one a lap ahead, not yet updated, which is conservative."""
+    x, v, a_out, is_av, order, count = st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b]
+    hist, hist_n, acc = st.hist[b], st.hist_n[b], st.acc[b]
+    a_cmd, a_tot, noise, free_out, cap_out = wk.a_cmd[b], wk.a_tot[b], wk.noise[b], wk.free[b], wk.cap[b]
+    obs_in, mlp_a, mlp_b = wk.obs_in[b], wk.mlp_a[b], wk.mlp_b[b]
+    ev_v, ev_a, ev_av = wk.eval_v[b], wk.eval_a[b], wk.eval_av[b]
+    data_obs, data_act = data.obs[b], data.act[b]
+    dt, length, b_e = p.DT, p.LEN, p.B_EMERG
     ring = p.RING > 0.0
     sig = p.NOISE * np.sqrt(p.DT)
     lc_on = p.LC_ON > 0.0
+    keep = do_accel and not do_move  # phase 4 runs later and reads the accelerations back
     kind = int(p.CTRL)
-    collect = p.COLLECT > 0.0 and s >= p.WARMUP_STEPS
+    eval_window = s >= p.WARMUP_STEPS
+    collect = p.COLLECT > 0.0 and eval_window
     push_now = hist.shape[1] > 0 and s % int(p.HIST_EVERY) == 0
-    n_data = data_n[0]
+    n_data = data.n[b]
     r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]  # the stream, in registers for the loop
-    for l in range(n_lanes):
-        n = count[l]
-        for k in range(n):
-            i = order[l, k]
-            xi, vi = x[i], v[i]
-            # leader: the vehicle ahead; on a ring the front one follows the last one a lap ahead.
-            # (Written out here and in integrate: a shared helper taking the arrays, inlined by
-            # numba, measured 30 % slower end to end and 3x slower per phase.)
-            has = k > 0 or ring
-            v_l, gap = 0.0, 0.0
-            if has:
-                j = order[l, k - 1] if k > 0 else order[l, n - 1]
-                off = 0.0 if k > 0 else p.LENGTH
-                v_l = v[j]
-                gap = x[j] + off - length - xi
-            # posted limits depend on x only on open roads (a ring has no slow segment)
-            free, cap = free_accel(p, xi, vi), cap_accel(p, xi, vi)
-            if lc_on:  # only MOBIL reads them back
-                free_out[i], cap_out[i] = free, cap
-            if is_av[i]:
-                o0, o1, o2 = observe(vi, has, v_l, gap)
-                if _in_control(p, xi):
-                    needs_input = kind == CTRL_POLICY or collect
-                    if needs_input:
-                        build_input(obs_in, o0, o1, o2, hist[i], hist_n[i])
-                    if kind == CTRL_POLICY:
-                        raw = forward(pol.sizes, pol.weights, pol.biases, obs_in, mlp_a, mlp_b)
-                        a = bounded_av_accel(p, xi, vi, raw)
-                    else:
-                        a = av_accel(p, xi, vi, has, v_l, gap)
-                    if collect and keep_pair(p, s, i):
-                        if n_data < data_obs.shape[0]:
-                            for q in range(obs_in.shape[0]):
-                                data_obs[n_data, q] = obs_in[q]
-                            data_act[n_data] = a if kind == CTRL_EXPERT else expert_accel(p, xi, vi, has, v_l, gap)
-                        n_data += 1
-                else:
-                    a = human_accel_parts(p, vi, free, cap, has, v_l, gap)
-                if push_now:
-                    hist_n[i] = push(hist[i], hist_n[i], o0, o1, o2)
-            else:
-                a = human_accel_parts(p, vi, free, cap, has, v_l, gap)
-            eps = 0.0
-            if sig > 0.0 and not (is_av[i] and _in_control(p, xi)):
-                z, r0, r1, r2, r3 = normal_r(r0, r1, r2, r3)
-                eps = sig * z
-            if lc_on:
-                noise[i] = eps
-            a_cmd[i] = a
-            a_tot[i] = clip_accel(p, a + eps)
-    rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
-    data_n[0] = n_data
-
-
-@nb.njit(cache=True)
-def integrate(p, eval_window, x, v, a_out, is_av, order, count, a_cmd, a_tot, acc, n_lanes, energy_models, coeffs,
-              ev_v, ev_a, ev_av, ev_f):
-    """Phase 4: front to back in each lane, safety bound + ballistic update, and the accumulators
-    (summed in locals and added to acc once, so the loop keeps them in registers). The evaluated
-    vehicles' (v, a, AV) go to the ev_ buffers, and their fuel is summed from there afterwards."""
-    dt, length, b_e = p.DT, p.LEN, p.B_EMERG
-    ring = p.RING > 0.0
-    c_rav4_h, c_rav4_av = coeff_tuple(coeffs, energy_models[0, 0]), coeff_tuple(coeffs, energy_models[0, 1])
-    c_pap_h, c_pap_av = coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1])
     n_upd, n_safe, n_hard, n_coll = 0, 0, 0, 0
     n_ctrl, n_av, s_d, s_ar = 0, 0, 0.0, 0.0
     for l in range(n_lanes):
         n = count[l]
         n_upd += n
+        # the leader's (x, v) before (xo, vo) and after (xn, vn) its update
+        xo_l, vo_l = 0.0, 0.0
+        if ring and n > 0:
+            last = order[l, n - 1]
+            xo_l, vo_l = x[last] + p.LENGTH, v[last]
+        xn_l, vn_l = xo_l, vo_l
         for k in range(n):
             i = order[l, k]
             xi, vi = x[i], v[i]
             has = k > 0 or ring
-            x_l, v_l = 0.0, 0.0
-            if has:
-                # leaders are already integrated; on a ring the last vehicle is not yet, which is conservative
-                j = order[l, k - 1] if k > 0 else order[l, n - 1]
-                x_l = x[j] + (0.0 if k > 0 else p.LENGTH)
-                v_l = v[j]
-            x_new, v_new, code = safe_step(xi, vi, a_tot[i], dt, has, x_l, v_l, length, b_e)
-            a_metric = a_cmd[i]
-            if code > 0:
-                n_safe += 1
-                a_metric = min(a_metric, (v_new - vi) / dt)
-                n_hard += code == 2
-                n_coll += code == 3
-            if eval_window and _in_control(p, xi):
-                av = is_av[i]
-                n_ctrl += 1
-                n_av += av
-                s_d += x_new - xi
-                s_ar += abs((v_new - vi) / dt)
-                ev_v[n_ctrl - 1], ev_a[n_ctrl - 1], ev_av[n_ctrl - 1] = vi, a_metric, av
-            x[i], v[i], a_out[i] = x_new, v_new, a_metric
-    acc[ACC.VEH_UPDATES] += n_upd
-    acc[ACC.SAFETY] += n_safe
-    acc[ACC.HARD_STOPS] += n_hard
-    acc[ACC.COLLISIONS] += n_coll
-    if eval_window:
-        acc[ACC.VEH_STEPS] += n_ctrl
-        acc[ACC.AV_STEPS] += n_av
-        acc[ACC.DIST] += s_d
-        acc[ACC.SUM_ABS_A_REAL] += s_ar
-        fuel_rates(c_rav4_h, c_rav4_av, ev_v, ev_a, ev_av, n_ctrl, ev_f[0])
-        fuel_rates(c_pap_h, c_pap_av, ev_v, ev_a, ev_av, n_ctrl, ev_f[1])
-        s_v, s_v2, s_a, f_rav4, f_pap = 0.0, 0.0, 0.0, 0.0, 0.0
-        for k in range(n_ctrl):  # in the order of the integration, as if summed there
-            vk = ev_v[k]
-            s_v += vk
-            s_v2 += vk * vk
-            s_a += abs(ev_a[k])
-            f_rav4 += ev_f[0, k]
-            f_pap += ev_f[1, k]
-        acc[ACC.SUM_V] += s_v
-        acc[ACC.SUM_V2] += s_v2
-        acc[ACC.SUM_ABS_A] += s_a
-        acc[ACC.FUEL_RAV4] += f_rav4 * dt
-        acc[ACC.FUEL_PAPER] += f_pap * dt
+            if do_accel:
+                gap = xo_l - length - xi if has else 0.0
+                v_l = vo_l if has else 0.0
+                # posted limits depend on x only on open roads (a ring has no slow segment)
+                free, cap = free_accel(p, xi, vi), cap_accel(p, xi, vi)
+                if lc_on:  # only MOBIL reads them back
+                    free_out[i], cap_out[i] = free, cap
+                if is_av[i]:
+                    o0, o1, o2 = observe(vi, has, v_l, gap)
+                    if _in_control(p, xi):
+                        if kind == CTRL_POLICY or collect:
+                            build_input(obs_in, o0, o1, o2, hist[i], hist_n[i])
+                        if kind == CTRL_POLICY:
+                            raw = forward(pol.sizes, pol.weights, pol.biases, obs_in, mlp_a, mlp_b)
+                            a = bounded_av_accel(p, xi, vi, raw)
+                        else:
+                            a = av_accel(p, xi, vi, has, v_l, gap)
+                        if collect and keep_pair(p, s, i):
+                            if n_data < data_obs.shape[0]:
+                                for q in range(obs_in.shape[0]):
+                                    data_obs[n_data, q] = obs_in[q]
+                                data_act[n_data] = a if kind == CTRL_EXPERT else expert_accel(p, xi, vi, has, v_l, gap)
+                            n_data += 1
+                    else:
+                        a = human_accel_parts(p, vi, free, cap, has, v_l, gap)
+                    if push_now:
+                        hist_n[i] = push(hist[i], hist_n[i], o0, o1, o2)
+                else:
+                    a = human_accel_parts(p, vi, free, cap, has, v_l, gap)
+                eps = 0.0
+                if sig > 0.0 and not (is_av[i] and _in_control(p, xi)):
+                    z, r0, r1, r2, r3 = normal_r(r0, r1, r2, r3)
+                    eps = sig * z
+                if lc_on:
+                    noise[i] = eps
+                a_c, a_t = a, clip_accel(p, a + eps)
+                if keep:
+                    a_cmd[i], a_tot[i] = a_c, a_t
+            else:
+                a_c, a_t = a_cmd[i], a_tot[i]
+            if do_move:
+                x_new, v_new, code = safe_step(xi, vi, a_t, dt, has, xn_l, vn_l, length, b_e)
+                a_metric = a_c
+                if code > 0:
+                    n_safe += 1
+                    a_metric = min(a_metric, (v_new - vi) / dt)
+                    n_hard += code == 2
+                    n_coll += code == 3
+                if eval_window and _in_control(p, xi):
+                    av = is_av[i]
+                    ev_v[n_ctrl], ev_a[n_ctrl], ev_av[n_ctrl] = vi, a_metric, av
+                    n_ctrl += 1
+                    n_av += av
+                    s_d += x_new - xi
+                    s_ar += abs((v_new - vi) / dt)
+                x[i], v[i], a_out[i] = x_new, v_new, a_metric
+                xn_l, vn_l = x_new, v_new
+            xo_l, vo_l = xi, vi
+    rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
+    data.n[b] = n_data
+    if do_move:
+        acc[ACC.VEH_UPDATES] += n_upd
+        acc[ACC.SAFETY] += n_safe
+        acc[ACC.HARD_STOPS] += n_hard
+        acc[ACC.COLLISIONS] += n_coll
+        if eval_window:
+            acc[ACC.VEH_STEPS] += n_ctrl
+            acc[ACC.AV_STEPS] += n_av
+            acc[ACC.DIST] += s_d
+            acc[ACC.SUM_ABS_A_REAL] += s_ar
+            _add_evaluation(acc, dt, n_ctrl, ev_v, ev_a, ev_av, wk.eval_f[b], energy_models, coeffs)
+
+
+@nb.njit(cache=True)
+def _add_evaluation(acc, dt, n, ev_v, ev_a, ev_av, ev_f, energy_models, coeffs):
+    """The speed, acceleration and fuel sums over this step's n evaluated vehicle-steps. The fuel
+    rates are worked out in vectorised loops first; every sum then runs in the order of the
+    integration, as if taken there."""
+    fuel_rates(coeff_tuple(coeffs, energy_models[0, 0]), coeff_tuple(coeffs, energy_models[0, 1]),
+               ev_v, ev_a, ev_av, n, ev_f[0])
+    fuel_rates(coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1]),
+               ev_v, ev_a, ev_av, n, ev_f[1])
+    s_v, s_v2, s_a, f_rav4, f_pap = 0.0, 0.0, 0.0, 0.0, 0.0
+    for k in range(n):
+        vk = ev_v[k]
+        s_v += vk
+        s_v2 += vk * vk
+        s_a += abs(ev_a[k])
+        f_rav4 += ev_f[0, k]
+        f_pap += ev_f[1, k]
+    acc[ACC.SUM_V] += s_v
+    acc[ACC.SUM_V2] += s_v2
+    acc[ACC.SUM_ABS_A] += s_a
+    acc[ACC.FUEL_RAV4] += f_rav4 * dt
+    acc[ACC.FUEL_PAPER] += f_pap * dt
 
 
 @nb.njit(cache=True)
@@ -201,14 +211,12 @@ def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data, 
         f = (s - w) // rec.every
         if f < rec.x.shape[1]:
             record_frame(p, b, st, f, rec.x, rec.v, rec.lane, rec.av)
-    accelerations(p, s, st.x[b], st.v[b], st.is_av[b], st.order[b], st.count[b], rs, wk.noise[b],
-                  wk.free[b], wk.cap[b],
-                  wk.a_cmd[b], wk.a_tot[b], n_lanes, st.hist[b], st.hist_n[b], pol, wk.obs_in[b], wk.mlp_a[b],
-                  wk.mlp_b[b], data.obs[b], data.act[b], data.n[b:b + 1])
     if p.LC_ON > 0.0:
+        sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, True, False)
         lane_changes(p, b, st, wk, n_lanes, rs)
-    integrate(p, s >= w, st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b], wk.a_cmd[b], wk.a_tot[b],
-              st.acc[b], n_lanes, energy_models, coeffs, wk.eval_v[b], wk.eval_a[b], wk.eval_av[b], wk.eval_f[b])
+        sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, False, True)
+    else:
+        sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, True, True)
     if p.RING == 0.0:
         eval_window = s >= w
         exits(p, b, st, n_lanes, eval_window)
