@@ -31,7 +31,7 @@ class FollowerStopperParams:
         check_range("av.fs.c", self.c, 0.0, 1.0)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def fs_command_speed(gap, v, v_lead, u, c, dx10, dx20, dx30, d1, d2, d3):
     """Stern's v_cmd with the third band v_bar + (U - v_bar)*(h - dx2)/(dx3 - dx2) and U + c*(h - dx3)^2 beyond [m/s]."""
     dv_minus = min(v_lead - v, 0.0)
@@ -50,7 +50,7 @@ def fs_command_speed(gap, v, v_lead, u, c, dx10, dx20, dx30, d1, d2, d3):
     return u + c * e * e
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def track_speed(v_cmd, v, dt, a_max):
     """Lower-level control a = clip((v_cmd - v)/dt, -a_max, a_max) [m/s^2]."""
     return min(max((v_cmd - v) / dt, -a_max), a_max)

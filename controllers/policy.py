@@ -74,7 +74,7 @@ def max_width(sizes):
     return int(np.max(sizes))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def forward(sizes, weights, biases, x, buf_a, buf_b):
     """MLP output for input x (sizes[0],), using two scratch buffers of at least max(sizes)."""
     n_layers = sizes.shape[0] - 1

@@ -44,7 +44,7 @@ def setup_arrays():
     return models, gal_per_g
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def fuel_rate_kernel(c, v, a):
     """Fuel rate [g/s] of one coefficient row c (array or coeff_tuple) at speed v [m/s] and acceleration a [m/s^2]."""
     ap = max(a, 0.0)
@@ -55,7 +55,7 @@ def fuel_rate_kernel(c, v, a):
     return max(f, floor)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def coeff_tuple(coeffs, model):
     """One model's coefficient row as a tuple of scalars: a loop then keeps them in registers,
     where loads from an array would be repeated for every vehicle."""
@@ -63,17 +63,21 @@ def coeff_tuple(coeffs, model):
     return (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10])
 
 
-@nb.njit(cache=True)
-def fuel_rates(c_human, c_av, v, a, is_av, n, out):
-    """out[k] = fuel rate [g/s] of the first n vehicle-steps of (v, a, is_av), humans under
-    c_human and AVs under c_av (coeff_tuples). No reduction in the loop, so LLVM vectorises it
-    (measured with the sum done afterwards: 2.1 ns against 4.2 ns a vehicle-step for two models
-    summed in the integration loop)."""
+@nb.njit(cache=True, error_model="numpy")
+def fuel_rates(c_human, c_av, v, a, n, av_at, n_av, out):
+    """out[k] = fuel rate [g/s] of the first n vehicle-steps of (v, a): humans under c_human,
+    and the n_av AVs, at positions av_at[:n_av], under c_av (coeff_tuples). The humans' loop
+    has no reduction and no choice of coefficients in it, so LLVM vectorises it (measured:
+    2.1 ns against 4.2 ns a vehicle-step for two models summed in the integration loop); the
+    AVs are then redone."""
     for k in range(n):
-        out[k] = fuel_rate_kernel(c_av if is_av[k] else c_human, v[k], a[k])
+        out[k] = fuel_rate_kernel(c_human, v[k], a[k])
+    for q in range(n_av):
+        k = av_at[q]
+        out[k] = fuel_rate_kernel(c_av, v[k], a[k])
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def _fuel_rate_array(c, v, a, out):
     for i in range(v.size):
         out[i] = fuel_rate_kernel(c, v[i], a[i])

@@ -68,7 +68,7 @@ INDEX = {n: i for i, n in enumerate(NAMES)}
 CTRL_IDM, CTRL_FS, CTRL_EXPERT, CTRL_POLICY = (CONTROLLERS.index(c) for c in ("idm", "fs", "expert", "policy"))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def read(P, b):
     """The Params of scenario b."""
     r = P[b]

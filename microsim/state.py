@@ -73,7 +73,7 @@ class Work(NamedTuple):
     rng_pad: np.ndarray  # (B, 16) uint64 the stream being stepped, at words 8..11, away from its neighbours' lines
     eval_v: np.ndarray   # float64 speed before the step of each evaluated vehicle, in lane order [m/s]
     eval_a: np.ndarray   # float64 its metric acceleration [m/s^2]
-    eval_av: np.ndarray  # bool whether it is an AV
+    eval_av_at: np.ndarray  # int32 positions of the AVs among them
     eval_f: np.ndarray   # (B, 2, N) float64 its fuel rates under the two fuel set-ups [g/s]
 
 
@@ -112,7 +112,7 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1):
     return Work(a_cmd=f(), a_tot=f(), noise=f(), free=f(), cap=f(), prop=i(), prop_tl=i(), prop_j=i(), prop_nf=i(), prop_a=f(),
                 tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)), mlp_a=np.zeros((B, mlp_width)),
                 mlp_b=np.zeros((B, mlp_width)), rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64),
-                eval_v=f(), eval_a=f(), eval_av=np.zeros((B, N), np.bool_), eval_f=np.zeros((B, 2, N)))
+                eval_v=f(), eval_a=f(), eval_av_at=i(), eval_f=np.zeros((B, 2, N)))
 
 
 def make_state(configs):

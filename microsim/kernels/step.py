@@ -24,13 +24,13 @@ from microsim.rng import normal_r, splitmix64
 from microsim.state import RNG_PAD
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def _in_control(p, x):
     """Inside the control range; a ring is one all round, so its unwrapped x needs no modulo."""
     return p.RING > 0.0 or (p.CTRL_START <= x < p.CTRL_END)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def keep_pair(p, s, i):
     """Deterministic keep decision for the (step, slot) pair, from a hash: no random stream is consumed,
     so recording data never changes the dynamics."""
@@ -39,7 +39,7 @@ def keep_pair(p, s, i):
     return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0) < p.KEEP
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_accel, do_move):
     """One pass over every lane, front to back, doing phase 2 (do_accel), phase 4 (do_move) or
     both in one go, which is how a step runs when no lane changes sit between them.
@@ -62,7 +62,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     hist, hist_n, acc = st.hist[b], st.hist_n[b], st.acc[b]
     a_cmd, a_tot, noise, free_out, cap_out = wk.a_cmd[b], wk.a_tot[b], wk.noise[b], wk.free[b], wk.cap[b]
     obs_in, mlp_a, mlp_b = wk.obs_in[b], wk.mlp_a[b], wk.mlp_b[b]
-    ev_v, ev_a, ev_av = wk.eval_v[b], wk.eval_a[b], wk.eval_av[b]
+    ev_v, ev_a, ev_av_at = wk.eval_v[b], wk.eval_a[b], wk.eval_av_at[b]
     data_obs, data_act = data.obs[b], data.act[b]
     dt, length, b_e = p.DT, p.LEN, p.B_EMERG
     ring = p.RING > 0.0
@@ -76,7 +76,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     n_data = data.n[b]
     r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]  # the stream, in registers for the loop
     n_upd, n_safe, n_hard, n_coll = 0, 0, 0, 0
-    n_ctrl, n_av, s_d, s_ar = 0, 0, 0.0, 0.0
+    n_ctrl, n_av, s_d, s_dv = 0, 0, 0.0, 0.0
     for l in range(n_lanes):
         n = count[l]
         n_upd += n
@@ -139,12 +139,13 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                     n_hard += code == 2
                     n_coll += code == 3
                 if eval_window and _in_control(p, xi):
-                    av = is_av[i]
-                    ev_v[n_ctrl], ev_a[n_ctrl], ev_av[n_ctrl] = vi, a_metric, av
+                    ev_v[n_ctrl], ev_a[n_ctrl] = vi, a_metric
+                    if is_av[i]:
+                        ev_av_at[n_av] = n_ctrl
+                        n_av += 1
                     n_ctrl += 1
-                    n_av += av
                     s_d += x_new - xi
-                    s_ar += abs((v_new - vi) / dt)
+                    s_dv += abs(v_new - vi)  # divided by dt once, below
                 x[i], v[i], a_out[i] = x_new, v_new, a_metric
                 xn_l, vn_l = x_new, v_new
             xo_l, vo_l = xi, vi
@@ -159,19 +160,19 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
             acc[ACC.VEH_STEPS] += n_ctrl
             acc[ACC.AV_STEPS] += n_av
             acc[ACC.DIST] += s_d
-            acc[ACC.SUM_ABS_A_REAL] += s_ar
-            _add_evaluation(acc, dt, n_ctrl, ev_v, ev_a, ev_av, wk.eval_f[b], energy_models, coeffs)
+            acc[ACC.SUM_ABS_A_REAL] += s_dv / dt
+            _add_evaluation(acc, dt, n_ctrl, ev_v, ev_a, ev_av_at, n_av, wk.eval_f[b], energy_models, coeffs)
 
 
-@nb.njit(cache=True)
-def _add_evaluation(acc, dt, n, ev_v, ev_a, ev_av, ev_f, energy_models, coeffs):
+@nb.njit(cache=True, error_model="numpy")
+def _add_evaluation(acc, dt, n, ev_v, ev_a, av_at, n_av, ev_f, energy_models, coeffs):
     """The speed, acceleration and fuel sums over this step's n evaluated vehicle-steps. The fuel
     rates are worked out in vectorised loops first; every sum then runs in the order of the
     integration, as if taken there."""
     fuel_rates(coeff_tuple(coeffs, energy_models[0, 0]), coeff_tuple(coeffs, energy_models[0, 1]),
-               ev_v, ev_a, ev_av, n, ev_f[0])
+               ev_v, ev_a, n, av_at, n_av, ev_f[0])
     fuel_rates(coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1]),
-               ev_v, ev_a, ev_av, n, ev_f[1])
+               ev_v, ev_a, n, av_at, n_av, ev_f[1])
     s_v, s_v2, s_a, f_rav4, f_pap = 0.0, 0.0, 0.0, 0.0, 0.0
     for k in range(n):
         vk = ev_v[k]
@@ -187,7 +188,7 @@ def _add_evaluation(acc, dt, n, ev_v, ev_a, ev_av, ev_f, energy_models, coeffs):
     acc[ACC.FUEL_PAPER] += f_pap * dt
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
     ring = p.RING > 0.0
     for i in range(st.x.shape[1]):
@@ -200,7 +201,7 @@ def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
             rec_lane[b, f, i] = -1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data, rs):
     p = read(P, b)
     s = st.step[b]
@@ -224,7 +225,7 @@ def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data, 
     st.step[b] = s + 1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def _copy_words(src, dst):
     # an explicit loop in its own function: a slice assignment into st.rng written directly in
     # the prange body was silently dropped (numba 0.68 parfor lowering)
@@ -232,7 +233,7 @@ def _copy_words(src, dst):
         dst[q] = src[q]
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, error_model="numpy")
 def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec, pol, data):
     """Advance every scenario of the batch by n_steps; scenarios are independent, so prange is race-free."""
     n_lanes = st.order.shape[1]
