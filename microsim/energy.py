@@ -64,17 +64,18 @@ def coeff_tuple(coeffs, model):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def fuel_rates(c_human, c_av, v, a, n, av_at, n_av, out):
-    """out[k] = fuel rate [g/s] of the first n vehicle-steps of (v, a): humans under c_human,
-    and the n_av AVs, at positions av_at[:n_av], under c_av (coeff_tuples). The humans' loop
-    has no reduction and no choice of coefficients in it, so LLVM vectorises it (measured:
-    2.1 ns against 4.2 ns a vehicle-step for two models summed in the integration loop); the
-    AVs are then redone."""
+def fuel_rates(c1_human, c1_av, c2_human, c2_av, v, a, n, av_at, n_av, out):
+    """out[m, k] = fuel rate [g/s] under model m = 0, 1 of the first n vehicle-steps of (v, a):
+    humans under cm_human, and the n_av AVs, at positions av_at[:n_av], under cm_av
+    (coeff_tuples). The humans' loop has no reduction and no choice of coefficients in it, so
+    LLVM vectorises it; the AVs are then redone."""
     for k in range(n):
-        out[k] = fuel_rate_kernel(c_human, v[k], a[k])
+        out[0, k] = fuel_rate_kernel(c1_human, v[k], a[k])
+        out[1, k] = fuel_rate_kernel(c2_human, v[k], a[k])
     for q in range(n_av):
         k = av_at[q]
-        out[k] = fuel_rate_kernel(c_av, v[k], a[k])
+        out[0, k] = fuel_rate_kernel(c1_av, v[k], a[k])
+        out[1, k] = fuel_rate_kernel(c2_av, v[k], a[k])
 
 
 @nb.njit(cache=True, error_model="numpy")

@@ -170,9 +170,8 @@ def _add_evaluation(acc, dt, n, ev_v, ev_a, av_at, n_av, ev_f, energy_models, co
     rates are worked out in vectorised loops first; every sum then runs in the order of the
     integration, as if taken there."""
     fuel_rates(coeff_tuple(coeffs, energy_models[0, 0]), coeff_tuple(coeffs, energy_models[0, 1]),
-               ev_v, ev_a, n, av_at, n_av, ev_f[0])
-    fuel_rates(coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1]),
-               ev_v, ev_a, n, av_at, n_av, ev_f[1])
+               coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1]),
+               ev_v, ev_a, n, av_at, n_av, ev_f)
     s_v, s_v2, s_a, f_rav4, f_pap = 0.0, 0.0, 0.0, 0.0, 0.0
     for k in range(n):
         vk = ev_v[k]
