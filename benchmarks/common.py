@@ -6,6 +6,7 @@ the road, divided by the wall seconds of the simulation loop. The loop is timed 
 are excluded; every measurement is preceded by an untimed pilot run of the same shapes.
 """
 import argparse
+import functools
 import os
 import platform
 import statistics
@@ -26,6 +27,7 @@ from microsim.table import render
 
 DEFAULT_OUT = Path("out") / "bench"
 RING_SPACING = 260.0 / 22.0   # ring length per vehicle of the Sugiyama ring [m]
+RING_WARMUP_S = 300.0         # rings are timed after this long, with their waves formed [s]
 # settings that change how numba's threads behave (OMP_WAIT_POLICY=passive, for one, stops idle
 # OpenMP workers spinning, which matters on a loaded machine)
 ENV_KEYS = ("NUMBA_NUM_THREADS", "NUMBA_THREADING_LAYER", "OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT",
@@ -135,6 +137,28 @@ def ring_config(vehicles, lanes=1, steps=1, seed=0, noise=None):
     if noise is not None:
         ov["idm.noise"] = float(noise)
     return scenarios.get("ring", ov)
+
+
+@functools.lru_cache(maxsize=8)
+def ring_start(vehicles, lanes=1, warmup_s=RING_WARMUP_S):
+    """make_state for `measure`: the ring of `vehicles` per lane after warmup_s, once its
+    stop-and-go waves have formed, copied for each config of the batch with the config's own
+    random stream. The ring is warmed up once (1 thread, untimed) and reused.
+
+    Timing from rest would flatter the step: a ring accelerating from rest has no stopped
+    vehicles, whose creep-or-stay on the sign of their noise no branch predictor can guess."""
+    from microsim.config import apply_overrides
+    from microsim.simulate import reseed, warm_states
+    from microsim.snapshot import concat
+
+    cfg = apply_overrides(ring_config(vehicles, lanes), {"sim.warmup": float(warmup_s)})
+    warm, _, _ = warm_states([cfg], use_cache=False, threads=1)
+
+    def make(configs):
+        st = concat([warm] * len(configs))
+        reseed(st, [c.sim.seed + 1 for c in configs])  # not the warm-up's own stream
+        return st
+    return make
 
 
 def highway_config(vehicles, lanes=5, steps=1, seed=0, preset="i210", lane_change=None):
@@ -326,7 +350,7 @@ def header_line(m):
 
 
 __all__ = ["Budget", "DEFAULT_OUT", "measure", "public", "machine_info", "set_threads", "thread_counts",
-           "ring_config", "highway_config", "filled_highway_state", "copy_state", "state_bytes",
+           "ring_config", "ring_start", "highway_config", "filled_highway_state", "copy_state", "state_bytes",
            "warm_up", "parser", "finish", "render", "fmt_rate", "header_line"]
 
 

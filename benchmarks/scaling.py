@@ -40,7 +40,7 @@ FULL = dict(
     batches=(1, 2, 4, 8, 16, 32, 64, 128, 256),
     thread_workloads=(("ring", 1_000, 1, 8), ("ring", 100_000, 1, 2), ("highway", 20_000, 5, 2)),
     phase_vehicles=100_000, phase_lanes=5, phase_steps=40,
-    budget=Budget(max_work=2e8, min_steps=300, target_s=1.0, repeats=3),
+    budget=Budget(max_work=2e8, min_steps=300, target_s=1.0, repeats=3), ring_warmup_s=common.RING_WARMUP_S,
 )
 QUICK = dict(
     ring_vehicles=(10, 100, 1_000), highway_vehicles=(200, 2_000),
@@ -49,7 +49,7 @@ QUICK = dict(
     batches=(1, 4, 16),
     thread_workloads=(("ring", 200, 1, 4),),
     phase_vehicles=2_000, phase_lanes=5, phase_steps=5,
-    budget=Budget(max_work=2e6, min_steps=50, target_s=0.03, repeats=1, pilot_updates=2e4),
+    budget=Budget(max_work=2e6, min_steps=50, target_s=0.03, repeats=1, pilot_updates=2e4), ring_warmup_s=20.0,
 )
 PHASES = ("accelerations (with noise)", "lane_changes", "integrate", "exits", "inflow")
 
@@ -66,14 +66,16 @@ def highway_batch(n, lanes, B=1):
                           for s in range(B)]
 
 
-def run_workload(kind, n, lanes, B, t, budget):
-    """One measurement; None if the budget skips it; {"skipped": reason} if the config is out of range."""
+def run_workload(kind, n, lanes, B, t, budget, ring_warmup_s):
+    """One measurement, rings timed after ring_warmup_s (common.ring_start); None if the budget
+    skips it; {"skipped": reason} if the config is out of range."""
     try:
         (ring_batch(n, lanes, B) if kind == "ring" else highway_batch(n, lanes, B))(1)
     except ConfigError as e:
         return {"skipped": str(e)}
     if kind == "ring":
-        r = common.measure(ring_batch(n, lanes, B), n * lanes * B, t, budget)
+        r = common.measure(ring_batch(n, lanes, B), n * lanes * B, t, budget,
+                           make_state=common.ring_start(n, lanes, ring_warmup_s))
     else:
         r = common.measure(highway_batch(n, lanes, B), n * B, t, budget, make_state=common.filled_highway_state)
     if r is None:
@@ -91,7 +93,7 @@ def by_vehicles(plan, budget, log):
     for kind, lanes, sizes in (("ring", 1, plan["ring_vehicles"]), ("highway", 1, plan["highway_vehicles"]),
                                ("highway", 5, plan["highway_vehicles"])):
         for n in sizes:
-            r = run_workload(kind, n, lanes, 1, 1, budget)
+            r = run_workload(kind, n, lanes, 1, 1, budget, plan["ring_warmup_s"])
             if r is None or "skipped" in r:
                 why = r["skipped"] if r else "over the work budget"
                 skipped.append({"kind": kind, "lanes": lanes, "vehicles": n, "reason": why})
@@ -108,7 +110,7 @@ def by_lanes(plan, budget, log):
     rows = []
     total = plan["ring_lane_total"]
     for L in plan["lanes"]:
-        r = run_workload("ring", total // L, L, 1, 1, budget)
+        r = run_workload("ring", total // L, L, 1, 1, budget, plan["ring_warmup_s"])
         r["series"] = f"ring, {total} vehicles"
         rows.append(r)
         log(f"(b) ring {L} lanes: {fmt_rate(r['vups'])} M/s")
@@ -135,7 +137,7 @@ def by_batch(plan, threads, budget, log):
     rows = []
     for B in plan["batches"]:
         for t in threads:
-            r = run_workload("ring", 22, 1, B, t, budget)
+            r = run_workload("ring", 22, 1, B, t, budget, plan["ring_warmup_s"])
             if r is None or "skipped" in r:
                 continue
             rows.append(r)
@@ -147,7 +149,7 @@ def by_threads(plan, threads, budget, log):
     rows = []
     for kind, n, lanes, B in plan["thread_workloads"]:
         for t in threads:
-            r = run_workload(kind, n, lanes, B, t, budget)
+            r = run_workload(kind, n, lanes, B, t, budget, plan["ring_warmup_s"])
             if r is None or "skipped" in r:
                 continue
             rows.append(r)

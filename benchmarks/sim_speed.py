@@ -30,7 +30,8 @@ FULL = dict(vehicles=(22, 1_000, 100_000), batches=(1, 2, 4, 8, 16, 32, 64),
             i210=dict(), i210_batches=(1, 27), warmup_threads=2)
 QUICK = dict(vehicles=(22, 200), batches=(1, 4),
              budget=Budget(max_work=2e6, min_steps=50, target_s=0.05, repeats=1, pilot_updates=2e4),
-             i210={"sim.warmup": 20.0, "sim.horizon": 8.0}, i210_batches=(1, 27), warmup_threads=2)
+             i210={"sim.warmup": 20.0, "sim.horizon": 8.0}, i210_batches=(1, 27), warmup_threads=2,
+             ring_warmup_s=20.0)
 
 
 def ring_rows(plan, threads, budget, log):
@@ -45,7 +46,8 @@ def ring_rows(plan, threads, budget, log):
                 continue
             for t in threads:
                 make = lambda steps, n=n, B=B: [common.ring_config(n, steps=steps, seed=s) for s in range(B)]
-                r = common.measure(make, per_step, t, budget)
+                r = common.measure(make, per_step, t, budget,
+                                   make_state=common.ring_start(n, warmup_s=plan["ring_warmup_s"]))
                 r.update(vehicles=n, ring_length_m=n * common.RING_SPACING, noise=r["result"].configs[0].idm.noise)
                 rows.append(common.public(r))
                 log(f"ring {n:>7} x B={B:<3} t={t}: {r['steps']:>8} steps  {fmt_rate(r['vups'])} M/s")

@@ -201,27 +201,30 @@ def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data, rs):
+def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, rs):
+    """Advance scenario b by n_steps. The step loop is in here, not around a call per step: the
+    call would pass every array of the state and the buffers each step (about 0.5 us)."""
     p = read(P, b)
-    s = st.step[b]
     w = int(p.WARMUP_STEPS)
-    if s == w and av_mode(p):
-        place_avs(p, b, st, n_lanes, rs)
-    if rec.every > 0 and s >= w and (s - w) % rec.every == 0:
-        f = (s - w) // rec.every
-        if f < rec.x.shape[1]:
-            record_frame(p, b, st, f, rec.x, rec.v, rec.lane, rec.av)
-    if p.LC_ON > 0.0:
-        sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, True, False)
-        lane_changes(p, b, st, wk, n_lanes, rs)
-        sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, False, True)
-    else:
-        sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, True, True)
-    if p.RING == 0.0:
-        eval_window = s >= w
-        exits(p, b, st, n_lanes, eval_window)
-        inflow(p, b, st, n_lanes, (s + 1) * p.DT, eval_window, rs)
-    st.step[b] = s + 1
+    for _ in range(n_steps):
+        s = st.step[b]
+        if s == w and av_mode(p):
+            place_avs(p, b, st, n_lanes, rs)
+        if rec.every > 0 and s >= w and (s - w) % rec.every == 0:
+            f = (s - w) // rec.every
+            if f < rec.x.shape[1]:
+                record_frame(p, b, st, f, rec.x, rec.v, rec.lane, rec.av)
+        if p.LC_ON > 0.0:
+            sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, True, False)
+            lane_changes(p, b, st, wk, n_lanes, rs)
+            sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, False, True)
+        else:
+            sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, True, True)
+        if p.RING == 0.0:
+            eval_window = s >= w
+            exits(p, b, st, n_lanes, eval_window)
+            inflow(p, b, st, n_lanes, (s + 1) * p.DT, eval_window, rs)
+        st.step[b] = s + 1
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -241,6 +244,5 @@ def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec, pol, data):
         # and two threads drawing from neighbouring scenarios would fight over them
         rs = wk.rng_pad[b, RNG_PAD:RNG_PAD + 4]
         _copy_words(st.rng[b], rs)
-        for _ in range(n_steps):
-            step_scenario(P, b, st, wk, n_lanes, energy_models, coeffs, rec, pol, data, rs)
+        run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, rs)
         _copy_words(rs, st.rng[b])
