@@ -27,7 +27,7 @@ from microsim.simulate import warm_states
 
 FULL = dict(vehicles=(22, 1_000, 100_000), batches=(1, 2, 4, 8, 16, 32, 64),
             budget=Budget(max_work=2e8, min_steps=300, target_s=1.5, repeats=3),
-            i210=dict(), i210_batches=(1, 27), warmup_threads=2)
+            i210=dict(), i210_batches=(1, 27), warmup_threads=2, ring_warmup_s=common.RING_WARMUP_S)
 QUICK = dict(vehicles=(22, 200), batches=(1, 4),
              budget=Budget(max_work=2e6, min_steps=50, target_s=0.05, repeats=1, pilot_updates=2e4),
              i210={"sim.warmup": 20.0, "sim.horizon": 8.0}, i210_batches=(1, 27), warmup_threads=2,

@@ -87,7 +87,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
             xo_l, vo_l = x[last] + p.LENGTH, v[last]
         xn_l, vn_l = xo_l, vo_l
         for k in range(n):
-            i = order[l, k]
+            i = np.uint32(order[l, k])  # unsigned: no wraparound code for negative indices on each access
             xi, vi = x[i], v[i]
             has = k > 0 or ring
             if do_accel:
