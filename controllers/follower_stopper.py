@@ -1,8 +1,7 @@
 """Follower Stopper (Stern et al. 2018) with the paper's gap recovery, REFERENCE.md section 5."""
 from dataclasses import dataclass
 
-import numba as nb
-
+from controllers.kernel import kernel
 from controllers.validation import ConfigError, check_range
 
 NO_LEADER_GAP = 100.0  # [m] gap the authors use when there is no leader (with v_lead = v)
@@ -31,7 +30,7 @@ class FollowerStopperParams:
         check_range("av.fs.c", self.c, 0.0, 1.0)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def fs_command_speed(gap, v, v_lead, u, c, dx10, dx20, dx30, d1, d2, d3):
     """Stern's v_cmd with the third band v_bar + (U - v_bar)*(h - dx2)/(dx3 - dx2) and U + c*(h - dx3)^2 beyond [m/s]."""
     dv_minus = min(v_lead - v, 0.0)
@@ -50,7 +49,7 @@ def fs_command_speed(gap, v, v_lead, u, c, dx10, dx20, dx30, d1, d2, d3):
     return u + c * e * e
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def track_speed(v_cmd, v, dt, a_max):
     """Lower-level control a = clip((v_cmd - v)/dt, -a_max, a_max) [m/s^2]."""
     return min(max((v_cmd - v) / dt, -a_max), a_max)

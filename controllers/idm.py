@@ -2,8 +2,7 @@
 from dataclasses import dataclass
 import math
 
-import numba as nb
-
+from controllers.kernel import kernel
 from controllers.validation import check_range
 
 GAP_FLOOR = 0.01  # [m] smallest gap the IDM formula sees; keeps (s*/s)^2 finite at contact
@@ -29,13 +28,13 @@ class IDMParams:
         check_range("idm.noise", self.noise, 0.0, 5.0)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def desired_gap(v, v_lead, T, a, b, s0):
     """s* = s0 + max(0, v*T + v*(v - v_lead) / (2*sqrt(a*b))) [m]."""
     return s0 + max(0.0, v * T + v * (v - v_lead) / (2.0 * math.sqrt(a * b)))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def free_term(v, v0, delta):
     """(v/v0)^delta, with the common delta = 4 done by two squarings (pow is the slow path)."""
     r = v / v0
@@ -45,20 +44,20 @@ def free_term(v, v0, delta):
     return r ** delta
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def idm_free_accel(v, v0, a, delta):
     """IDM with no leader ahead: a*[1 - (v/v0)^delta] [m/s^2]."""
     return a * (1.0 - free_term(v, v0, delta))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def idm_interaction(v, v_lead, gap, T, a, b, s0):
     """The braking term a*(s*/s)^2 [m/s^2]; gap is bumper to bumper [m]."""
     ss = desired_gap(v, v_lead, T, a, b, s0) / max(gap, GAP_FLOOR)
     return a * ss * ss
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def idm_accel(v, v_lead, gap, v0, T, a, b, delta, s0):
     """a_idm = a*[1 - (v/v0)^delta - (s*/s)^2], evaluated as free term minus interaction term [m/s^2].
 

@@ -7,7 +7,7 @@ With history, the input is the current observation followed by the last N observ
 sampled every `every` steps (most recent first), zero-padded while the history is short:
 dimension 3 * (N + 1).
 """
-import numba as nb
+from controllers.kernel import kernel
 
 OBS_DIM = 3               # [-]
 SPEED_SCALE = 10.0        # [m/s]
@@ -21,7 +21,7 @@ def input_dim(history):
     return OBS_DIM * (history + 1)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def observe(v, has_leader, v_lead, gap):
     """The scaled local observation (v, v_lead, h)."""
     if not has_leader:
@@ -29,7 +29,7 @@ def observe(v, has_leader, v_lead, gap):
     return v / SPEED_SCALE, v_lead / SPEED_SCALE, min(gap, GAP_CAP) / GAP_CAP
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def build_input(out, o0, o1, o2, hist, n_pushed):
     """Write [current, past_1 .. past_N] into out; hist is the (N, 3) ring of pushed samples,
     n_pushed how many were ever pushed (sample k lives at row k % N)."""
@@ -44,7 +44,7 @@ def build_input(out, o0, o1, o2, hist, n_pushed):
             out[base], out[base + 1], out[base + 2] = 0.0, 0.0, 0.0
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def push(hist, n_pushed, o0, o1, o2):
     """Append one observation to the ring; returns the new push count."""
     n_hist = hist.shape[0]

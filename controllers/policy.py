@@ -8,9 +8,9 @@ Hidden layers use ReLU, the output is linear. Dropout is a training-time device 
 """
 from typing import NamedTuple
 
-import numba as nb
 import numpy as np
 
+from controllers.kernel import kernel
 from controllers.observations import input_dim
 from controllers.validation import ConfigError
 
@@ -74,7 +74,7 @@ def max_width(sizes):
     return int(np.max(sizes))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def forward(sizes, weights, biases, x, buf_a, buf_b):
     """MLP output for input x (sizes[0],), using two scratch buffers of at least max(sizes)."""
     n_layers = sizes.shape[0] - 1

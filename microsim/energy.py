@@ -5,8 +5,9 @@
 followed by a model-specific floor. Road grade is 0 on every road of this project, so the
 grade terms of the v2 fit (z0, z1) vanish and are listed for completeness only.
 """
-import numba as nb
 import numpy as np
+
+from controllers.kernel import kernel
 
 MODELS = ("rav4_2019_v1", "rav4_2019_v2", "midsize_sedan_v1")
 RAV4_V1, RAV4_V2, MIDSIZE_SEDAN_V1 = 0, 1, 2
@@ -44,7 +45,7 @@ def setup_arrays():
     return models, gal_per_g
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def fuel_rate_kernel(c, v, a):
     """Fuel rate [g/s] of one coefficient row c (array or coeff_tuple) at speed v [m/s] and acceleration a [m/s^2]."""
     ap = max(a, 0.0)
@@ -55,7 +56,7 @@ def fuel_rate_kernel(c, v, a):
     return max(f, floor)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def coeff_tuple(coeffs, model):
     """One model's coefficient row as a tuple of scalars: a loop then keeps them in registers,
     where loads from an array would be repeated for every vehicle."""
@@ -63,7 +64,7 @@ def coeff_tuple(coeffs, model):
     return (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10])
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def fuel_rates(c1_human, c1_av, c2_human, c2_av, v, a, n, av_at, n_av, out):
     """out[m, k] = fuel rate [g/s] under model m = 0, 1 of the first n vehicle-steps of (v, a):
     humans under cm_human, and the n_av AVs, at positions av_at[:n_av], under cm_av
@@ -78,7 +79,7 @@ def fuel_rates(c1_human, c1_av, c2_human, c2_av, v, a, n, av_at, n_av, out):
         out[1, k] = fuel_rate_kernel(c2_av, v[k], a[k])
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def _fuel_rate_array(c, v, a, out):
     for i in range(v.size):
         out[i] = fuel_rate_kernel(c, v[i], a[i])

@@ -7,9 +7,9 @@ LLVM from hoisting anything and measured 8 times slower on the IDM evaluation.
 """
 from typing import NamedTuple
 
-import numba as nb
 import numpy as np
 
+from controllers.kernel import kernel
 from microsim.config import CONTROLLERS
 
 
@@ -68,7 +68,7 @@ INDEX = {n: i for i, n in enumerate(NAMES)}
 CTRL_IDM, CTRL_FS, CTRL_EXPERT, CTRL_POLICY = (CONTROLLERS.index(c) for c in ("idm", "fs", "expert", "policy"))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def read(P, b):
     """The Params of scenario b."""
     r = P[b]

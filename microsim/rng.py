@@ -13,6 +13,8 @@ import math
 import numba as nb
 import numpy as np
 
+from controllers.kernel import kernel
+
 _U64 = nb.uint64
 _R = 3.442619855899      # start of the ziggurat tail [-]
 _V = 9.91256303526217e-3  # area of each layer [-]
@@ -43,12 +45,12 @@ def _zig_tables():
 KN, WN, FN = _zig_tables()
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def _rotl(x, k):
     return (x << _U64(k)) | (x >> _U64(64 - k))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def splitmix64(x):
     """One step of splitmix64; returns (new_state, output)."""
     x = x + _U64(0x9E3779B97F4A7C15)
@@ -58,7 +60,7 @@ def splitmix64(x):
     return x, z ^ (z >> _U64(31))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def seed_state(row, seed):
     """Fill a 4-word xoshiro state from an integer seed via splitmix64."""
     x = _U64(seed)
@@ -67,7 +69,7 @@ def seed_state(row, seed):
         row[k] = z
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def next_u64_r(s0, s1, s2, s3):
     """xoshiro256** (Blackman, Vigna 2018) on a state held in four scalars: returns
     (64-bit output, s0', s1', s2', s3'). A loop that carries the state in locals keeps it in
@@ -83,36 +85,36 @@ def next_u64_r(s0, s1, s2, s3):
     return result, s0, s1, s2, s3
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def next_u64(s):
     """Next 64-bit output of state row s (4 uint64), stepped in place."""
     r, s[0], s[1], s[2], s[3] = next_u64_r(s[0], s[1], s[2], s[3])
     return r
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def _unit(u):
     return float(u >> _U64(11)) * (1.0 / 9007199254740992.0)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def _unit_open(u):
     return (float(u >> _U64(11)) + 0.5) * (1.0 / 9007199254740992.0)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def uniform(s):
     """Uniform double in [0, 1) with 53 random bits."""
     return _unit(next_u64(s))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def uniform_open(s):
     """Uniform double in (0, 1), safe for log."""
     return _unit_open(next_u64(s))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def normal_r(s0, s1, s2, s3):
     """Standard normal variate by the 128-layer ziggurat, on a state in four scalars:
     returns (z, s0', s1', s2', s3'). Only the fast path is here, so it inlines into the
@@ -127,7 +129,7 @@ def normal_r(s0, s1, s2, s3):
     return _normal_edge(u, s0, s1, s2, s3)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def _normal_edge(u, s0, s1, s2, s3):
     """The ziggurat from a draw u that missed the fast path: the tail, the wedge test, and
     new draws (checked against the fast path first) until one is accepted."""
@@ -153,14 +155,14 @@ def _normal_edge(u, s0, s1, s2, s3):
         u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def normal(s):
     """Standard normal variate of state row s (4 uint64), stepped in place."""
     z, s[0], s[1], s[2], s[3] = normal_r(s[0], s[1], s[2], s[3])
     return z
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def exponential(s, mean):
     """Exponential variate with the given mean."""
     return -mean * math.log(uniform_open(s))

@@ -300,3 +300,35 @@ def test_lane_change_never_forces_actual_new_follower_below_bsafe():
         a_f = max(idm_accel(v0[f], v0[i], x0[i] - p.vehicle.length - x0[f], p.idm.v0, p.idm.T, p.idm.a, p.idm.b,
                             p.idm.delta, p.idm.s0), p.vehicle.accel_min)
         assert a_f >= -p.lane_change.safe_decel, f"{n}'s new follower: {a_f:.2f} m/s^2"
+
+@pytest.mark.parametrize("preset,overrides", [
+    ("ring", {"av.controller": "fs", "av.penetration": 2 / 22, "sim.warmup": 30.0}),
+    ("highway-1lane", {"av.controller": "expert", "av.penetration": 0.1, "sim.warmup": 60.0, "sim.horizon": 60.0}),
+])
+def test_one_sweep_step_equals_the_two_sweeps_of_a_lane_change_step(preset, overrides):
+    """Without lane changes a step does the accelerations and the move in one pass over each
+    lane, carrying the leader's state; as two passes, the way a step with lane changes runs
+    them, every array and accumulator must come out the same, bit for bit (AVs included)."""
+    from controllers import policy
+    from microsim import scenarios
+    from microsim.energy import COEFFS, setup_arrays
+    from microsim.kernels.step import sweep
+    from microsim.params import read
+    from microsim.simulate import simulate
+    from microsim.state import make_work, no_data
+
+    cfg = scenarios.get(preset, overrides)
+    start = simulate(cfg, use_cache=False).state
+    assert start.is_av[0, start.active[0]].any()
+    models, p = setup_arrays()[0], read(pack(cfg)[None], 0)
+    one, two = (State(*(a.copy() for a in start)) for _ in range(2))
+    for _ in range(50):
+        for st, passes in ((one, [(True, True)]), (two, [(True, False), (False, True)])):
+            wk = make_work(1, st.x.shape[1])
+            for do_accel, do_move in passes:
+                sweep(p, 0, int(st.step[0]), st, wk, cfg.road.lanes, st.rng[0], policy.empty(), no_data(1), models,
+                      COEFFS, do_accel, do_move)
+            st.step[0] += 1
+    for name in State._fields:
+        assert_array_equal(getattr(one, name), getattr(two, name), err_msg=name)
+    assert one.acc[0, ACC.VEH_STEPS] > 0

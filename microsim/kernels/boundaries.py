@@ -1,6 +1,6 @@
 """Open-road boundaries: exits at the downstream end, inflow arrivals and insertion, AV placement."""
-import numba as nb
 
+from controllers.kernel import kernel
 from microsim import accumulators as ACC
 from microsim.kernels.lanes import drop_front
 from microsim.kernels.longitudinal import human_accel
@@ -10,12 +10,12 @@ from microsim.params import CTRL_IDM
 AV_CREDIT_EPS = 1e-9  # [-] so that n vehicles at share 1/n give exactly one AV despite rounding
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def av_mode(p):
     return int(p.CTRL) != CTRL_IDM and p.PEN > 0.0
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def place_avs(p, b, st, n_lanes, rs):
     """End of warm-up: in each lane, every (1/p)-th vehicle upstream of the slow segment becomes an AV,
     counted front to back from a random offset; the same per-lane credit then drives the inflow."""
@@ -34,7 +34,7 @@ def place_avs(p, b, st, n_lanes, rs):
         st.av_credit[b, l] = credit
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def exits(p, b, st, n_lanes, eval_window):
     """Vehicles past the downstream end leave; their slots return to the free stack."""
     for l in range(n_lanes):
@@ -54,7 +54,7 @@ def exits(p, b, st, n_lanes, eval_window):
                 st.acc[b, ACC.EXITS] += m
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def insertion_safe(p, b, st, l, v_in):
     """Entering at v_in is safe if the newcomer's IDM acceleration behind the lane's last vehicle
     is no harsher than the comfortable deceleration b."""
@@ -68,7 +68,7 @@ def insertion_safe(p, b, st, l, v_in):
     return human_accel(p, 0.0, v_in, True, st.v[b, tail], gap) >= -p.B
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def inflow(p, b, st, n_lanes, t_next, eval_window, rs):
     """Arrivals up to time t_next join per-lane queues; each lane inserts at most one vehicle per step."""
     rate = p.RATE

@@ -17,12 +17,13 @@ vehicle found overlapping its leader, cannot arise from this update and is count
 """
 import math
 
-import numba as nb
+from controllers.kernel import kernel
+
 
 HARD_STOP_RTOL = 1e-9  # [-] relative slack of the hard-stop test v^2 <= 2 bE G
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def ballistic(x, v, acc, dt):
     """(x', v') of one ballistic step; a vehicle whose speed would turn negative stops inside the step."""
     v_new = v + acc * dt
@@ -34,7 +35,7 @@ def ballistic(x, v, acc, dt):
     return (x_stop if stops else x_go), (0.0 if stops else v_new)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def safe_step(x, v, acc, dt, has_leader, x_lead_new, v_lead_new, length, b_emerg):
     """Ballistic step under the safety bound; returns (x', v', code): 0 free, 1 bounded,
     2 bounded by a stop harder than bE, 3 collision (the vehicle already overlapped its leader)."""

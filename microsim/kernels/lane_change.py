@@ -11,16 +11,16 @@ check saw and can never create an overlap.
 Inner functions take one scenario's rows (x, v, ... of shape (N,)) rather than the whole
 State, so that nothing but a few pointers crosses a call.
 """
-import numba as nb
 import numpy as np
 
+from controllers.kernel import kernel
 from microsim import accumulators as ACC
 from microsim.kernels.lanes import rebuild_lane
 from microsim.kernels.longitudinal import clip_accel, human_accel_parts
 from microsim.rng import uniform
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def mobil(p, a_c, a_new, d_of, left, has_nl, x_nl, v_nl, xi, vi, has_nf, x_nf, v_nf, free_nf, cap_nf):
     """MOBIL margin of one candidate change, from scalars only.
 
@@ -46,7 +46,7 @@ def mobil(p, a_c, a_new, d_of, left, has_nl, x_nl, v_nl, xi, vi, has_nf, x_nf, v
     return gain - thr
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def _advance(order_t, nt, x, j, xq):
     """Move insertion index j forward past every vehicle strictly ahead of xq (lanes are sorted)."""
     while j < nt and x[order_t[j]] > xq:
@@ -54,7 +54,7 @@ def _advance(order_t, nt, x, j, xq):
     return j
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, prop_tl, prop_j, prop_nf, prop_a):
     """Generate phase: humans who reconsider this step propose their best safe, worthwhile change.
 
@@ -113,7 +113,7 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
     return n_prop
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def resolve(prop, prop_tl, prop_j, prop_nf, prop_a, n_prop):
     """Apply phase, part 1: accept proposals in priority order unless their gap (target lane,
     insertion index) is already taken, their changer is the new follower of an accepted change,
@@ -134,7 +134,7 @@ def resolve(prop, prop_tl, prop_j, prop_nf, prop_a, n_prop):
     return n_acc, n_prop - n_acc
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def lane_changes(p, b, st, wk, n_lanes, rs):
     """Generate proposals for humans who reconsider this step, then apply them without conflicts."""
     x, lane = st.x[b], st.lane[b]

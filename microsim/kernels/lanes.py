@@ -1,8 +1,8 @@
 """Per-lane ordered slot lists (front first) and their maintenance."""
-import numba as nb
+from controllers.kernel import kernel
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def insertion_index(order_l, n, x, xq):
     """Number of vehicles in a lane list strictly ahead of position xq (binary search)."""
     lo, hi = 0, n
@@ -15,7 +15,7 @@ def insertion_index(order_l, n, x, xq):
     return lo
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def drop_front(order_l, n, m):
     """Remove the first m entries of a lane list; returns the new count."""
     for k in range(n - m):
@@ -23,7 +23,7 @@ def drop_front(order_l, n, m):
     return n - m
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def rebuild_lane(order_l, n, lane_id, lane, x, inc, n_inc, tmp):
     """Keep the entries still in lane `lane_id`, merge the incoming ones (any order), return the count."""
     # incoming are few: insertion sort them front first

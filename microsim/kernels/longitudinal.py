@@ -1,15 +1,15 @@
 """Accelerations: IDM humans under the posted limits, and AV controllers by kind."""
 import math
 
-import numba as nb
 import numpy as np
 
 from controllers.follower_stopper import NO_LEADER_GAP, fs_command_speed, track_speed
 from controllers.idm import idm_free_accel, idm_interaction
+from controllers.kernel import kernel
 from microsim.params import CTRL_EXPERT, CTRL_FS
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def cap_accel(p, x, v):
     """Upper bound on acceleration from the posted limits: approaching the slow segment a driver
     never exceeds sqrt(u^2 + 2*b*d) at distance d before it, so it slows at about b rather than
@@ -21,25 +21,25 @@ def cap_accel(p, x, v):
     return np.inf
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def desired_speed(p, x):
     """IDM v0 under the local speed limit [m/s]."""
     lim = p.END_SPEED if x >= p.SLOW_START else p.SPEED_LIMIT
     return min(p.V0, lim)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def clip_accel(p, acc):
     return min(max(acc, p.A_MIN), p.A_MAX)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def free_accel(p, x, v):
     """IDM free-road term under the local speed limit [m/s^2]."""
     return idm_free_accel(v, desired_speed(p, x), p.A, p.DELTA)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def human_accel_parts(p, v, free, cap, has_leader, v_lead, gap):
     """Noise-free commanded human acceleration from a vehicle's free term and limit cap:
     IDM, posted limits, vehicle bounds [m/s^2]. MOBIL reuses the two parts for each candidate leader."""
@@ -49,13 +49,13 @@ def human_accel_parts(p, v, free, cap, has_leader, v_lead, gap):
     return clip_accel(p, min(acc, cap))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def human_accel(p, x, v, has_leader, v_lead, gap):
     """Noise-free commanded human acceleration at position x [m/s^2]."""
     return human_accel_parts(p, v, free_accel(p, x, v), cap_accel(p, x, v), has_leader, v_lead, gap)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def fs_accel(p, u, x, v, has_leader, v_lead, gap):
     """Follower Stopper with desired speed u through its lower-level control, posted limits and bounds [m/s^2]."""
     if not has_leader:
@@ -66,20 +66,20 @@ def fs_accel(p, u, x, v, has_leader, v_lead, gap):
     return bounded_av_accel(p, x, v, track_speed(v_cmd, v, p.DT, p.FS_AMAX))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def bounded_av_accel(p, x, v, acc):
     """An AV command through the lower-level bound a_max, the posted limits and the vehicle bounds [m/s^2]."""
     acc = min(max(acc, -p.FS_AMAX), p.FS_AMAX)
     return clip_accel(p, min(acc, cap_accel(p, x, v)))
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def expert_accel(p, x, v, has_leader, v_lead, gap):
     """The non-local expert: the Follower Stopper with U = the scenario's end speed [m/s^2]."""
     return fs_accel(p, p.END_SPEED, x, v, has_leader, v_lead, gap)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def av_accel(p, x, v, has_leader, v_lead, gap):
     """Commanded acceleration of a model-based AV inside the control range, by controller kind [m/s^2]."""
     kind = int(p.CTRL)

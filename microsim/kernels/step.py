@@ -10,6 +10,7 @@ human who might reconsider its lane, in the same order; then inflow (Poisson hea
 import numba as nb
 import numpy as np
 
+from controllers.kernel import KERNEL_OPTIONS, kernel
 from microsim import accumulators as ACC
 from microsim.energy import coeff_tuple, fuel_rates
 from microsim.kernels.boundaries import av_mode, exits, inflow, place_avs
@@ -24,13 +25,13 @@ from microsim.rng import normal_r, splitmix64
 from microsim.state import RNG_PAD
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def _in_control(p, x):
     """Inside the control range; a ring is one all round, so its unwrapped x needs no modulo."""
     return p.RING > 0.0 or (p.CTRL_START <= x < p.CTRL_END)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def keep_pair(p, s, i):
     """Deterministic keep decision for the (step, slot) pair, from a hash: no random stream is consumed,
     so recording data never changes the dynamics."""
@@ -39,7 +40,7 @@ def keep_pair(p, s, i):
     return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0) < p.KEEP
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_accel, do_move):
     """One pass over every lane, front to back, doing phase 2 (do_accel), phase 4 (do_move) or
     both in one go, which is how a step runs when no lane changes sit between them.
@@ -164,7 +165,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
             _add_evaluation(acc, dt, n_ctrl, ev_v, ev_a, ev_av_at, n_av, wk.eval_f[b], energy_models, coeffs)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def _add_evaluation(acc, dt, n, ev_v, ev_a, av_at, n_av, ev_f, energy_models, coeffs):
     """The speed, acceleration and fuel sums over this step's n evaluated vehicle-steps. The fuel
     rates are worked out in vectorised loops first; every sum then runs in the order of the
@@ -187,7 +188,7 @@ def _add_evaluation(acc, dt, n, ev_v, ev_a, av_at, n_av, ev_f, energy_models, co
     acc[ACC.FUEL_PAPER] += f_pap * dt
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
     ring = p.RING > 0.0
     for i in range(st.x.shape[1]):
@@ -200,7 +201,7 @@ def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
             rec_lane[b, f, i] = -1
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, rs):
     """Advance scenario b by n_steps. The step loop is in here, not around a call per step: the
     call would pass every array of the state and the buffers each step (about 0.5 us)."""
@@ -227,7 +228,7 @@ def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol
         st.step[b] = s + 1
 
 
-@nb.njit(cache=True, error_model="numpy")
+@kernel
 def _copy_words(src, dst):
     # an explicit loop in its own function: a slice assignment into st.rng written directly in
     # the prange body was silently dropped (numba 0.68 parfor lowering)
@@ -235,7 +236,7 @@ def _copy_words(src, dst):
         dst[q] = src[q]
 
 
-@nb.njit(parallel=True, cache=True, error_model="numpy")
+@nb.njit(parallel=True, **KERNEL_OPTIONS)
 def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec, pol, data):
     """Advance every scenario of the batch by n_steps; scenarios are independent, so prange is race-free."""
     n_lanes = st.order.shape[1]
