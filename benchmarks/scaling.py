@@ -160,10 +160,12 @@ def by_threads(plan, threads, budget, log):
 # ---- (e) phases ----------------------------------------------------------------------------
 
 class _Phases:
-    """The step kernel's phases, called one by one from Python, in step_scenario's order.
+    """The step kernel's phases, called one by one from Python, in run_scenario's order for a
+    road with lane changes (accelerations sweep, lane changes, move sweep; a road without them
+    does both sweeps in one pass, which is bit-identical).
 
     The buffers (Work, policy placeholder, data, record) come from the simulator's own _Runner,
-    so they match what run_batch receives; the phase calls mirror step_scenario and must follow
+    so they match what run_batch receives; the phase calls mirror run_scenario and must follow
     it when its phases change (`phase_loop_matches_kernel` in the output says whether they do)."""
 
     def __init__(self, cfgs, st):
