@@ -53,8 +53,9 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     free term, limit cap and noise, which MOBIL reuses).
 
     Phase 4: the safety bound and the ballistic update, and the online accumulators, summed in
-    locals and added to st.acc once; the evaluated vehicles' (v, a, AV) go to wk.eval_* and the
-    sums over them are taken afterwards (`_add_evaluation`).
+    locals and added to st.acc once; the evaluated vehicles' speeds and metric accelerations go
+    to wk.eval_v and eval_a (the AVs' positions among them to eval_av_at), and the sums over
+    them are taken afterwards (`_add_evaluation`).
 
     Each vehicle's leader is the one before it in the lane, so the loop carries the leader's
     state before and after its update instead of looking it up; on a ring the front vehicle
@@ -204,7 +205,8 @@ def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
 @kernel
 def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, rs):
     """Advance scenario b by n_steps. The step loop is in here, not around a call per step: the
-    call would pass every array of the state and the buffers each step (about 0.5 us)."""
+    call would pass every array of the state and the buffers each step (measured: about 0.3 us
+    a step, 47 -> 34 ns per update on a 22-vehicle ring)."""
     p = read(P, b)
     w = int(p.WARMUP_STEPS)
     for _ in range(n_steps):
