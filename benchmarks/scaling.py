@@ -51,7 +51,7 @@ QUICK = dict(
     phase_vehicles=2_000, phase_lanes=5, phase_steps=5,
     budget=Budget(max_work=2e6, min_steps=50, target_s=0.03, repeats=1, pilot_updates=2e4), ring_warmup_s=20.0,
 )
-PHASES = ("accelerations (with noise)", "lane_changes", "integrate", "exits", "inflow")
+PHASES = ("accelerations (with noise)", "lane_changes", "move (with the accumulators)", "exits", "inflow")
 
 
 # ---- workloads -----------------------------------------------------------------------------

@@ -177,8 +177,9 @@ class ScenarioConfig:
 
     def __post_init__(self):
         every = self.obs.every / self.sim.dt
-        if abs(every - round(every)) > 1e-9:
-            raise ConfigError(f"obs.every={self.obs.every:g} must be a whole number of sim.dt={self.sim.dt:g} s steps")
+        if abs(every - round(every)) > 1e-9 or round(every) < 1:
+            raise ConfigError(f"obs.every={self.obs.every:g} must be a whole number (at least 1) of "
+                              f"sim.dt={self.sim.dt:g} s steps")
         if self.road.kind == "ring":
             spacing = self.ring.length / self.ring.vehicles
             if spacing <= self.vehicle.length:

@@ -66,10 +66,10 @@ def coeff_tuple(coeffs, model):
 
 @kernel
 def fuel_rates(c1_human, c1_av, c2_human, c2_av, v, a, n, av_at, n_av, out):
-    """out[m, k] = fuel rate [g/s] under model m = 0, 1 of the first n vehicle-steps of (v, a):
-    humans under cm_human, and the n_av AVs, at positions av_at[:n_av], under cm_av
-    (coeff_tuples). The humans' loop has no reduction and no choice of coefficients in it, so
-    LLVM vectorises it; the AVs are then redone."""
+    """out[0, k] and out[1, k] = fuel rates [g/s] of the first n vehicle-steps of (v, a) under the
+    two fuel set-ups: humans under c1_human and c2_human, and the n_av AVs, at positions
+    av_at[:n_av], under c1_av and c2_av (coeff_tuples). The humans' loop has no reduction and no
+    choice of coefficients in it, so LLVM vectorises it; the AVs are then redone."""
     for k in range(n):
         out[0, k] = fuel_rate_kernel(c1_human, v[k], a[k])
         out[1, k] = fuel_rate_kernel(c2_human, v[k], a[k])

@@ -270,3 +270,10 @@ def test_bool_rejected_for_int_field(i210):
 def test_bool_rejected_for_float_field(i210):
     with pytest.raises(ConfigError, match="idm.a"):
         apply_overrides(i210, {"idm.a": True})
+
+
+@pytest.mark.parametrize("every", ["0.15", "1e-12"])
+def test_history_interval_must_be_a_whole_number_of_steps(i210, every):
+    # 1e-12 s is within rounding of 0 steps, which would make the kernel's push test divide by zero
+    with pytest.raises(ConfigError, match=rf"obs\.every={every}.*whole number \(at least 1\)"):
+        apply_overrides(i210, {"obs.every": every})

@@ -301,6 +301,7 @@ def test_lane_change_never_forces_actual_new_follower_below_bsafe():
                             p.idm.delta, p.idm.s0), p.vehicle.accel_min)
         assert a_f >= -p.lane_change.safe_decel, f"{n}'s new follower: {a_f:.2f} m/s^2"
 
+
 @pytest.mark.parametrize("preset,overrides", [
     ("ring", {"av.controller": "fs", "av.penetration": 2 / 22, "sim.warmup": 30.0}),
     ("highway-1lane", {"av.controller": "expert", "av.penetration": 0.1, "sim.warmup": 60.0, "sim.horizon": 60.0}),

@@ -78,7 +78,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     n_data = data.n[b]
     r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]  # the stream, in registers for the loop
     n_upd, n_safe, n_hard, n_coll = 0, 0, 0, 0
-    n_ctrl, n_av, s_d, s_dv = 0, 0, 0.0, 0.0
+    n_ctrl, n_av, s_d, s_ar = 0, 0, 0.0, 0.0
     for l in range(n_lanes):
         n = count[l]
         n_upd += n
@@ -147,7 +147,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                         n_av += 1
                     n_ctrl += 1
                     s_d += x_new - xi
-                    s_dv += abs(v_new - vi)  # divided by dt once, below
+                    s_ar += abs((v_new - vi) / dt)
                 x[i], v[i], a_out[i] = x_new, v_new, a_metric
                 xn_l, vn_l = x_new, v_new
             xo_l, vo_l = xi, vi
@@ -162,7 +162,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
             acc[ACC.VEH_STEPS] += n_ctrl
             acc[ACC.AV_STEPS] += n_av
             acc[ACC.DIST] += s_d
-            acc[ACC.SUM_ABS_A_REAL] += s_dv / dt
+            acc[ACC.SUM_ABS_A_REAL] += s_ar
             _add_evaluation(acc, dt, n_ctrl, ev_v, ev_a, ev_av_at, n_av, wk.eval_f[b], energy_models, coeffs)
 
 
