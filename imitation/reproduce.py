@@ -33,13 +33,17 @@ VARIANTS = {  # name: (history N, gap-recovery c)
     "imitated_no_gap_recovery": (5, 0.0),
 }
 METHODS = ("baseline", "expert") + tuple(VARIANTS)
-KEYS = ("mpg", "mpg_paper_code", "accel_abs_mean", "outflow_vph_per_lane", "mean_speed", "speed_std")
+KEYS = ("mpg", "mpg_paper_code", "mpg_segments", "mpg_segments_paper_code", "accel_abs_mean", "accel_abs_mean_paper",
+        "outflow_vph_per_lane", "mean_speed", "speed_std", "approach_speed")
+EVAL_HORIZON = 1200.0  # [s] the authors' evaluation scripts: 3000 steps after the warm-up (DAgger rollouts: 600 s)
+# the paper's metric definitions, which its numbers are compared against (docs/model.md section 7)
+PAPER_DEFINITION = {"mpg": ("mpg_segments", "mpg_segments_paper_code"), "accel_abs_mean": ("accel_abs_mean_paper",)}
 PENETRATIONS = (0.025, 0.05, 0.075, 0.1)
 HUMAN_A = (0.9, 1.1, 1.3, 1.5, 1.7)             # IDM a of the humans [m/s^2]; the paper's is 1.3
 LC_FREQUENCY = (0.25, 0.5, 1.0, 2.0, 4.0)       # lane reconsiderations per second; ours is 1.0
 ROBUST_METHODS = ("baseline", "expert", "imitated_current", "imitated_history")
 
-PAPER = {  # REFERENCE.md section 7, grid averages
+PAPER = {  # docs/model.md section 7, grid averages
     ("baseline", "mpg"): 29.6, ("expert", "mpg"): 34.5, ("imitated_history", "mpg"): 34.4,
     ("baseline", "accel_abs_mean"): 0.604, ("expert", "accel_abs_mean"): 0.242,
     ("imitated_history", "accel_abs_mean"): 0.240, ("imitated_current", "accel_abs_mean"): 0.278,
@@ -53,14 +57,14 @@ class Plan:
     workers: int = 2                 # DAgger runs trained side by side, one core each
     threads: int = 2                 # numba threads for the evaluations
     train_overrides: tuple = ()      # (key, value) pairs applied to every TrainConfig
-    eval_overrides: tuple = ()       # (key, value) pairs applied to every evaluation scenario
+    eval_overrides: tuple = (("sim.horizon", EVAL_HORIZON),)  # applied to every evaluation scenario
 
     @classmethod
     def quick(cls):
         short = (("scenario.sim.warmup", 300.0), ("scenario.sim.horizon", 60.0))
         return cls(seeds=2, train_overrides=short + (
             ("dagger.initial_rollouts", 2), ("dagger.epochs", 2), ("dagger.rollouts_per_epoch", 2),
-            ("dagger.steps_per_epoch", 50)), eval_overrides=(("sim.warmup", 300.0), ("sim.horizon", 60.0)))
+            ("dagger.steps_per_epoch", 50)), eval_overrides=(("sim.warmup", 300.0), ("sim.horizon", 120.0)))
 
 
 def _scenario(plan):
@@ -226,10 +230,16 @@ class Study:
     # ---- 5. diagnostics: what drives the differences from the paper -------------------------
 
     def diagnostics(self):
-        """Baseline and expert over the grid without lane changes, and without human noise."""
+        """Baseline and expert over the grid with one thing changed: no lane changes; no human noise;
+        SUMO's native limit semantics (`desired`) instead of the paper's hard cap; the approach rule
+        on; the 600 s window of the DAgger rollouts instead of the evaluations' 1200 s."""
         out = {}
+        short = min(600.0, self.base.sim.horizon / 2)
         for name, change in (("no_lane_changes", lambda c: replace(c, lane_change=replace(c.lane_change, enabled=False))),
-                             ("no_noise", lambda c: replace(c, idm=replace(c.idm, noise=0.0)))):
+                             ("no_noise", lambda c: replace(c, idm=replace(c.idm, noise=0.0))),
+                             ("desired", lambda c: replace(c, road=replace(c.road, limit_model="desired"))),
+                             ("approach", lambda c: replace(c, road=replace(c.road, approach=True))),
+                             ("window_600", lambda c: replace(c, sim=replace(c.sim, horizon=short)))):
             for method in ("baseline", "expert"):
                 cfg = change(self.method_configs(self.base, method)[0][1])
                 out[f"{method}_{name}"] = grid_average(simulate(scenarios.grid(cfg), threads=self.plan.threads).metrics)
@@ -245,7 +255,10 @@ class Study:
             src = self.out / "ablation" / f"timespace_{method}.png"
             if src.exists():
                 (fig / f"fig1_timespace_{method}.png").write_bytes(src.read_bytes())
-        for key, label, cmap, f in (("mpg", "mpg", "RdYlGn", ".1f"), ("accel_abs_mean", "|accel| [m/s^2]", "RdYlGn_r", ".2f"),
+        for key, label, cmap, f in (("mpg", "mpg", "RdYlGn", ".1f"),
+                                    ("mpg_segments", "mpg (paper's def.)", "RdYlGn", ".1f"),
+                                    ("accel_abs_mean", "|accel| [m/s^2]", "RdYlGn_r", ".2f"),
+                                    ("accel_abs_mean_paper", "|accel| (paper's def.) [m/s^2]", "RdYlGn_r", ".2f"),
                                     ("outflow_vph_per_lane", "outflow [veh/h/lane]", "cividis", ".0f")):
             vals = {m: np.mean([_grid_values(s["cells"], key) for s in grid[m]], axis=0) for m in METHODS}
             allv = np.concatenate([v.ravel() for v in vals.values()])
@@ -402,105 +415,172 @@ def _holds(ours, paper, tol):
     return abs(ours - paper) <= tol * abs(paper)
 
 
+def _pm(r, k, digits):
+    return f"{r[k]:.{digits}f} ± {r[k + '_seed_std']:.{digits}f}"
+
+
 def report(s, plan):
-    """REPRODUCTION.md: the paper's number, ours for both energy set-ups, and whether it holds."""
+    """REPRODUCTION.md: the paper's numbers against ours, by the paper's metric definitions and by ours."""
     M = s["methods"]
     lines = ["# Reproduction of \"Learning energy-efficient driving behaviors by imitating experts\"", "",
              f"Generated by `imitation reproduce` with {plan.seeds} seed(s) per imitated method"
              + (" (QUICK: a tiny smoke-test version; numbers are not meaningful)" if plan.train_overrides else "")
-             + f". Wall time {s['timings_s'].get('total', float('nan')):.0f} s. Energy set-ups: `rav4` (RAV4 2019 v2 "
-             "for every vehicle) and `paper-code` (midsize sedan v1 humans, RAV4 v1 AVs, factor 1.119). "
-             "Grid averages over the 27 (inflow, end speed) cells; ± is the spread (std) over seeds.", "",
-             "## Grid averages (paper Figure 4)", ""]
-    header = ["method", "mpg (rav4)", "mpg (paper-code)", "mean abs accel [m/s^2]", "outflow [veh/h/lane]"]
-    rows = []
-    for m in METHODS:
-        r = M[m]
-        rows.append([m, f"{r['mpg']:.2f} ± {r['mpg_seed_std']:.2f}", f"{r['mpg_paper_code']:.2f} ± {r['mpg_paper_code_seed_std']:.2f}",
-                     f"{r['accel_abs_mean']:.3f} ± {r['accel_abs_mean_seed_std']:.3f}",
-                     f"{r['outflow_vph_per_lane']:.0f} ± {r['outflow_vph_per_lane_seed_std']:.0f}"])
-    lines += _md_table(header, rows) + ["", "## Claim by claim", ""]
-    b = M["baseline"]
-    claims = []
-    for (m, k), paper in PAPER.items():
-        ours, ours_pc = M[m][k], M[m]["mpg_paper_code"] if k == "mpg" else M[m][k]
-        ok = _holds(ours, paper, 0.10) or (k == "mpg" and _holds(ours_pc, paper, 0.10))
-        claims.append([f"{m} {k}", f"{paper:g}", f"{ours:.3f}", f"{ours_pc:.3f}" if k == "mpg" else "same",
-                       "holds (within 10 %)" if ok else "differs"])
-    for m, paper_gain in (("expert", 16.6), ("imitated_history", 16.2)):
-        g = relative_change(M[m]["mpg"], b["mpg"])
-        g_pc = relative_change(M[m]["mpg_paper_code"], b["mpg_paper_code"])
-        claims.append([f"{m} mpg gain vs baseline [%]", f"{paper_gain:+.1f}", f"{g:+.1f}", f"{g_pc:+.1f}",
-                       "holds (same sign, within a factor 2)" if g > 0 and 0.5 < g / paper_gain < 2 else "differs"])
-    for m in ("expert", "imitated_history"):
-        d = relative_change(M[m]["outflow_vph_per_lane"], b["outflow_vph_per_lane"])
-        claims.append([f"{m} throughput vs baseline [%]", "about -2", f"{d:+.1f}", "same",
-                       "holds (a small loss, under 5 %)" if -5.0 <= d <= 0.5 else "differs"])
-    hist, cur = M["imitated_history"], M["imitated_current"]
-    spread = max(hist["accel_abs_mean_seed_std"], cur["accel_abs_mean_seed_std"])
-    margin = cur["accel_abs_mean"] - hist["accel_abs_mean"]
-    claims.append(["history beats current step only (mean abs accel)", "0.240 < 0.278",
-                   f"{hist['accel_abs_mean']:.3f} ± {hist['accel_abs_mean_seed_std']:.3f} vs "
-                   f"{cur['accel_abs_mean']:.3f} ± {cur['accel_abs_mean_seed_std']:.3f}", "",
-                   "holds" if margin > spread else
-                   ("differs: no difference beyond the seed spread" if margin > -spread else "differs: reversed")])
+             + f". Wall time {s['timings_s'].get('total', float('nan')):.0f} s. Evaluations run "
+             f"{dict(plan.eval_overrides).get('sim.horizon', EVAL_HORIZON):g} s after the warm-up (the authors' "
+             "evaluation scripts: 3000 steps); DAgger rollouts 600 s. The slow segment acts as in the paper's system "
+             "(`road.limit_model=cap`: IDM keeps v0 = 30 m/s, the limit caps the acceleration after the noise; "
+             "docs/model.md section 4). Energy set-ups: `rav4` (RAV4 2019 v2 for every vehicle) and `paper-code` "
+             "(midsize sedan v1 humans, RAV4 v1 AVs, factor 1.119, as the authors' code). Grid averages over the 27 "
+             "(inflow, end speed) cells; ± is the spread (std) over seeds.", "",
+             "## Grid averages (paper Figure 4)", "",
+             "The paper's definitions (docs/model.md section 7): mpg is the mean of per-vehicle 50 m segment values "
+             "below 100 from the second half of the window; |accel| is the per-step mean over vehicles of the raw "
+             "command (before noise and failsafes), averaged over steps. Ours: mpg is the fleet's miles over its "
+             "gallons; |accel| is the commanded, noise-free acceleration after limits, bounds and the safety bound, "
+             "pooled over vehicle-steps.", ""]
+    header = ["method", "mpg, paper's def. (rav4 / paper-code)", "mpg, ours (rav4 / paper-code)",
+              "abs accel, paper's def. [m/s^2]", "abs accel, ours", "outflow [veh/h/lane]"]
+    rows = [[m, f"{_pm(M[m], 'mpg_segments', 2)} / {_pm(M[m], 'mpg_segments_paper_code', 2)}",
+             f"{_pm(M[m], 'mpg', 2)} / {_pm(M[m], 'mpg_paper_code', 2)}", _pm(M[m], "accel_abs_mean_paper", 3),
+             _pm(M[m], "accel_abs_mean", 3), _pm(M[m], "outflow_vph_per_lane", 0)] for m in METHODS]
+    lines += _md_table(header, rows)
+    lines += ["", "How far apart the two definitions are (grid averages, the paper's against ours): "
+              + "; ".join(f"{m}: mpg {relative_change(M[m]['mpg_segments'], M[m]['mpg']):+.1f} % (rav4), "
+                          f"|accel| {relative_change(M[m]['accel_abs_mean_paper'], M[m]['accel_abs_mean']):+.1f} %"
+                          for m in METHODS) + ". "
+              "The claims below compare the paper's numbers with ours under the paper's definitions, since those are "
+              "the numbers its code produced. The network ratio stays our own headline for new studies: it is the fleet's "
+              "fuel economy (total miles over total gallons), where a mean of per-segment ratios weighs a coasting "
+              "segment like a braking one and depends on the arbitrary 50 m length and the 100 mpg cut-off.",
+              "", "## Claim by claim", ""]
+    lines += _md_table(["claim", "paper", "ours, paper's definition", "ours, our definition", "verdict"], claims(s))
     ab = s["ablation"]
-    ng, fa = ab.get("imitated_no_gap_recovery", {}), ab.get("imitated_history", {})
-    if ng.get("av_gap_mean_m") is not None and fa.get("av_gap_mean_m") is not None:
-        claims.append(["no gap recovery forms large gaps (mean AV gap [m], share > 50 m)", "qualitative (Figure 5a)",
-                       f"{ng['av_gap_mean_m']:.1f} ({100 * ng['av_gap_share_over_50m']:.1f} %) vs "
-                       f"{fa['av_gap_mean_m']:.1f} ({100 * fa['av_gap_share_over_50m']:.1f} %)", "",
-                       "holds" if (ng["av_gap_mean_m"] > 1.5 * fa["av_gap_mean_m"]
-                                   or ng["av_gap_share_over_50m"] > fa["av_gap_share_over_50m"] + 0.05)
-                       else "differs: no large gaps form without gap recovery"])
-    pen = s["robustness"]["penetration"]
-    wins = [relative_change(r["mpg"], bb["mpg"]) > 0 for r, bb in zip(pen["imitated_history"], pen["baseline"])]
-    claims.append(["imitated beats baseline at 2.5-10 % penetration (cells won)", "all", f"{sum(wins)}/{len(wins)}", "",
-                   "holds" if all(wins) else "differs"])
-    for name in ("human_a", "lane_change_frequency"):
-        tab = s["robustness"][name]
-        w = [r["mpg"] > bb["mpg"] for r, bb in zip(tab["imitated_history"], tab["baseline"])]
-        claims.append([f"imitated beats baseline across {name} (values won)", "all", f"{sum(w)}/{len(w)}", "",
-                       "holds" if all(w) else "differs"])
-    lines += _md_table(["claim", "paper", "ours (rav4)", "ours (paper-code)", "verdict"], claims)
     lines += ["", "## Ablation at 2100 veh/h/lane, 5 m/s (paper Figure 5)", ""]
-    lines += _md_table(["case", "mpg", "mean abs accel", "speed std", "mean AV gap [m]", "p90 AV gap [m]", "AV gaps > 50 m"],
-                       [[v["title"], f"{v['mpg']:.2f}", f"{v['accel_abs_mean']:.3f}", f"{v['speed_std']:.2f}",
+    lines += _md_table(["case", "mpg (paper's def.)", "mpg (ours)", "abs accel (paper's def.)", "speed std",
+                        "mean AV gap [m]", "p90 AV gap [m]", "AV gaps > 50 m"],
+                       [[v["title"], _f(v.get("mpg_segments"), "", 2), f"{v['mpg']:.2f}",
+                         _f(v.get("accel_abs_mean_paper"), "", 3), f"{v['speed_std']:.2f}",
                          _f(v.get("av_gap_mean_m")), _f(v.get("av_gap_p90_m")),
                          _f(100 * v["av_gap_share_over_50m"], "%") if v.get("av_gap_share_over_50m") is not None else "-"]
                         for v in ab.values()])
+    lines += ["", "## Diagnostics: one thing changed at a time (grid averages)", ""]
+    lines += _md_table(["variant", "baseline mpg (paper's def.)", "expert mpg (paper's def.)", "expert mpg gain",
+                        "baseline abs accel", "expert abs accel", "expert abs accel change", "baseline outflow",
+                        "expert outflow change"], diagnostic_rows(s))
     lines += ["", "## Why our numbers differ where they do", "", why(s), "",
               "## Figures", "", "`figures/fig1_timespace_*.png` (Figure 1), `figures/fig3_gap_recovery.png` (Figure 3), "
               "`figures/fig4_*.png` (Figure 4), `ablation/timespace_*.png` (Figure 5), `figures/fig6_*.png` (Figure 6).", ""]
     return "\n".join(lines)
 
 
+def claims(s):
+    """[claim, paper, ours (paper's definition), ours (our definition), verdict] rows."""
+    M, b = s["methods"], s["methods"]["baseline"]
+    rows = []
+    for (m, k), paper in PAPER.items():
+        theirs = [M[m][d] for d in PAPER_DEFINITION[k]]
+        ok = any(_holds(v, paper, 0.10) for v in theirs)
+        ours = M[m][k] if k != "mpg" else f"{M[m]['mpg']:.3f} / {M[m]['mpg_paper_code']:.3f}"
+        rows.append([f"{m} {k}", f"{paper:g}", " / ".join(f"{v:.3f}" for v in theirs),
+                     ours if isinstance(ours, str) else f"{ours:.3f}", "holds (within 10 %)" if ok else "differs"])
+    for m, paper_gain in (("expert", 16.6), ("imitated_history", 16.2)):
+        g = relative_change(M[m]["mpg_segments"], b["mpg_segments"])
+        g_pc = relative_change(M[m]["mpg_segments_paper_code"], b["mpg_segments_paper_code"])
+        g_ours = relative_change(M[m]["mpg"], b["mpg"])
+        ok = any(v > 0 and 0.5 < v / paper_gain < 2 for v in (g, g_pc))
+        rows.append([f"{m} mpg gain vs baseline [%]", f"{paper_gain:+.1f}", f"{g:+.1f} / {g_pc:+.1f}", f"{g_ours:+.1f}",
+                     "holds (same sign, within a factor 2)" if ok else "differs"])
+    for m, paper_drop in (("expert", -59.9), ("imitated_history", -60.3), ("imitated_current", -54.0)):
+        d = relative_change(M[m]["accel_abs_mean_paper"], b["accel_abs_mean_paper"])
+        rows.append([f"{m} abs accel vs baseline [%]", f"{paper_drop:+.1f}", f"{d:+.1f}",
+                     f"{relative_change(M[m]['accel_abs_mean'], b['accel_abs_mean']):+.1f}",
+                     "holds (within 10 points)" if abs(d - paper_drop) <= 10.0 else "differs"])
+    for m in ("expert", "imitated_history"):
+        d = relative_change(M[m]["outflow_vph_per_lane"], b["outflow_vph_per_lane"])
+        rows.append([f"{m} throughput vs baseline [%]", "about -2", f"{d:+.1f}", "same",
+                     "holds (a small loss, under 5 %)" if -5.0 <= d <= 0.5 else "differs"])
+    hist, cur = M["imitated_history"], M["imitated_current"]
+    k = "accel_abs_mean_paper"
+    spread = max(hist[k + "_seed_std"], cur[k + "_seed_std"])
+    margin = cur[k] - hist[k]
+    rows.append(["history beats current step only (abs accel)", "0.240 < 0.278",
+                 f"{_pm(hist, k, 3)} vs {_pm(cur, k, 3)}",
+                 f"{hist['accel_abs_mean']:.3f} vs {cur['accel_abs_mean']:.3f}",
+                 "holds" if margin > spread else
+                 ("differs: no difference beyond the seed spread" if margin > -spread else "differs: reversed")])
+    ab = s["ablation"]
+    ng, fa = ab.get("imitated_no_gap_recovery", {}), ab.get("imitated_history", {})
+    if ng.get("av_gap_mean_m") is not None and fa.get("av_gap_mean_m") is not None:
+        rows.append(["no gap recovery forms large gaps (mean AV gap [m], share > 50 m)", "qualitative (Figure 5a)",
+                     f"{ng['av_gap_mean_m']:.1f} ({100 * ng['av_gap_share_over_50m']:.1f} %) vs "
+                     f"{fa['av_gap_mean_m']:.1f} ({100 * fa['av_gap_share_over_50m']:.1f} %)", "same",
+                     "holds" if (ng["av_gap_mean_m"] > 1.5 * fa["av_gap_mean_m"]
+                                 or ng["av_gap_share_over_50m"] > fa["av_gap_share_over_50m"] + 0.05)
+                     else "differs: no large gaps form without gap recovery"])
+    rob = s["robustness"]
+    for name, label in (("penetration", "at 2.5-10 % penetration (cells won)"),
+                        ("human_a", "across the humans' a (values won)"),
+                        ("lane_change_frequency", "across lane-change frequency (values won)")):
+        tab = rob[name]
+        won = {d: [r[d] > bb[d] for r, bb in zip(tab["imitated_history"], tab["baseline"])]
+               for d in ("mpg_segments", "mpg")}
+        rows.append([f"imitated beats baseline {label}", "all", f"{sum(won['mpg_segments'])}/{len(won['mpg'])}",
+                     f"{sum(won['mpg'])}/{len(won['mpg'])}", "holds" if all(won["mpg_segments"]) else "differs"])
+    return rows
+
+
+DIAGNOSTICS = (("as evaluated (cap, 1200 s)", None), ("no lane changes", "no_lane_changes"),
+               ("no human noise", "no_noise"), ("SUMO's limit semantics (desired)", "desired"),
+               ("approach rule on", "approach"), ("600 s window", "window_600"))
+
+
+def diagnostic_rows(s):
+    M, D = s["methods"], s["diagnostics"]
+    rows = []
+    for title, key in DIAGNOSTICS:
+        b, e = (M["baseline"], M["expert"]) if key is None else (D.get(f"baseline_{key}"), D.get(f"expert_{key}"))
+        if b is None or e is None:
+            continue
+        rows.append([title, f"{b['mpg_segments']:.2f}", f"{e['mpg_segments']:.2f}",
+                     f"{relative_change(e['mpg_segments'], b['mpg_segments']):+.1f} %",
+                     f"{b['accel_abs_mean_paper']:.3f}", f"{e['accel_abs_mean_paper']:.3f}",
+                     f"{relative_change(e['accel_abs_mean_paper'], b['accel_abs_mean_paper']):+.1f} %",
+                     f"{b['outflow_vph_per_lane']:.0f}",
+                     f"{relative_change(e['outflow_vph_per_lane'], b['outflow_vph_per_lane']):+.1f} %"])
+    return rows
+
+
 def why(s):
     """The differences from the paper, with this run's own diagnostic numbers."""
     M, D = s["methods"], s["diagnostics"]
     b, e = M["baseline"], M["expert"]
-    g = lambda new, old: relative_change(new["mpg"], old["mpg"])
+    k = "accel_abs_mean_paper"
+    da = lambda new, old: relative_change(new[k], old[k])
+    bd, ed = D["baseline_desired"], D["expert_desired"]
     bl, el = D["baseline_no_lane_changes"], D["expert_no_lane_changes"]
-    bn, en = D["baseline_no_noise"], D["expert_no_noise"]
     return (
         "This simulator is not SUMO: humans are IDM with the paper's parameters and acceleration noise "
-        "sqrt(dt)*N(0, 0.3); lane changes are MOBIL-like (REFERENCE.md section 3), not SUMO's LC2013; vehicles "
-        "enter at 25.5 m/s only when that is safe; the road is a straight 5-lane highway, not the I-210 network. "
-        f"Our all-human baseline has a mean |accel| of {b['accel_abs_mean']:.3f} m/s^2 (paper 0.604) and "
-        f"{b['mpg']:.1f} mpg (rav4) / {b['mpg_paper_code']:.1f} mpg (paper-code) against the paper's 29.6; "
-        f"the congested section runs at {b['mean_speed']:.1f} m/s on average, speed std {b['speed_std']:.2f} m/s. "
-        f"The waves come from the humans' noise: without it the baseline's |accel| is "
-        f"{bn['accel_abs_mean']:.3f} m/s^2 and its mpg {bn['mpg']:.1f}, and the expert gains "
-        f"{g(en, bn):+.1f} % there instead of {g(e, b):+.1f} %. Lane changes cost the expert part of its effect, "
-        f"as humans cut into the gaps AVs open: without lane changes the expert gains {g(el, bl):+.1f} % over the "
-        f"matching baseline (|accel| {el['accel_abs_mean']:.3f} vs {bl['accel_abs_mean']:.3f}). The Follower "
-        "Stopper is implemented exactly, with the authors' lower-level bound a_max = 1 m/s^2, so when a leader "
-        "brakes harder the documented safety bound slows the AV, and is counted. Nothing was tuned to match the paper."
+        "sqrt(dt)*N(0, 0.3), under Flow's failsafes (hard speed cap, vehicle bounds) and a documented safety bound; "
+        "lane changes are MOBIL-like (docs/model.md section 3), not SUMO's LC2013; vehicles enter at 25.5 m/s only "
+        "when that is safe; the road is a straight 5-lane highway, not the I-210 network. "
+        f"Our all-human baseline has a mean |accel| of {b[k]:.3f} m/s^2 (paper 0.604) and "
+        f"{b['mpg_segments']:.1f} / {b['mpg_segments_paper_code']:.1f} mpg (rav4 / paper-code set-up, the paper's "
+        f"definition) against the paper's 29.6; the section runs at {b['mean_speed']:.1f} m/s on average "
+        f"(speed std {b['speed_std']:.2f} m/s), and the queue just before the slow segment at "
+        f"{b['approach_speed']:.2f} m/s. The slow segment's semantics decide the expert's effect: under the "
+        f"paper's hard cap the slow segment discharges {b['outflow_vph_per_lane']:.0f} veh/h/lane and the jam runs "
+        f"near the end speed, which is the expert's U, and the expert changes |accel| by {da(e, b):+.1f} %; "
+        f"under SUMO's native semantics (v0 = min(v0, limit)) it discharges {bd['outflow_vph_per_lane']:.0f}, "
+        f"the jam runs slower than U and the expert changes |accel| by only {da(ed, bd):+.1f} %. "
+        f"Lane changes cost the expert part of its effect, as humans cut into the gaps AVs open: without lane "
+        f"changes the expert changes |accel| by {da(el, bl):+.1f} %. The Follower Stopper is implemented exactly, "
+        "with the authors' lower-level bound a_max = 1 m/s^2, so when a leader brakes harder the documented safety "
+        "bound slows the AV, and is counted. Nothing was tuned to match the paper."
     )
 
 
-def _f(v, unit=""):
-    return "-" if v is None else f"{v:.1f}{unit}"
+def _f(v, unit="", digits=1):
+    return "-" if v is None else f"{v:.{digits}f}{unit}"
 
 
 def _md_table(header, rows):
@@ -517,8 +597,10 @@ def reproduce(out="results", quick=False, progress=True):
 def terminal_summary(s):
     M = s["methods"]
     b = M["baseline"]
-    rows = [[m, M[m]["mpg"], relative_change(M[m]["mpg"], b["mpg"]), M[m]["accel_abs_mean"],
+    rows = [[m, M[m]["mpg_segments"], M[m]["mpg"], relative_change(M[m]["mpg"], b["mpg"]), M[m]["accel_abs_mean_paper"],
+             relative_change(M[m]["accel_abs_mean_paper"], b["accel_abs_mean_paper"]),
              M[m]["outflow_vph_per_lane"], relative_change(M[m]["outflow_vph_per_lane"], b["outflow_vph_per_lane"])]
             for m in METHODS]
-    return render(["method", "mpg", "mpg vs base [%]", "|accel|", "outflow", "outflow vs base [%]"], rows,
+    return render(["method", "mpg (paper's def.)", "mpg", "mpg vs base [%]", "|accel| (paper's def.)",
+                   "|accel| vs base [%]", "outflow", "outflow vs base [%]"], rows,
                   title="grid averages (imitated: mean over seeds)")

@@ -1,6 +1,7 @@
 """Columns of State.acc: online sums, over the evaluation window unless noted.
 
-Metric sums (VEH_STEPS .. SUM_ABS_A_REAL) cover vehicles inside the control range only.
+Metric sums (VEH_STEPS .. SUM_ABS_A_REAL, and EVAL_STEPS .. SEG_N_PAPER) cover vehicles inside
+the control range only.
 """
 _NAMES = (
     "VEH_STEPS",       # vehicle-steps in the control range [-]
@@ -21,6 +22,14 @@ _NAMES = (
     "ENTERED",         # vehicles inserted, whole run [-]
     "EXITED",          # vehicles that left, whole run [-]
     "LC_CONFLICTS",    # lane-change proposals refused because another vehicle claimed the gap [-]
+    "EVAL_STEPS",      # steps with at least one vehicle in the control range [-]
+    "SUM_STEP_A_PAPER",  # sum over steps of the step's mean |raw command| (the paper's |accel|) [m/s^2]
+    "SUM_V_APPROACH",  # sum of speeds in the APPROACH_ZONE metres before the slow segment [m/s]
+    "N_APPROACH",      # vehicle-steps there [-]
+    "SEG_MPG_RAV4",    # sum of the recorded 50 m segment mpg values below 100, set-up "rav4" [mile/gal]
+    "SEG_N_RAV4",      # number of those values [-]
+    "SEG_MPG_PAPER",   # the same, set-up "paper-code" [mile/gal]
+    "SEG_N_PAPER",     # [-]
 )
 for _i, _n in enumerate(_NAMES):
     globals()[_n] = _i

@@ -18,9 +18,11 @@ from microsim.metrics import grid_average
 from microsim.simulate import simulate
 from microsim.table import relative_change, render
 
-SUMMARY_KEYS = ("mean_speed", "speed_std", "accel_abs_mean", "mpg", "mpg_paper_code", "outflow_vph_per_lane",
-                "vehicles_final", "vehicles_waiting", "lane_changes", "safety_interventions", "collisions")
-GRID_TABLE_KEYS = ("mpg", "mpg_paper_code", "accel_abs_mean", "outflow_vph_per_lane", "mean_speed", "speed_std")
+SUMMARY_KEYS = ("mean_speed", "speed_std", "approach_speed", "accel_abs_mean", "accel_abs_mean_paper", "mpg",
+                "mpg_segments", "mpg_paper_code", "outflow_vph_per_lane", "vehicles_final", "vehicles_waiting",
+                "lane_changes", "safety_interventions", "collisions")
+GRID_TABLE_KEYS = ("mpg", "mpg_segments", "mpg_paper_code", "accel_abs_mean", "accel_abs_mean_paper",
+                   "outflow_vph_per_lane", "mean_speed", "speed_std", "approach_speed")
 
 
 def _controller(text):
@@ -77,6 +79,20 @@ def run_one(cfg, out, plot=True, threads=None, quiet=False):
               f"warm-up loop {res.warmup_wall_s:.2f} s{' (cached)' if res.warmups_cached else ''}, "
               f"compile {res.compile_s:.2f} s -> {out}")
     return m
+
+
+def run_with_baseline(cfg, out, plot=True, threads=None):
+    """A controlled run and, beside it, the all-human baseline of the same scenario (in out/baseline),
+    with one table of both and the relative change; returns (metrics, baseline metrics)."""
+    base_cfg = replace(cfg, av=replace(cfg.av, controller="idm", policy=""))
+    m = run_one(cfg, out, plot=plot, threads=threads, quiet=True)
+    base = run_one(base_cfg, Path(out) / "baseline", plot=False, threads=threads, quiet=True)
+    rows = [[k, base[k], m[k], relative_change(m[k], base[k])] for k in SUMMARY_KEYS if k in m]
+    print(render(["metric", "baseline", cfg.av.controller, "change [%]"], rows,
+                 title=f"{cfg.name}, evaluation window {cfg.sim.horizon:g} s"))
+    print(f"simulated {m['vehicle_updates'] + base['vehicle_updates']:,} vehicle-updates; eval loops "
+          f"{m['wall_s'] + base['wall_s']:.2f} s -> {out} (baseline in {Path(out) / 'baseline'})")
+    return m, base
 
 
 def run_grid_batch(cfg, threads=None, quiet=False):
@@ -187,6 +203,8 @@ def cmd_run(args):
     out = args.out or f"out/{cfg.name}" + ("_grid" if args.grid else "")
     if args.grid:
         run_grid(cfg, out, args.threads)
+    elif cfg.av.controller != "idm" and not args.no_baseline:
+        run_with_baseline(cfg, out, plot=not args.no_plot, threads=args.threads)
     else:
         run_one(cfg, out, plot=not args.no_plot, threads=args.threads)
 
@@ -214,6 +232,8 @@ def main(argv=None):
     r.add_argument("--out", help="output folder (default out/SCENARIO)")
     r.add_argument("--no-plot", action="store_true", help="skip the time-space diagram")
     r.add_argument("--grid", action="store_true", help="all 27 (inflow, end speed) cells as one batch")
+    r.add_argument("--no-baseline", action="store_true",
+                   help="with a controller, skip the all-human baseline run beside it")
     r.add_argument("--threads", type=int, help="numba threads (default: all cores)")
     r.set_defaults(fn=cmd_run)
     s = sub.add_parser("scenarios", help="list presets and their parameters")

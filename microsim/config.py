@@ -10,6 +10,7 @@ ROAD_KINDS = ("ring", "highway")
 CONTROLLERS = ("idm", "fs", "expert", "policy")
 HEADWAYS = ("deterministic", "poisson")
 ENERGY_SETUPS = ("rav4", "paper-code")
+LIMIT_MODELS = ("cap", "desired")
 
 
 @dataclass(frozen=True)
@@ -35,9 +36,15 @@ class RoadConfig:
     entry_length: float = 600.0    # entry zone upstream of the studied section [m]
     section_length: float = 1609.0 # studied section, including the slow segment [m]
     slow_length: float = 100.0     # slow segment at the downstream end of the section [m]
+    # How a posted limit acts (docs/model.md section 4): "cap" is the paper's system (Flow):
+    # IDM keeps idm.v0 everywhere and a = min(a, (limit - v)/dt) after the noise, before the
+    # vehicle bounds; "desired" is SUMO's native IDM, v0 = min(idm.v0, limit).
+    limit_model: str = "cap"
+    approach: bool = False         # anticipate the slow segment: never exceed sqrt(u^2 + 2 b d) at distance d before it (Flow had no such rule)
 
     def __post_init__(self):
         check_choice("road.kind", self.kind, ROAD_KINDS)
+        check_choice("road.limit_model", self.limit_model, LIMIT_MODELS)
         check_range("road.lanes", self.lanes, 1, 16)
         check_range("road.speed_limit", self.speed_limit, 0.0, 100.0, lo_open=True)
         check_range("road.end_speed", self.end_speed, 0.0, self.speed_limit, lo_open=True)

@@ -1,6 +1,6 @@
 """Metrics from the online accumulators (DESIGN.md contract), per scenario and averaged over grids.
 
-Units: mean_speed, speed_std [m/s]; accel_abs_mean* [m/s^2]; mpg [mile/gal];
+Units: mean_speed, speed_std, approach_speed [m/s]; accel_abs_mean* [m/s^2]; mpg* [mile/gal];
 outflow_vph_per_lane [veh/h/lane]; wall_s [s]; counts [-]. Speed and acceleration statistics
 are over all vehicle-steps in the evaluation window inside the control range.
 """
@@ -12,8 +12,9 @@ from microsim import accumulators as ACC
 from microsim.energy import mpg
 
 FUEL_COLUMNS = {"rav4": ACC.FUEL_RAV4, "paper-code": ACC.FUEL_PAPER}
-GRID_KEYS = ("mpg", "mpg_paper_code", "accel_abs_mean", "accel_abs_mean_realized", "mean_speed", "speed_std",
-             "outflow_vph_per_lane")
+SEGMENT_COLUMNS = {"rav4": ACC.SEG_MPG_RAV4, "paper-code": ACC.SEG_MPG_PAPER}  # each followed by its count
+GRID_KEYS = ("mpg", "mpg_paper_code", "mpg_segments", "mpg_segments_paper_code", "accel_abs_mean", "accel_abs_mean_paper",
+             "accel_abs_mean_realized", "mean_speed", "speed_std", "approach_speed", "outflow_vph_per_lane")
 
 
 def network_mpg(distance_m, fuel_g, setup):
@@ -49,8 +50,19 @@ def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting):
         "vehicles_exited": int(acc[ACC.EXITED]),
     }
     m["mpg_paper_code"] = m["mpg_by_setup"]["paper-code"]
+    # the paper's definitions (docs/model.md section 7): |accel| as a mean of per-step means of the
+    # raw command, and mpg as the mean of per-vehicle 50 m segment values
+    steps = acc[ACC.EVAL_STEPS]
+    m["accel_abs_mean_paper"] = acc[ACC.SUM_STEP_A_PAPER] / steps if steps > 0 else float("nan")
+    m["mpg_segments_by_setup"] = {s: (acc[c] / acc[c + 1] if acc[c + 1] > 0 else float("nan"))
+                                  for s, c in SEGMENT_COLUMNS.items()}
+    m["mpg_segments"] = m["mpg_segments_by_setup"][cfg.energy.setup]
+    m["mpg_segments_paper_code"] = m["mpg_segments_by_setup"]["paper-code"]
+    m["mpg_segments_recorded"] = int(acc[SEGMENT_COLUMNS[cfg.energy.setup] + 1])
     if not cfg.is_ring:
         m["outflow_vph_per_lane"] = acc[ACC.EXITS] / cfg.sim.horizon * 3600.0 / cfg.road.lanes
+        n_appr = acc[ACC.N_APPROACH]
+        m["approach_speed"] = acc[ACC.SUM_V_APPROACH] / n_appr if n_appr > 0 else float("nan")
     return m
 
 

@@ -11,6 +11,9 @@ import numpy as np
 
 from controllers.kernel import kernel
 from microsim.config import CONTROLLERS
+from microsim.energy import SETUP_NAMES, setup_arrays
+
+APPROACH_ZONE = 200.0  # [m] the stretch before the slow segment whose mean speed is the `approach_speed` metric
 
 
 class Params(NamedTuple):
@@ -58,6 +61,12 @@ class Params(NamedTuple):
     COLLECT: float  # 1 to record (observation, expert action) pairs [-]
     KEEP: float  # fraction of AV-steps whose pair is kept [-]
     SALT: float  # per-scenario salt of the keep decision (an integer below 2^52) [-]
+    LIMIT_CAP: float  # 1 if posted limits cap the acceleration (road.limit_model = cap), 0 if they lower v0 [-]
+    APPROACH: float  # 1 if drivers anticipate the slow segment (road.approach) [-]
+    APPROACH_START: float  # start of the approach zone whose speed is reported, +inf on rings [m]
+    HALF_STEP: float  # first step of the evaluation window's second half (segment mpg) [-]
+    GAL_RAV4: float  # gallons per gram of fuel, set-up "rav4" [gal/g]
+    GAL_PAPER: float  # gallons per gram, set-up "paper-code" [gal/g]
 
 
 NAMES = Params._fields
@@ -72,7 +81,7 @@ CTRL_IDM, CTRL_FS, CTRL_EXPERT, CTRL_POLICY = (CONTROLLERS.index(c) for c in ("i
 def read(P, b):
     """The Params of scenario b."""
     r = P[b]
-    return Params(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], r[16], r[17], r[18], r[19], r[20], r[21], r[22], r[23], r[24], r[25], r[26], r[27], r[28], r[29], r[30], r[31], r[32], r[33], r[34], r[35], r[36], r[37], r[38], r[39], r[40], r[41], r[42], r[43])
+    return Params(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], r[16], r[17], r[18], r[19], r[20], r[21], r[22], r[23], r[24], r[25], r[26], r[27], r[28], r[29], r[30], r[31], r[32], r[33], r[34], r[35], r[36], r[37], r[38], r[39], r[40], r[41], r[42], r[43], r[44], r[45], r[46], r[47], r[48], r[49])
 
 
 def pack(cfg, collect=0.0, salt=0):
@@ -84,6 +93,7 @@ def _pack(cfg, collect, salt):
     r, idm, veh, lc, inf, av, fs = cfg.road, cfg.idm, cfg.vehicle, cfg.lane_change, cfg.inflow, cfg.av, cfg.av.fs
     ring = cfg.is_ring
     c0, c1 = cfg.control_range()
+    _, gal_per_g = setup_arrays()
     vals = Params(
         V0=idm.v0, T=idm.T, A=idm.a, B=idm.b, DELTA=idm.delta, S0=idm.s0, NOISE=idm.noise,
         LEN=veh.length, A_MIN=veh.accel_min, A_MAX=veh.accel_max, B_EMERG=veh.emergency_decel,
@@ -100,5 +110,9 @@ def _pack(cfg, collect, salt):
         DT=cfg.sim.dt, WARMUP_STEPS=float(cfg.sim.warmup_steps),
         HIST_EVERY=float(round(cfg.obs.every / cfg.sim.dt)), COLLECT=float(collect > 0), KEEP=float(collect),
         SALT=float(int(salt) % 2**52),
+        LIMIT_CAP=float(r.limit_model == "cap"), APPROACH=float(r.approach),
+        APPROACH_START=np.inf if ring else r.slow_start - APPROACH_ZONE,
+        HALF_STEP=float(cfg.sim.warmup_steps + cfg.sim.horizon_steps // 2),
+        GAL_RAV4=gal_per_g[SETUP_NAMES.index("rav4")], GAL_PAPER=gal_per_g[SETUP_NAMES.index("paper-code")],
     )
     return np.array(vals, dtype=np.float64)

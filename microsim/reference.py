@@ -106,6 +106,7 @@ class RefState:
     waiting: np.ndarray
     av_credit: np.ndarray
     acc: np.ndarray
+    seg: np.ndarray  # (N, 3) open fuel segment per slot: distance [m], fuel rav4 [g], fuel paper-code [g]
     hard_stop_ties: int = 0  # hard-stop classifications decided by rounding (see HARD_STOP_TIE_RTOL)
 
     def copy(self):
@@ -127,6 +128,7 @@ def from_state(st, b):
         free=[int(s) for s in st.free[b, :int(st.n_free[b])]], rng=st.rng[b].copy(), step=int(st.step[b]),
         next_arrival=st.next_arrival[b].astype(np.float64).copy(), waiting=st.waiting[b].astype(np.int64).copy(),
         av_credit=st.av_credit[b].astype(np.float64).copy(), acc=st.acc[b].astype(np.float64).copy(),
+        seg=st.seg[b].astype(np.float64).copy(),
     )
 
 
@@ -166,19 +168,34 @@ def clip(p, acc):
 
 
 def posted_cap(p, x, v, acc):
-    """Before the slow segment, speed stays below sqrt(u^2 + 2 b d) at distance d ahead of it."""
+    """The approach rule (if on): before the slow segment, speed stays below sqrt(u^2 + 2 b d) at distance d ahead of it."""
     d = p.slow_start - x
-    if math.isfinite(d) and d > 0.0:
+    if p.approach > 0.0 and math.isfinite(d) and d > 0.0:
         v_cap = math.sqrt(p.end_speed ** 2 + 2.0 * p.b * d)
         acc = min(acc, (v_cap - v) / p.dt)
     return acc
 
 
+def limit_at(p, x):
+    return p.end_speed if x >= p.slow_start else p.speed_limit
+
+
+def hard_cap(p, x, v, acc):
+    """limit_model "cap" (Flow's obey_speed_limit): the step may not end above the limit at x."""
+    if p.limit_cap > 0.0 and v + acc * p.dt > limit_at(p, x):
+        return (limit_at(p, x) - v) / p.dt
+    return acc
+
+
+def human_raw(p, x, v, leader):
+    """Raw IDM at position x; v0 is lowered to the local limit only under limit_model "desired"."""
+    v0 = p.v0 if p.limit_cap > 0.0 else min(p.v0, limit_at(p, x))
+    return idm_free(p, v, v0) if leader is None else idm(p, v, leader[0], leader[1], v0)
+
+
 def human(p, x, v, leader):
     """Noise-free human acceleration at position x; leader = (v_lead, gap) or None."""
-    v0 = min(p.v0, p.end_speed if x >= p.slow_start else p.speed_limit)
-    acc = idm_free(p, v, v0) if leader is None else idm(p, v, leader[0], leader[1], v0)
-    return clip(p, posted_cap(p, x, v, acc))
+    return clip(p, posted_cap(p, x, v, human_raw(p, x, v, leader)))
 
 
 def follower_stopper(p, gap, v, v_lead, u):
@@ -198,14 +215,15 @@ def follower_stopper(p, gap, v, v_lead, u):
 
 
 def av(p, x, v, leader):
-    """AV inside the control range: Follower Stopper ("fs": U = av.u; "expert": U = end speed)."""
+    """(raw, commanded) of an AV inside the control range: Follower Stopper ("fs": U = av.u;
+    "expert": U = end speed); raw is its output after its own +-a_max clip."""
     if p.ctrl in (PP.CTRL_FS, PP.CTRL_EXPERT):
         u = p.end_speed if p.ctrl == PP.CTRL_EXPERT else p.fs_u
         v_lead, gap = (v, NO_LEADER_GAP) if leader is None else leader
         v_cmd = min(follower_stopper(p, gap, v, v_lead, u), p.speed_limit)
         acc = min(max((v_cmd - v) / p.dt, -p.fs_amax), p.fs_amax)
-        return clip(p, posted_cap(p, x, v, acc))
-    return human(p, x, v, leader)
+        return acc, clip(p, posted_cap(p, x, v, acc))
+    return human_raw(p, x, v, leader), human(p, x, v, leader)
 
 
 def ballistic(x, v, acc, dt):
@@ -299,6 +317,7 @@ def reference_step(P, state):
     noise = np.zeros(N)
     a_cmd = np.zeros(N)
     a_tot = np.zeros(N)
+    a_raw = np.zeros(N)
     for l in range(L):
         o = orders[l]
         for k, i in enumerate(o):
@@ -306,7 +325,10 @@ def reference_step(P, state):
                 noise[i] = sig * normal(rng)
             ld = leader_of(o, k, s.x, s.v)
             leader = None if ld is None else (ld[1], ld[0] - p.len - s.x[i])
-            a_cmd[i] = av(p, pos(i), s.v[i], leader) if controlled(i) else human(p, pos(i), s.v[i], leader)
+            if controlled(i):
+                a_raw[i], a_cmd[i] = av(p, pos(i), s.v[i], leader)
+            else:
+                a_raw[i], a_cmd[i] = human_raw(p, pos(i), s.v[i], leader), human(p, pos(i), s.v[i], leader)
             a_tot[i] = clip(p, a_cmd[i] + noise[i])
 
     # 3. lane changes (open multi-lane roads): proposals from the snapshot, first claim of a gap wins
@@ -318,6 +340,10 @@ def reference_step(P, state):
             if lead is None:
                 return human(p, x[f], v[f], None)
             return human(p, x[f], v[f], (v[lead], x[lead] - p.len - x[f]))
+
+        def nl_of(i, tl):
+            ahead = [q for q in orders[tl] if x[q] > x[i]]
+            return min(ahead, key=lambda q: x[q]) if ahead else None
 
         def mobil(l, k, tl):
             o, ot = orders[l], orders[tl]
@@ -377,17 +403,22 @@ def reference_step(P, state):
             moved.add(i)
             if nf is not None:
                 pinned.add(nf)
-            accepted.append((i, tl, a_new))
-        for i, tl, a_new in accepted:
+            accepted.append((i, tl, a_new, nl_of(i, tl)))
+        for i, tl, a_new, nl in accepted:
             s.lane[i] = tl
             a_cmd[i] = a_new
+            a_raw[i] = human_raw(p, x[i], v[i], None if nl is None else (v[nl], x[nl] - p.len - x[i]))
             a_tot[i] = clip(p, a_new + noise[i])
         if eval_window:
             s.acc[ACC.LANE_CHANGES] += len(accepted)
 
+    def pos_of(x):
+        return x % p.length if p.ring else x
+
     # 4. safety bound + ballistic integration, front to back, with the accumulators
     orders = [lane_order(s.x, s.lane, s.active, l) for l in range(L)]
     x0, v0 = s.x.copy(), s.v.copy()
+    evaluated = []  # (slot, |raw|, distance, fuel rav4, fuel paper-code) of this step's evaluated vehicles
     for l in range(L):
         o = orders[l]
         s.acc[ACC.VEH_UPDATES] += len(o)
@@ -399,8 +430,10 @@ def reference_step(P, state):
             else:
                 ld = None
             x, v = x0[i], v0[i]
-            x1, v1, code = safe_update(x, v, a_tot[i], p.dt, ld, p.len, p.b_emerg)
-            a_m = a_cmd[i]
+            # limit_model "cap": the hard cap after the noise, then the vehicle bounds again
+            a_t = clip(p, hard_cap(p, pos_of(x), v, a_tot[i]))
+            x1, v1, code = safe_update(x, v, a_t, p.dt, ld, p.len, p.b_emerg)
+            a_m = clip(p, hard_cap(p, pos_of(x), v, a_cmd[i]))
             if code in (1, 2) and ld is not None and 0.0 <= ld[0] - p.len - x < v * p.dt / 2.0:
                 G = ld[0] - p.len - x
                 if abs(v * v - 2.0 * p.b_emerg * G) <= HARD_STOP_TIE_RTOL * v * v:
@@ -421,9 +454,17 @@ def reference_step(P, state):
                 s.acc[ACC.DIST] += x1 - x
                 s.acc[ACC.SUM_ABS_A] += abs(a_m)
                 s.acc[ACC.SUM_ABS_A_REAL] += abs((v1 - v) / p.dt)
+                fuel = []
                 for col, human_model, av_model in FUEL_SETUPS:
-                    s.acc[col] += fuel_rate(av_model if is_av else human_model, v, a_m) * p.dt
+                    fuel.append(fuel_rate(av_model if is_av else human_model, v, a_m) * p.dt)
+                    s.acc[col] += fuel[-1]
+                if p.approach_start <= x:
+                    s.acc[ACC.N_APPROACH] += 1.0
+                    s.acc[ACC.SUM_V_APPROACH] += v
+                evaluated.append((i, abs(a_raw[i]), x1 - x, fuel[0], fuel[1]))
             s.x[i], s.v[i], s.a[i] = x1, v1, a_m
+    if evaluated:
+        paper_metrics(p, s, step, evaluated)
 
     if p.ring:
         s.step = step + 1
@@ -468,11 +509,30 @@ def reference_step(P, state):
                     s.av_credit[l] -= 1.0
                     new_av = True
             s.is_av[i] = new_av
+            s.seg[i] = 0.0
             s.waiting[l] -= 1
             s.acc[ACC.ENTERED] += 1.0
 
     s.step = step + 1
     return s
+
+
+def paper_metrics(p, s, step, evaluated):
+    """The paper's |accel| (a mean over the step's evaluated vehicles, summed over steps) and its
+    per-vehicle 50 m fuel segments (docs/model.md section 7)."""
+    s.acc[ACC.EVAL_STEPS] += 1.0
+    s.acc[ACC.SUM_STEP_A_PAPER] += sum(e[1] for e in evaluated) / len(evaluated)
+    for i, _, d, g_rav4, g_paper in evaluated:
+        s.seg[i] += (d, g_rav4, g_paper)
+        if s.seg[i, 0] >= 50.0:
+            if step >= p.half_step:
+                for grams, gal_per_g, col in ((s.seg[i, 1], p.gal_rav4, ACC.SEG_MPG_RAV4),
+                                              (s.seg[i, 2], p.gal_paper, ACC.SEG_MPG_PAPER)):
+                    value = 50.0 / (1609.344 * (1e-6 + grams * gal_per_g))
+                    if value < 100.0:
+                        s.acc[col] += value
+                        s.acc[col + 1] += 1.0
+            s.seg[i] = 0.0
 
 
 def reference_run(P, state, n_steps):

@@ -17,7 +17,7 @@ from controllers.jit_cache import source_hash
 from microsim.accumulators import NACC
 from microsim.state import State
 
-SNAPSHOT_VERSION = 3  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
+SNAPSHOT_VERSION = 4  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
 
 
 class SnapshotError(ValueError):

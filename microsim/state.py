@@ -20,6 +20,8 @@ Fields (B scenarios, L lanes, N vehicle slots per scenario):
     acc          (B, NACC) float64  metric accumulators, see microsim.accumulators
     hist         (B, N, H, 3) float64  each AV's last H scaled observations, a ring (controllers.observations)
     hist_n       (B, N)    int64    observations pushed into each slot's ring since it became an AV
+    seg          (B, N, 3) float64  the vehicle's open fuel-economy segment (the paper's mpg): distance
+                                    since its last record [m], fuel under set-ups rav4 and paper-code [g]
 """
 from typing import NamedTuple
 
@@ -48,6 +50,7 @@ class State(NamedTuple):
     acc: np.ndarray
     hist: np.ndarray
     hist_n: np.ndarray
+    seg: np.ndarray
 
 
 RNG_PAD = 8  # uint64 words before (and after) each scenario's stream copy in Work.rng_pad: 128-byte rows
@@ -57,6 +60,7 @@ class Work(NamedTuple):
     """Per-step scratch buffers (B, N); never part of a snapshot."""
     a_cmd: np.ndarray    # float64 commanded noise-free acceleration [m/s^2]
     a_tot: np.ndarray    # float64 applied acceleration, with noise [m/s^2]
+    a_raw: np.ndarray    # float64 raw command before noise and failsafes (the paper's |accel|) [m/s^2]
     noise: np.ndarray    # float64 this step's noise [m/s^2]
     free: np.ndarray     # float64 IDM free-road term under the local limit [m/s^2]
     cap: np.ndarray      # float64 acceleration cap from the posted limits (+inf: none) [m/s^2]
@@ -65,6 +69,7 @@ class Work(NamedTuple):
     prop_j: np.ndarray   # int32 insertion index in the target lane
     prop_nf: np.ndarray  # int32 new follower slot of the proposal, -1 = none
     prop_a: np.ndarray   # float64 acceleration in the target lane [m/s^2]
+    prop_raw: np.ndarray  # float64 its raw IDM value [m/s^2]
     tmp: np.ndarray      # int32 merge buffer
     inc: np.ndarray      # int32 incoming slots of one lane
     obs_in: np.ndarray   # (B, D) float64 policy input of the AV being evaluated
@@ -73,6 +78,9 @@ class Work(NamedTuple):
     rng_pad: np.ndarray  # (B, 16) uint64 the stream being stepped, at words 8..11, away from its neighbours' lines
     eval_v: np.ndarray   # float64 speed before the step of each evaluated vehicle, in lane order [m/s]
     eval_a: np.ndarray   # float64 its metric acceleration [m/s^2]
+    eval_raw: np.ndarray  # float64 its raw command (the paper's |accel|) [m/s^2]
+    eval_d: np.ndarray   # float64 the distance it travelled in the step [m]
+    eval_i: np.ndarray   # int32 its slot
     eval_av_at: np.ndarray  # int32 positions of the AVs among them
     eval_f: np.ndarray   # (B, 2, N) float64 its fuel rates under the two fuel set-ups [g/s]
 
@@ -101,7 +109,7 @@ def empty_state(batch, lanes, capacity, history=0):
         rng=np.zeros((B, 4), np.uint64), step=np.zeros(B, np.int64),
         next_arrival=np.zeros((B, L)), waiting=np.zeros((B, L), np.int64), av_credit=np.zeros((B, L)),
         acc=np.zeros((B, A.NACC)),
-        hist=np.zeros((B, N, history, 3)), hist_n=np.zeros((B, N), np.int64),
+        hist=np.zeros((B, N, history, 3)), hist_n=np.zeros((B, N), np.int64), seg=np.zeros((B, N, 3)),
     )
 
 
@@ -109,10 +117,11 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1):
     B, N = batch, capacity
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
-    return Work(a_cmd=f(), a_tot=f(), noise=f(), free=f(), cap=f(), prop=i(), prop_tl=i(), prop_j=i(), prop_nf=i(), prop_a=f(),
-                tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)), mlp_a=np.zeros((B, mlp_width)),
-                mlp_b=np.zeros((B, mlp_width)), rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64),
-                eval_v=f(), eval_a=f(), eval_av_at=i(), eval_f=np.zeros((B, 2, N)))
+    return Work(a_cmd=f(), a_tot=f(), a_raw=f(), noise=f(), free=f(), cap=f(), prop=i(), prop_tl=i(), prop_j=i(),
+                prop_nf=i(), prop_a=f(), prop_raw=f(), tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)),
+                mlp_a=np.zeros((B, mlp_width)), mlp_b=np.zeros((B, mlp_width)),
+                rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64), eval_v=f(), eval_a=f(), eval_raw=f(), eval_d=f(),
+                eval_i=i(), eval_av_at=i(), eval_f=np.zeros((B, 2, N)))
 
 
 def make_state(configs):

@@ -11,7 +11,8 @@ from microsim import scenarios
 from microsim.simulate import simulate
 
 GOLDEN = Path(__file__).parent / "golden"
-KEYS = ("mean_speed", "speed_std", "accel_abs_mean", "accel_abs_mean_realized", "mpg", "mpg_paper_code",
+KEYS = ("mean_speed", "speed_std", "accel_abs_mean", "accel_abs_mean_realized", "accel_abs_mean_paper", "mpg",
+        "mpg_paper_code", "mpg_segments", "mpg_segments_paper_code", "approach_speed",
         "outflow_vph_per_lane", "vehicles_final", "vehicles_waiting", "lane_changes", "safety_interventions",
         "vehicle_updates", "vehicles_entered", "vehicles_exited")
 

@@ -57,15 +57,16 @@ def test_corrupt_or_mismatched_policy_files_are_rejected(tmp_path):
 
 
 def test_dagger_end_to_end_imitation_error_falls(tmp_path):
-    s = train(tiny(**{"dagger.epochs": "5", "dagger.steps_per_epoch": "300"}), tmp_path / "run", progress=False)
+    # the error is measured on each epoch's own rollouts, so it is noisy from one epoch to the next
+    s = train(tiny(**{"dagger.epochs": "8", "dagger.steps_per_epoch": "300"}), tmp_path / "run", progress=False)
     errs = [e["imitation_mse"] for e in s["log"] if e["kind"] == "policy"]
-    assert len(errs) == 5
+    assert len(errs) == 8
     assert errs[-1] < errs[0], errs
     assert min(errs[1:]) < 0.8 * errs[0], errs
-    assert s["pairs"] > 0 and s["steps"] == (3 + 5 * 2) * 150
+    assert s["pairs"] > 0 and s["steps"] == (3 + 8 * 2) * 150
     assert (tmp_path / "run" / "policy.npz").exists()
     log = json.loads((tmp_path / "run" / "train_log.json").read_text())
-    assert len(log["log"]) == 6
+    assert len(log["log"]) == 9
 
 
 def test_resume_gives_the_same_final_weights(tmp_path):

@@ -37,11 +37,11 @@ def ring(lanes=2, vehicles=14, length=160.0, noise=0.6, controller="fs", pen=0.1
 
 
 def highway(lanes=3, rate=2600.0, end_speed=5.0, freq=1.0, noise=0.3, headways="deterministic",
-            controller="expert", pen=0.2, seed=0, warmup=40.0):
+            controller="expert", pen=0.2, seed=0, warmup=40.0, limit_model="cap"):
     return ScenarioConfig(
         name="highway-inv",
         road=RoadConfig(kind="highway", lanes=lanes, end_speed=end_speed, entry_length=100.0, section_length=300.0,
-                        slow_length=50.0),
+                        slow_length=50.0, limit_model=limit_model),
         idm=IDMParams(noise=noise),
         lane_change=LaneChangeParams(frequency=freq, politeness=0.1),
         inflow=InflowConfig(rate=rate, headways=headways),
@@ -154,7 +154,8 @@ def test_ring_initial_state_has_no_overlap(perturbation):
 def test_highway_invariants():
     cfgs = [highway(seed=0), highway(seed=1, freq=5.0, rate=3000.0, end_speed=6.0),
             highway(seed=2, headways="poisson", rate=3400.0, controller="fs"),
-            highway(seed=3, freq=0.5, controller="idm", pen=0.0, noise=0.0)]
+            # noise-free lanes under the hard cap stay alike and nobody changes; SUMO's semantics differ
+            highway(seed=3, freq=0.5, controller="idm", pen=0.0, noise=0.0, limit_model="desired")]
     r = run_with_invariants(cfgs, 400)
     acc = r.st.acc
     assert (acc[:, ACC.LANE_CHANGES] > 0).all()

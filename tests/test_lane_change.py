@@ -19,7 +19,8 @@ def _proposals(cfg, vehicles):
     st, wk, P = highway_state(cfg, vehicles)
     p = compute_accelerations(st, wk, P, cfg.road.lanes)
     n = propose(p, st.x[0], st.v[0], wk.free[0], wk.cap[0], wk.a_cmd[0], st.is_av[0], st.order[0], st.count[0],
-                st.rng[0], cfg.road.lanes, wk.prop[0], wk.prop_tl[0], wk.prop_j[0], wk.prop_nf[0], wk.prop_a[0])
+                st.rng[0], cfg.road.lanes, wk.prop[0], wk.prop_tl[0], wk.prop_j[0], wk.prop_nf[0], wk.prop_a[0],
+                wk.prop_raw[0])
     return [(int(wk.prop[0, m]), int(wk.prop_tl[0, m])) for m in range(n)], st
 
 

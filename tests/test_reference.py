@@ -27,6 +27,9 @@ from microsim.simulate import _Runner
 from microsim.state import empty_state
 
 RTOL, ATOL = 1e-12, 1e-11  # ATOL for quantities that cross 0 (speeds, accelerations) [SI]
+# under the hard cap a = (limit - v)/dt: a rounding difference within RTOL of v (~25 m/s) is
+# divided by dt, so accelerations are compared this much looser [m/s^2]
+ATOL_CAPPED = 1e-9
 DT = 0.4
 
 
@@ -51,7 +54,8 @@ def highway_cfg(r, lanes, seed, look_every_step):
     return ScenarioConfig(
         name="highway-test",
         road=RoadConfig(kind="highway", lanes=lanes, speed_limit=30.0, end_speed=float(r.uniform(4, 8)),
-                        entry_length=100.0, section_length=300.0, slow_length=50.0),
+                        entry_length=100.0, section_length=300.0, slow_length=50.0,
+                        limit_model=str(r.choice(["cap", "desired"])), approach=bool(r.integers(2))),
         idm=IDMParams(noise=float(r.choice([0.0, 0.3])), a=float(r.uniform(0.8, 1.6))),
         lane_change=LaneChangeParams(enabled=True, frequency=freq, politeness=float(r.uniform(0, 0.5)),
                                      threshold=float(r.uniform(0.0, 0.2)), keep_right_bias=float(r.uniform(0, 0.3))),
@@ -59,7 +63,8 @@ def highway_cfg(r, lanes, seed, look_every_step):
                             headways=str(r.choice(["deterministic", "poisson"]))),
         av=AVConfig(penetration=float(r.choice([0.2, 0.5])), controller=str(r.choice(["idm", "fs", "expert"])),
                     u=float(r.uniform(3, 12)), fs=FollowerStopperParams(c=float(r.choice([0.0, 0.001])))),
-        sim=SimConfig(dt=DT, warmup=DT * int(r.integers(0, 8)), horizon=60.0, seed=seed),
+        # a short horizon puts the segment-mpg records (second half of the window) inside the test
+        sim=SimConfig(dt=DT, warmup=DT * int(r.integers(0, 8)), horizon=float(r.choice([4.0, 60.0])), seed=seed),
     )
 
 
@@ -136,7 +141,7 @@ def check_row(st, b, ref, where):
     assert_array_equal(st.lane[b][act], ref.lane[act], err_msg=f"{where}: lane")
     assert_allclose(st.x[b][act], ref.x[act], rtol=RTOL, atol=ATOL, err_msg=f"{where}: x")
     assert_allclose(st.v[b][act], ref.v[act], rtol=RTOL, atol=ATOL, err_msg=f"{where}: v")
-    assert_allclose(st.a[b][act], ref.a[act], rtol=RTOL, atol=ATOL, err_msg=f"{where}: a")
+    assert_allclose(st.a[b][act], ref.a[act], rtol=RTOL, atol=ATOL_CAPPED, err_msg=f"{where}: a")
     assert_array_equal(st.free[b, :st.n_free[b]], ref.free, err_msg=f"{where}: free stack")
     assert_array_equal(st.rng[b], ref.rng, err_msg=f"{where}: random stream (draw count or order differs)")
     assert st.step[b] == ref.step
@@ -275,12 +280,13 @@ def test_highway_cases_exercise_every_phase():
     for lanes in (2, 3):
         for look in (True, False):
             r = np.random.default_rng(7 + lanes + 10 * look)
-            cfgs = [replace(highway_cfg(r, lanes, b, look), sim=SimConfig(dt=DT, warmup=0.0, horizon=60.0, seed=b))
+            cfgs = [replace(highway_cfg(r, lanes, b, look), sim=SimConfig(dt=DT, warmup=0.0, horizon=8.0, seed=b))
                     for b in range(6)]
             st = random_highway_state(cfgs, r)
             st, _ = run_and_compare(cfgs, st, 40)
             tot += st.acc.sum(axis=0)
-    for name in ("LANE_CHANGES", "LC_CONFLICTS", "SAFETY", "EXITS", "ENTERED", "AV_STEPS"):
+    for name in ("LANE_CHANGES", "LC_CONFLICTS", "SAFETY", "EXITS", "ENTERED", "AV_STEPS", "N_APPROACH",
+                 "SEG_N_RAV4", "SEG_N_PAPER", "EVAL_STEPS"):
         assert tot[getattr(ACC, name)] > 0, name
 
 

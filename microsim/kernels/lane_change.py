@@ -16,7 +16,7 @@ import numpy as np
 from controllers.kernel import kernel
 from microsim import accumulators as ACC
 from microsim.kernels.lanes import rebuild_lane
-from microsim.kernels.longitudinal import clip_accel, human_accel_parts
+from microsim.kernels.longitudinal import bound_human, clip_accel, human_accel_parts, human_raw
 from microsim.rng import uniform
 
 
@@ -55,7 +55,8 @@ def _advance(order_t, nt, x, j, xq):
 
 
 @kernel
-def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, prop_tl, prop_j, prop_nf, prop_a):
+def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, prop_tl, prop_j, prop_nf, prop_a,
+            prop_raw):
     """Generate phase: humans who reconsider this step propose their best safe, worthwhile change.
 
     Walking a lane front to back, the insertion index into each neighbour lane only grows, so it
@@ -89,7 +90,7 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
                 else:
                     a_o_new = human_accel_parts(p, v[of], free[of], cap[of], False, 0.0, 0.0)
                 d_of = a_o_new - human_accel_parts(p, v[of], free[of], cap[of], True, vi, gap_o)
-            best, best_tl, best_j, best_nf, best_a = 0.0, -1, -1, -1, 0.0
+            best, best_tl, best_j, best_nf, best_a, best_raw = 0.0, -1, -1, -1, 0.0, 0.0
             # right first: on a tie the keep-right move wins
             for side in range(2):
                 tl = l - 1 if side == 0 else l + 1
@@ -101,20 +102,21 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
                 nl = order[tl, j - 1] if has_nl else 0
                 nf = order[tl, j] if has_nf else 0
                 x_nl, v_nl = (x[nl], v[nl]) if has_nl else (0.0, 0.0)
-                a_new = human_accel_parts(p, vi, fi, ci, has_nl, v_nl, x_nl - length - xi)
+                raw = human_raw(p, vi, fi, has_nl, v_nl, x_nl - length - xi)
+                a_new = bound_human(p, raw, ci)
                 margin = mobil(p, a_cmd[i], a_new, d_of, side == 1, has_nl, x_nl, v_nl, xi, vi,
                                has_nf, x[nf], v[nf], free[nf], cap[nf])
                 if margin > best:
-                    best, best_tl, best_j, best_nf, best_a = margin, tl, j, (nf if has_nf else -1), a_new
+                    best, best_tl, best_j, best_nf, best_a, best_raw = margin, tl, j, (nf if has_nf else -1), a_new, raw
             if best_tl >= 0:
                 prop[n_prop], prop_tl[n_prop], prop_j[n_prop] = i, best_tl, best_j
-                prop_nf[n_prop], prop_a[n_prop] = best_nf, best_a
+                prop_nf[n_prop], prop_a[n_prop], prop_raw[n_prop] = best_nf, best_a, best_raw
                 n_prop += 1
     return n_prop
 
 
 @kernel
-def resolve(prop, prop_tl, prop_j, prop_nf, prop_a, n_prop):
+def resolve(prop, prop_tl, prop_j, prop_nf, prop_a, prop_raw, n_prop):
     """Apply phase, part 1: accept proposals in priority order unless their gap (target lane,
     insertion index) is already taken, their changer is the new follower of an accepted change,
     or their new follower has already changed. Accepted ones are compacted to the front.
@@ -130,6 +132,7 @@ def resolve(prop, prop_tl, prop_j, prop_nf, prop_a, n_prop):
         if not ok:
             continue
         prop[n_acc], prop_tl[n_acc], prop_j[n_acc], prop_nf[n_acc], prop_a[n_acc] = i, tl, j, f, prop_a[m]
+        prop_raw[n_acc] = prop_raw[m]
         n_acc += 1
     return n_acc, n_prop - n_acc
 
@@ -138,12 +141,12 @@ def resolve(prop, prop_tl, prop_j, prop_nf, prop_a, n_prop):
 def lane_changes(p, b, st, wk, n_lanes, rs):
     """Generate proposals for humans who reconsider this step, then apply them without conflicts."""
     x, lane = st.x[b], st.lane[b]
-    prop, prop_tl, prop_a = wk.prop[b], wk.prop_tl[b], wk.prop_a[b]
+    prop, prop_tl, prop_a, prop_raw = wk.prop[b], wk.prop_tl[b], wk.prop_a[b], wk.prop_raw[b]
     n_prop = propose(p, x, st.v[b], wk.free[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b], st.count[b],
-                     rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a)
+                     rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw)
     if n_prop == 0:
         return
-    n_acc, n_refused = resolve(prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, n_prop)
+    n_acc, n_refused = resolve(prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw, n_prop)
     if st.step[b] >= p.WARMUP_STEPS:
         st.acc[b, ACC.LANE_CHANGES] += n_acc
         st.acc[b, ACC.LC_CONFLICTS] += n_refused
@@ -151,6 +154,7 @@ def lane_changes(p, b, st, wk, n_lanes, rs):
         i = prop[m]
         lane[i] = prop_tl[m]
         wk.a_cmd[b, i] = prop_a[m]
+        wk.a_raw[b, i] = prop_raw[m]
         wk.a_tot[b, i] = clip_accel(p, prop_a[m] + wk.noise[b, i])
     inc = wk.inc[b]
     for l in range(n_lanes):

@@ -12,14 +12,14 @@ import numpy as np
 
 from controllers.kernel import KERNEL_OPTIONS, kernel
 from microsim import accumulators as ACC
-from microsim.energy import coeff_tuple, fuel_rates
+from microsim.energy import METERS_PER_MILE, coeff_tuple, fuel_rates
 from microsim.kernels.boundaries import av_mode, exits, inflow, place_avs
 from microsim.kernels.integrate import safe_step
 from microsim.kernels.lane_change import lane_changes
 from controllers.observations import build_input, observe, push
 from controllers.policy import forward
-from microsim.kernels.longitudinal import (av_accel, bounded_av_accel, cap_accel, clip_accel, expert_accel, free_accel,
-                                           human_accel_parts)
+from microsim.kernels.longitudinal import (av_accel, bound_human, bounded_av_accel, cap_accel, clip_accel, expert_accel,
+                                           free_accel, human_raw, limit_cap)
 from microsim.params import CTRL_EXPERT, CTRL_POLICY, read
 from microsim.rng import normal_r, splitmix64
 from microsim.state import RNG_PAD
@@ -62,9 +62,10 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     follows the lane's last one a lap ahead, not yet updated, which is conservative."""
     x, v, a_out, is_av, order, count = st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b]
     hist, hist_n, acc = st.hist[b], st.hist_n[b], st.acc[b]
-    a_cmd, a_tot, noise, free_out, cap_out = wk.a_cmd[b], wk.a_tot[b], wk.noise[b], wk.free[b], wk.cap[b]
+    a_cmd, a_tot, a_raw, noise = wk.a_cmd[b], wk.a_tot[b], wk.a_raw[b], wk.noise[b]
+    free_out, cap_out = wk.free[b], wk.cap[b]
     obs_in, mlp_a, mlp_b = wk.obs_in[b], wk.mlp_a[b], wk.mlp_b[b]
-    ev_v, ev_a, ev_av_at = wk.eval_v[b], wk.eval_a[b], wk.eval_av_at[b]
+    ev_v, ev_a, ev_r, ev_d, ev_i, ev_av_at = wk.eval_v[b], wk.eval_a[b], wk.eval_raw[b], wk.eval_d[b], wk.eval_i[b], wk.eval_av_at[b]
     data_obs, data_act = data.obs[b], data.act[b]
     dt, length, b_e = p.DT, p.LEN, p.B_EMERG
     ring = p.RING > 0.0
@@ -79,6 +80,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]  # the stream, in registers for the loop
     n_upd, n_safe, n_hard, n_coll = 0, 0, 0, 0
     n_ctrl, n_av, s_d, s_ar = 0, 0, 0.0, 0.0
+    n_appr, s_appr = 0, 0.0
     for l in range(n_lanes):
         n = count[l]
         n_upd += n
@@ -105,10 +107,11 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                         if kind == CTRL_POLICY or collect:
                             build_input(obs_in, o0, o1, o2, hist[i], hist_n[i])
                         if kind == CTRL_POLICY:
-                            raw = forward(pol.sizes, pol.weights, pol.biases, obs_in, mlp_a, mlp_b)
-                            a = bounded_av_accel(p, xi, vi, raw)
+                            out = forward(pol.sizes, pol.weights, pol.biases, obs_in, mlp_a, mlp_b)
+                            r = min(max(out, -p.FS_AMAX), p.FS_AMAX)  # the same lower-level bound as the expert's
+                            a = bounded_av_accel(p, xi, vi, r)
                         else:
-                            a = av_accel(p, xi, vi, has, v_l, gap)
+                            r, a = av_accel(p, xi, vi, has, v_l, gap)
                         if collect and keep_pair(p, s, i):
                             if n_data < data_obs.shape[0]:
                                 for q in range(obs_in.shape[0]):
@@ -116,11 +119,13 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                                 data_act[n_data] = a if kind == CTRL_EXPERT else expert_accel(p, xi, vi, has, v_l, gap)
                             n_data += 1
                     else:
-                        a = human_accel_parts(p, vi, free, cap, has, v_l, gap)
+                        r = human_raw(p, vi, free, has, v_l, gap)
+                        a = bound_human(p, r, cap)
                     if push_now:
                         hist_n[i] = push(hist[i], hist_n[i], o0, o1, o2)
                 else:
-                    a = human_accel_parts(p, vi, free, cap, has, v_l, gap)
+                    r = human_raw(p, vi, free, has, v_l, gap)
+                    a = bound_human(p, r, cap)
                 eps = 0.0
                 if sig > 0.0 and not (is_av[i] and _in_control(p, xi)):
                     z, r0, r1, r2, r3 = normal_r(r0, r1, r2, r3)
@@ -129,10 +134,14 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                     noise[i] = eps
                 a_c, a_t = a, clip_accel(p, a + eps)
                 if keep:
-                    a_cmd[i], a_tot[i] = a_c, a_t
+                    a_cmd[i], a_tot[i], a_raw[i] = a_c, a_t, r
             else:
-                a_c, a_t = a_cmd[i], a_tot[i]
+                a_c, a_t, r = a_cmd[i], a_tot[i], a_raw[i]
             if do_move:
+                # the hard cap (limit_model = cap) after the noise, then the vehicle bounds again, as
+                # Flow's failsafes; +inf under "desired", where both lines change nothing
+                lim = limit_cap(p, xi, vi)
+                a_t, a_c = clip_accel(p, min(a_t, lim)), clip_accel(p, min(a_c, lim))
                 x_new, v_new, code = safe_step(xi, vi, a_t, dt, has, xn_l, vn_l, length, b_e)
                 a_metric = a_c
                 if code > 0:
@@ -141,13 +150,16 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                     n_hard += code == 2
                     n_coll += code == 3
                 if eval_window and _in_control(p, xi):
-                    ev_v[n_ctrl], ev_a[n_ctrl] = vi, a_metric
+                    ev_v[n_ctrl], ev_a[n_ctrl], ev_r[n_ctrl], ev_d[n_ctrl], ev_i[n_ctrl] = vi, a_metric, r, x_new - xi, i
                     if is_av[i]:
                         ev_av_at[n_av] = n_ctrl
                         n_av += 1
                     n_ctrl += 1
                     s_d += x_new - xi
                     s_ar += abs((v_new - vi) / dt)
+                    if xi >= p.APPROACH_START:  # the control range ends where the slow segment starts
+                        n_appr += 1
+                        s_appr += vi
                 x[i], v[i], a_out[i] = x_new, v_new, a_metric
                 xn_l, vn_l = x_new, v_new
             xo_l, vo_l = xi, vi
@@ -163,7 +175,11 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
             acc[ACC.AV_STEPS] += n_av
             acc[ACC.DIST] += s_d
             acc[ACC.SUM_ABS_A_REAL] += s_ar
+            acc[ACC.N_APPROACH] += n_appr
+            acc[ACC.SUM_V_APPROACH] += s_appr
             _add_evaluation(acc, dt, n_ctrl, ev_v, ev_a, ev_av_at, n_av, wk.eval_f[b], energy_models, coeffs)
+            if n_ctrl > 0:
+                _add_paper_metrics(p, acc, s, n_ctrl, ev_r, ev_d, ev_i, wk.eval_f[b], st.seg[b])
 
 
 @kernel
@@ -187,6 +203,44 @@ def _add_evaluation(acc, dt, n, ev_v, ev_a, av_at, n_av, ev_f, energy_models, co
     acc[ACC.SUM_ABS_A] += s_a
     acc[ACC.FUEL_RAV4] += f_rav4 * dt
     acc[ACC.FUEL_PAPER] += f_pap * dt
+
+
+SEGMENT_M = 50.0        # [m] the authors' fuel-economy segment
+SEGMENT_MPG_MAX = 100.0  # [mile/gal] recorded segment values at or above this are discarded (the authors' filter)
+SEGMENT_EPS_GAL = 1e-6  # [gal] added to a segment's fuel before dividing (the authors' code)
+
+
+@kernel
+def _add_paper_metrics(p, acc, s, n, ev_r, ev_d, ev_i, ev_f, seg):
+    """The paper's metric definitions (docs/model.md section 7), beside ours. |accel|: this step's
+    mean over the n evaluated vehicles of |raw command|, summed over steps. mpg: each vehicle's
+    open segment gathers distance and fuel; every SEGMENT_M metres it records
+    SEGMENT_M / (1609.344 * (1e-6 + gallons)) per set-up, kept if below SEGMENT_MPG_MAX and taken
+    in the window's second half, and starts again. A vehicle's open segment is dropped when it
+    leaves the control range (it never accumulates again) and cleared when its slot is reused."""
+    s_r = 0.0
+    for k in range(n):
+        s_r += abs(ev_r[k])
+    acc[ACC.EVAL_STEPS] += 1.0
+    acc[ACC.SUM_STEP_A_PAPER] += s_r / n
+    late = s >= p.HALF_STEP
+    dt = p.DT
+    for k in range(n):
+        g = seg[ev_i[k]]
+        g[0] += ev_d[k]
+        g[1] += ev_f[0, k] * dt
+        g[2] += ev_f[1, k] * dt
+        if g[0] >= SEGMENT_M:
+            if late:
+                m_rav4 = SEGMENT_M / (METERS_PER_MILE * (SEGMENT_EPS_GAL + g[1] * p.GAL_RAV4))
+                m_pap = SEGMENT_M / (METERS_PER_MILE * (SEGMENT_EPS_GAL + g[2] * p.GAL_PAPER))
+                if m_rav4 < SEGMENT_MPG_MAX:
+                    acc[ACC.SEG_MPG_RAV4] += m_rav4
+                    acc[ACC.SEG_N_RAV4] += 1.0
+                if m_pap < SEGMENT_MPG_MAX:
+                    acc[ACC.SEG_MPG_PAPER] += m_pap
+                    acc[ACC.SEG_N_PAPER] += 1.0
+            g[0], g[1], g[2] = 0.0, 0.0, 0.0
 
 
 @kernel
