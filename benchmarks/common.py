@@ -1,6 +1,6 @@
 """Shared helpers of the benchmark scripts: machine info, threads, scenario builders, timing, output.
 
-Every rate is in vehicle-updates per second (STYLE.md): the sum over steps of the vehicles on
+Every rate is in vehicle-updates per second (docs/style.md): the sum over steps of the vehicles on
 the road, divided by the wall seconds of the simulation loop. The loop is timed by
 `microsim.simulate` itself (`Result.wall_s`), so JIT compilation, state set-up and file output
 are excluded; every measurement is preceded by an untimed pilot run of the same shapes.

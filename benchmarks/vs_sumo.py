@@ -40,7 +40,7 @@ teleports), --max-depart-delay (default 60 s) so that the insertion backlog stay
 from which its vehicle-updates are summed.
 
 Vehicle-updates per second = sum over steps of the vehicles on the road / wall seconds
-(STYLE.md). Behaviour is measured in the studied section before the slow segment (the control
+(docs/style.md). Behaviour is measured in the studied section before the slow segment (the control
 range [road.entry_length, road.slow_start)) over the evaluation window (the `horizon` seconds
 after `warmup`): mean and standard deviation of speed over vehicle-steps, the fraction of
 vehicle-steps below 1 m/s and above 8 m/s ("stop-and-go" when both exceed 5 %), and the

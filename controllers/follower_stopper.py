@@ -1,4 +1,4 @@
-"""Follower Stopper (Stern et al. 2018) with the paper's gap recovery, REFERENCE.md section 5."""
+"""Follower Stopper (Stern et al. 2018) with the paper's gap recovery, docs/model.md section 5."""
 from dataclasses import dataclass
 
 from controllers.kernel import kernel
@@ -59,7 +59,7 @@ _DEFAULT = FollowerStopperParams()
 
 
 def command_speed(gap, v, v_lead, u, c=0.0):
-    """The Follower Stopper's v_cmd [m/s] for plain floats, with REFERENCE.md section 5 defaults.
+    """The Follower Stopper's v_cmd [m/s] for plain floats, with docs/model.md section 5 defaults.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""Intelligent Driver Model (Treiber, Hennecke, Helbing 2000), REFERENCE.md section 1."""
+"""Intelligent Driver Model (Treiber, Hennecke, Helbing 2000), docs/model.md section 1."""
 from dataclasses import dataclass
 import math
 

@@ -1,4 +1,4 @@
-"""The local observation of one AV (REFERENCE.md section 6), shared by the expert's labels and
+"""The local observation of one AV (docs/model.md section 6), shared by the expert's labels and
 the learned policy's inputs, so the two can never see different things.
 
     o = (v / 10, v_lead / 10, min(h, 100) / 100),  no leader: v_lead = 10 m/s, h = 100 m

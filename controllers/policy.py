@@ -19,14 +19,42 @@ VERSION = 1
 
 
 class PolicyArrays(NamedTuple):
+    """One policy as its file holds it."""
     sizes: np.ndarray    # (L+1,) int64 layer widths
-    weights: np.ndarray  # flat float64
+    weights: np.ndarray  # flat float64, each layer (out, in) row-major (torch's layout)
     biases: np.ndarray   # flat float64
+
+
+class KernelPolicies(NamedTuple):
+    """K policies of one architecture, stacked for the step kernel; scenario b runs policy
+    `Params.POL` of its row. Each layer's weights are stored (in, out) row-major, the transpose
+    of the file's, so that `forward`'s inner loop runs over contiguous outputs and vectorises."""
+    sizes: np.ndarray    # (L+1,) int64 layer widths
+    weights: np.ndarray  # (K, n_weights) float64
+    biases: np.ndarray   # (K, n_biases) float64
 
 
 def empty():
     """A placeholder for batches that run no policy (keeps the kernel's types stable)."""
-    return PolicyArrays(np.zeros(2, np.int64), np.zeros(0), np.zeros(0))
+    return KernelPolicies(np.zeros(2, np.int64), np.zeros((1, 0)), np.zeros((1, 0)))
+
+
+def for_kernel(policies, names=None):
+    """Stack PolicyArrays of one architecture into KernelPolicies; `names` label them in errors."""
+    sizes = policies[0].sizes
+    for k, pa in enumerate(policies):
+        if not np.array_equal(pa.sizes, sizes):
+            what = names[k] if names else f"policy {k}"
+            raise ConfigError(f"av.policy={what!r} has layer sizes {pa.sizes.tolist()}, but the batch's first "
+                              f"policy has {sizes.tolist()}; one batch runs one architecture")
+    w = np.empty((len(policies), sum(int(sizes[k] * sizes[k + 1]) for k in range(len(sizes) - 1))))
+    for k, pa in enumerate(policies):
+        off = 0
+        for layer in range(len(sizes) - 1):
+            n_in, n_out = int(sizes[layer]), int(sizes[layer + 1])
+            w[k, off:off + n_in * n_out] = pa.weights[off:off + n_in * n_out].reshape(n_out, n_in).T.ravel()
+            off += n_in * n_out
+    return KernelPolicies(sizes.astype(np.int64), w, np.stack([pa.biases for pa in policies]).astype(np.float64))
 
 
 def load(path):
@@ -76,21 +104,28 @@ def max_width(sizes):
 
 @kernel
 def forward(sizes, weights, biases, x, buf_a, buf_b):
-    """MLP output for input x (sizes[0],), using two scratch buffers of at least max(sizes)."""
+    """MLP output for input x (sizes[0],), from one policy's KernelPolicies rows, using two scratch
+    buffers of at least max(sizes). Each output is its bias plus the inputs' terms in input order,
+    as a dot product would sum them; looping over outputs innermost lets LLVM vectorise without
+    reordering any sum."""
     n_layers = sizes.shape[0] - 1
     for q in range(sizes[0]):
         buf_a[q] = x[q]
-    w_off, b_off = 0, 0
+    # unsigned offsets: no wraparound test on each access, which kept LLVM from vectorising (1.4 -> 0.5 us)
+    w_off, b_off = np.uint64(0), np.uint64(0)
     src, dst = buf_a, buf_b
     for layer in range(n_layers):
-        n_in, n_out = sizes[layer], sizes[layer + 1]
-        last = layer == n_layers - 1
+        n_in, n_out = np.uint64(sizes[layer]), np.uint64(sizes[layer + 1])
         for o in range(n_out):
-            s = biases[b_off + o]
-            row = w_off + o * n_in
-            for q in range(n_in):
-                s += weights[row + q] * src[q]
-            dst[o] = s if last or s > 0.0 else 0.0
+            dst[o] = biases[b_off + o]
+        for q in range(n_in):
+            xq = src[q]
+            row = w_off + q * n_out
+            for o in range(n_out):
+                dst[o] += weights[row + o] * xq
+        if layer < n_layers - 1:
+            for o in range(n_out):
+                dst[o] = dst[o] if dst[o] > 0.0 else 0.0
         w_off += n_in * n_out
         b_off += n_out
         src, dst = dst, src

@@ -1,4 +1,4 @@
-"""Command line: `imitation train`, `imitation evaluate` (DESIGN.md contract).
+"""Command line: `imitation train`, `imitation evaluate` (docs/architecture.md contract).
 
 Bad input gets one line on stderr naming the key, the value and what is allowed, and exit status 2.
 """

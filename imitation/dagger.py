@@ -1,4 +1,4 @@
-"""DAgger (Ross et al. 2011) from the non-local expert to a local MLP policy, REFERENCE.md section 6.
+"""DAgger (Ross et al. 2011) from the non-local expert to a local MLP policy, docs/model.md section 6.
 
     D <- pairs from `initial_rollouts` expert rollouts (random grid cells, cached warm-ups)
     for each epoch:

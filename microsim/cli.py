@@ -1,4 +1,4 @@
-"""Command line: `microsim run`, `microsim scenarios`, `microsim gap-recovery` (DESIGN.md contract; the demo is `imitation demo`).
+"""Command line: `microsim run`, `microsim scenarios`, `microsim gap-recovery` (docs/architecture.md contract; the demo is `imitation demo`).
 
 Bad input gets one line on stderr naming the key, the value and what is allowed, and exit status 2.
 """

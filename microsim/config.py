@@ -77,7 +77,7 @@ class RingConfig:
 
 @dataclass(frozen=True)
 class LaneChangeParams:
-    """MOBIL-like lane changes (Kesting, Treiber, Helbing 2007), REFERENCE.md section 3.
+    """MOBIL-like lane changes (Kesting, Treiber, Helbing 2007), docs/model.md section 3.
 
     `frequency` is how often a driver reconsiders its lane: each step a human evaluates MOBIL
     with probability min(1, frequency*dt), so 1/frequency is the mean time between two looks.
@@ -127,7 +127,7 @@ class AVConfig:
 
 @dataclass(frozen=True)
 class ObsConfig:
-    """AV observation history (REFERENCE.md section 6): the past `history` observations, one every `every` s."""
+    """AV observation history (docs/model.md section 6): the past `history` observations, one every `every` s."""
     history: int = 5               # N past observations in the policy input; 0 = current step only [-]
     every: float = 2.0             # sampling interval of the history [s]
 

@@ -1,4 +1,4 @@
-"""Fuel-rate polynomial fits (Autonomie, as used by Flow/CIRCLES), REFERENCE.md section 7.
+"""Fuel-rate polynomial fits (Autonomie, as used by Flow/CIRCLES), docs/model.md section 7.
 
     f = C0 + C1 v + C2 v^2 + C3 v^3 + p0 a + p1 a v + p2 a v^2 + q0 a+^2 + q1 a+^2 v   [g/s]
 

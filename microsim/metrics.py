@@ -1,4 +1,4 @@
-"""Metrics from the online accumulators (DESIGN.md contract), per scenario and averaged over grids.
+"""Metrics from the online accumulators (docs/architecture.md contract), per scenario and averaged over grids.
 
 Units: mean_speed, speed_std, approach_speed [m/s]; accel_abs_mean* [m/s^2]; mpg* [mile/gal];
 outflow_vph_per_lane [veh/h/lane]; wall_s [s]; counts [-]. Speed and acceleration statistics

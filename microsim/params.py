@@ -67,6 +67,7 @@ class Params(NamedTuple):
     HALF_STEP: float  # first step of the evaluation window's second half (segment mpg) [-]
     GAL_RAV4: float  # gallons per gram of fuel, set-up "rav4" [gal/g]
     GAL_PAPER: float  # gallons per gram, set-up "paper-code" [gal/g]
+    POL: float  # index of the scenario's policy among the batch's KernelPolicies [-]
 
 
 NAMES = Params._fields
@@ -81,15 +82,16 @@ CTRL_IDM, CTRL_FS, CTRL_EXPERT, CTRL_POLICY = (CONTROLLERS.index(c) for c in ("i
 def read(P, b):
     """The Params of scenario b."""
     r = P[b]
-    return Params(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], r[16], r[17], r[18], r[19], r[20], r[21], r[22], r[23], r[24], r[25], r[26], r[27], r[28], r[29], r[30], r[31], r[32], r[33], r[34], r[35], r[36], r[37], r[38], r[39], r[40], r[41], r[42], r[43], r[44], r[45], r[46], r[47], r[48], r[49])
+    return Params(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], r[16], r[17], r[18], r[19], r[20], r[21], r[22], r[23], r[24], r[25], r[26], r[27], r[28], r[29], r[30], r[31], r[32], r[33], r[34], r[35], r[36], r[37], r[38], r[39], r[40], r[41], r[42], r[43], r[44], r[45], r[46], r[47], r[48], r[49], r[50])
 
 
-def pack(cfg, collect=0.0, salt=0):
-    """One row of P for a validated ScenarioConfig; `collect` > 0 records expert-labelled pairs at that keep fraction."""
-    return _pack(cfg, collect, salt)
+def pack(cfg, collect=0.0, salt=0, policy=0):
+    """One row of P for a validated ScenarioConfig; `collect` > 0 records expert-labelled pairs at that
+    keep fraction; `policy` is the index of the scenario's policy in the batch."""
+    return _pack(cfg, collect, salt, policy)
 
 
-def _pack(cfg, collect, salt):
+def _pack(cfg, collect, salt, policy):
     r, idm, veh, lc, inf, av, fs = cfg.road, cfg.idm, cfg.vehicle, cfg.lane_change, cfg.inflow, cfg.av, cfg.av.fs
     ring = cfg.is_ring
     c0, c1 = cfg.control_range()
@@ -114,5 +116,6 @@ def _pack(cfg, collect, salt):
         APPROACH_START=np.inf if ring else r.slow_start - APPROACH_ZONE,
         HALF_STEP=float(cfg.sim.warmup_steps + cfg.sim.horizon_steps // 2),
         GAL_RAV4=gal_per_g[SETUP_NAMES.index("rav4")], GAL_PAPER=gal_per_g[SETUP_NAMES.index("paper-code")],
+        POL=float(policy),
     )
     return np.array(vals, dtype=np.float64)

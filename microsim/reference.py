@@ -1,11 +1,11 @@
 """Slow, obviously correct reference for one simulation step of one scenario (the test oracle).
 
-Written from REFERENCE.md and the documented semantics of `microsim.kernels`, not from the
+Written from docs/model.md and the documented semantics of `microsim.kernels`, not from the
 kernels' data structures: leaders and followers come from sorting the active vehicles of
 each lane by position afresh at every phase, the free stack is a Python list, the models
 (IDM, posted-limit cap, Follower Stopper, MOBIL, ballistic update with its safety bound, the
 fuel polynomials) are spelled out below in plain Python, and the fuel coefficients are copied
-from the table of REFERENCE.md section 7 rather than imported. Only the scalar random draws of
+from the table of docs/model.md section 7 rather than imported. Only the scalar random draws of
 `microsim.rng` are shared, so that the reference consumes the same stream in the same order:
 
     1. at the warm-up step (AV mode only): one uniform per lane, lanes ascending (AV offsets)
@@ -14,7 +14,7 @@ from the table of REFERENCE.md section 7 rather than imported. Only the scalar r
        lanes ascending, front vehicle first
     4. inflow: one exponential per arrival (Poisson headways only), lanes ascending
 
-Semantics mirrored from the kernels where REFERENCE.md leaves a choice (each is a decision of
+Semantics mirrored from the kernels where docs/model.md leaves a choice (each is a decision of
 the kernels, documented in their docstrings):
 
 - Ring positions are unwrapped; the lane's front vehicle (largest x) follows its last vehicle
@@ -49,7 +49,7 @@ from microsim import params as PP
 from microsim.kernels.boundaries import AV_CREDIT_EPS
 from microsim.rng import exponential, normal, uniform
 
-# ---- fuel fits, copied from REFERENCE.md section 7 -------------------------------------------
+# ---- fuel fits, copied from docs/model.md section 7 -------------------------------------------
 # (C0, C1, C2, C3, p0, p1, p2, q0, q1)
 FUEL_FITS = {
     "rav4_2019_v1": (0.2451048741649357, 0.0038917402957447927, 0.0, 3.300502213720286e-05,
@@ -68,7 +68,7 @@ FUEL_SETUPS = ((ACC.FUEL_RAV4, "rav4_2019_v2", "rav4_2019_v2"),
 
 
 def fuel_rate(model, v, a):
-    """Fuel rate [g/s] from REFERENCE.md section 7 (grade 0), with each model's floor."""
+    """Fuel rate [g/s] from docs/model.md section 7 (grade 0), with each model's floor."""
     C0, C1, C2, C3, p0, p1, p2, q0, q1 = FUEL_FITS[model]
     ap = max(a, 0.0)
     f = (C0 + C1 * v + C2 * v ** 2 + C3 * v ** 3
@@ -199,7 +199,7 @@ def human(p, x, v, leader):
 
 
 def follower_stopper(p, gap, v, v_lead, u):
-    """Stern et al. 2018 v_cmd with the gap-recovery term c (REFERENCE.md section 5)."""
+    """Stern et al. 2018 v_cmd with the gap-recovery term c (docs/model.md section 5)."""
     dv = min(v_lead - v, 0.0)
     dx1 = p.fs_dx10 + dv ** 2 / (2.0 * p.fs_d1)
     dx2 = p.fs_dx20 + dv ** 2 / (2.0 * p.fs_d2)
@@ -227,7 +227,7 @@ def av(p, x, v, leader):
 
 
 def ballistic(x, v, acc, dt):
-    """REFERENCE.md section 2: the vehicle stops inside the step if its speed would turn negative."""
+    """docs/model.md section 2: the vehicle stops inside the step if its speed would turn negative."""
     if v + acc * dt < 0.0:
         return x - v * v / (2.0 * acc), 0.0
     return x + v * dt + 0.5 * acc * dt * dt, v + acc * dt

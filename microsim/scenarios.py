@@ -1,4 +1,4 @@
-"""Named presets (DESIGN.md) and the 27-cell grid of boundary conditions (REFERENCE.md section 4)."""
+"""Named presets (docs/architecture.md) and the 27-cell grid of boundary conditions (docs/model.md section 4)."""
 from dataclasses import replace
 
 from controllers.validation import ConfigError

@@ -41,7 +41,7 @@ def _check_batch(configs):
         for what, get in (("road.kind", lambda c: c.road.kind), ("road.lanes", lambda c: c.road.lanes),
                           ("sim.dt", lambda c: c.sim.dt), ("sim.warmup", lambda c: c.sim.warmup),
                           ("sim.horizon", lambda c: c.sim.horizon), ("capacity", lambda c: c.capacity()),
-                          ("obs.history", lambda c: c.obs.history), ("av.policy", lambda c: c.av.policy)):
+                          ("obs.history", lambda c: c.obs.history), ("obs.every", lambda c: c.obs.every)):
             if get(c) != get(c0):
                 raise ConfigError(f"{what}={get(c)!r} differs within one batch (first scenario has {get(c0)!r}); "
                                   "a batch shares road kind, lanes, time grid, geometry, observation and policy")
@@ -57,15 +57,26 @@ def set_threads(threads, batch=None):
     return numba.get_num_threads()
 
 
-def load_policy(cfg):
-    """PolicyArrays for a batch: the file of av.policy when the controller is "policy", else a placeholder."""
-    if cfg.av.controller != "policy":
-        return policy_file.empty()
-    pol, meta = policy_file.load(cfg.av.policy)
-    if meta["history"] != cfg.obs.history or abs(meta["every_s"] - cfg.obs.every) > 1e-9:
-        raise ConfigError(f"obs.history={cfg.obs.history} obs.every={cfg.obs.every:g} do not match the policy "
-                          f"{cfg.av.policy!r}, trained with history={meta['history']} every={meta['every_s']:g}")
-    return pol
+def load_policies(configs):
+    """(KernelPolicies, per-scenario index) for a batch: every distinct av.policy file of the scenarios
+    that run the "policy" controller, stacked in order of first use; a placeholder when none does.
+    A scenario's result does not depend on which other policies share its batch."""
+    paths = []
+    for c in configs:
+        if c.av.controller == "policy" and c.av.policy not in paths:
+            paths.append(c.av.policy)
+    if not paths:
+        return policy_file.empty(), [0] * len(configs)
+    arrays = []
+    for path in paths:
+        pol, meta = policy_file.load(path)
+        c = next(c for c in configs if c.av.policy == path)
+        if meta["history"] != c.obs.history or abs(meta["every_s"] - c.obs.every) > 1e-9:
+            raise ConfigError(f"obs.history={c.obs.history} obs.every={c.obs.every:g} do not match the policy "
+                              f"{path!r}, trained with history={meta['history']} every={meta['every_s']:g}")
+        arrays.append(pol)
+    index = [paths.index(c.av.policy) if c.av.controller == "policy" else 0 for c in configs]
+    return policy_file.for_kernel(arrays, paths), index
 
 
 class _Runner:
@@ -184,9 +195,9 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     c0 = configs[0]
     if use_cache is None:
         use_cache = not c0.is_ring
-    pol = load_policy(c0)
+    pol, pol_index = load_policies(configs)
     salts = salts if salts is not None else [c.sim.seed for c in configs]
-    P = np.stack([pack(c, collect, s) for c, s in zip(configs, salts)])
+    P = np.stack([pack(c, collect, s, k) for c, s, k in zip(configs, salts, pol_index)])
     compile_s = _Runner(P[:1], make_state(configs[:1]), RecordBuffers.none(1, c0.capacity()), pol).compile()
     n_cached = 0
     warm_wall = 0.0

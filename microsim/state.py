@@ -127,7 +127,7 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1):
 def make_state(configs):
     """Initial state for a batch of configs sharing road kind, lanes and capacity.
 
-    Rings start at rest with uniform spacing (DESIGN.md), optionally with each lane's rearmost
+    Rings start at rest with uniform spacing (docs/architecture.md), optionally with each lane's rearmost
     vehicle displaced by `ring.perturbation` spacings. Open roads start empty; the inflow fills them.
     """
     c0 = configs[0]

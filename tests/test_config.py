@@ -1,4 +1,4 @@
-"""Configs, presets and dotted overrides (microsim/config.py, microsim/scenarios.py), DESIGN.md contracts."""
+"""Configs, presets and dotted overrides (microsim/config.py, microsim/scenarios.py), docs/architecture.md contracts."""
 import dataclasses
 import json
 
@@ -40,7 +40,7 @@ def test_every_preset_builds(name):
 
 
 def test_ring_preset_matches_design(ring):
-    # DESIGN.md: ring = 22 vehicles, 260 m, single lane
+    # docs/architecture.md: ring = 22 vehicles, 260 m, single lane
     assert ring.is_ring
     assert (ring.ring.vehicles, ring.ring.length, ring.road.lanes) == (22, 260.0, 1)
     assert ring.capacity() == 22
@@ -48,7 +48,7 @@ def test_ring_preset_matches_design(ring):
 
 
 def test_i210_preset_matches_reference(i210):
-    # REFERENCE.md section 4: 5 lanes, ~600 m entry, 1609 m section, last 100 m slow, 30 m/s limit, depart 25.5 m/s
+    # docs/model.md section 4: 5 lanes, ~600 m entry, 1609 m section, last 100 m slow, 30 m/s limit, depart 25.5 m/s
     r = i210.road
     assert not i210.is_ring
     assert (r.lanes, r.entry_length, r.section_length, r.slow_length, r.speed_limit) == (5, 600.0, 1609.0, 100.0, 30.0)

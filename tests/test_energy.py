@@ -1,4 +1,4 @@
-"""Fuel-rate fits and mpg (microsim/energy.py, microsim/metrics.py) against REFERENCE.md sections 7 and 8."""
+"""Fuel-rate fits and mpg (microsim/energy.py, microsim/metrics.py) against docs/model.md sections 7 and 8."""
 import math
 
 import numpy as np
@@ -168,7 +168,7 @@ def test_cruise_rate_increasing_in_speed(model, v1, v2):
 
 @pytest.mark.parametrize("v", [20.0, 22.5, 25.0, 27.5, 30.0])
 def test_rav4_v2_steady_speed_mpg_in_published_range(v):
-    # REFERENCE.md section 8: a RAV4-class car at a steady 20..30 m/s comes out at roughly 40..60 mpg
+    # docs/model.md section 8: a RAV4-class car at a steady 20..30 m/s comes out at roughly 40..60 mpg
     T = 100.0
     grams = fuel_rate(V2, v, 0.0) * T
     m = network_mpg(v * T, grams, "rav4")

@@ -1,4 +1,4 @@
-"""Follower Stopper math (controllers/follower_stopper.py) against REFERENCE.md section 5."""
+"""Follower Stopper math (controllers/follower_stopper.py) against docs/model.md section 5."""
 import math
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""IDM math (controllers/idm.py) against REFERENCE.md section 1: hand-worked values and properties."""
+"""IDM math (controllers/idm.py) against docs/model.md section 1: hand-worked values and properties."""
 import math
 
 import pytest

@@ -36,7 +36,8 @@ def test_numba_forward_matches_torch(tmp_path, history):
         want64 = model.double()(torch.from_numpy(x)).numpy()
     w = int(loaded.sizes.max())
     a, b = np.zeros(w), np.zeros(w)
-    got = np.array([policy_file.forward(loaded.sizes, loaded.weights, loaded.biases, row, a, b) for row in x])
+    k = policy_file.for_kernel([loaded])
+    got = np.array([policy_file.forward(k.sizes, k.weights[0], k.biases[0], row, a, b) for row in x])
     np.testing.assert_allclose(got, want64, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(got, want32, rtol=1e-5, atol=1e-6)
 

@@ -1,4 +1,4 @@
-"""Invariants of the step kernel (DESIGN.md "Invariants"), checked after every single step.
+"""Invariants of the step kernel (docs/architecture.md "Invariants"), checked after every single step.
 
 Small, short roads so that a few hundred steps see waves, lane changes, queues at the entry,
 exits, AV placement and the controllers. Then batch, thread and slot-permutation invariance.

@@ -1,4 +1,4 @@
-"""MOBIL properties (REFERENCE.md section 3) on hand-built and random states."""
+"""MOBIL properties (docs/model.md section 3) on hand-built and random states."""
 import numpy as np
 from hypothesis import given, strategies as st_
 

@@ -1,4 +1,4 @@
-"""Physical facts the simulator must reproduce (REFERENCE.md sections 1, 4 and 8)."""
+"""Physical facts the simulator must reproduce (docs/model.md sections 1, 4 and 8)."""
 import numpy as np
 import pytest
 

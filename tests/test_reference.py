@@ -315,7 +315,7 @@ def test_reference_does_not_mutate_its_input():
 
 
 def test_reference_fuel_table_matches_energy_module():
-    """The reference's fuel fits are copied from REFERENCE.md; the shipped ones must agree with them."""
+    """The reference's fuel fits are copied from docs/model.md; the shipped ones must agree with them."""
     from microsim.energy import fuel_rate
     for model in R.FUEL_FITS:
         for v in (0.0, 3.0, 5.98, 6.0, 15.0, 30.0):

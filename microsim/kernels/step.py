@@ -1,6 +1,6 @@
 """One simulation step of one scenario, and the batched run loop (prange over scenarios only).
 
-Phases (DESIGN.md): 1 order (lane lists are kept sorted), 2 accelerations, 3 lane changes,
+Phases (docs/architecture.md): 1 order (lane lists are kept sorted), 2 accelerations, 3 lane changes,
 4 safety bound + ballistic integration with the online accumulators, 5 boundaries. Without
 lane changes, 2 and 4 run in one pass over the lanes (`sweep`).
 Random draws, in this order each step: at the warm-up step only, one uniform per lane for the
@@ -73,6 +73,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     lc_on = p.LC_ON > 0.0
     keep = do_accel and not do_move  # phase 4 runs later and reads the accelerations back
     kind = int(p.CTRL)
+    k_pol = int(p.POL)
     eval_window = s >= p.WARMUP_STEPS
     collect = p.COLLECT > 0.0 and eval_window
     push_now = hist.shape[1] > 0 and s % int(p.HIST_EVERY) == 0
@@ -107,7 +108,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                         if kind == CTRL_POLICY or collect:
                             build_input(obs_in, o0, o1, o2, hist[i], hist_n[i])
                         if kind == CTRL_POLICY:
-                            out = forward(pol.sizes, pol.weights, pol.biases, obs_in, mlp_a, mlp_b)
+                            out = forward(pol.sizes, pol.weights[k_pol], pol.biases[k_pol], obs_in, mlp_a, mlp_b)
                             r = min(max(out, -p.FS_AMAX), p.FS_AMAX)  # the same lower-level bound as the expert's
                             a = bounded_av_accel(p, xi, vi, r)
                         else:
