@@ -10,6 +10,10 @@ Rollouts run entirely in the numba step: the policy is exported to its plain-arr
 evaluated there. After every epoch the model, optimizer, dataset (as per-epoch chunks on
 disk) and every generator state are checkpointed, so `resume=True` continues exactly where a
 run stopped, losing at most the epoch in flight.
+
+Several runs of one observation width train as one group (`train_group`): one stacked model
+evaluated with a batched product per layer, one Adam, and each epoch's rollouts of every run in
+one simulator batch. A single `train` is a group of one.
 """
 import json
 import math
@@ -20,12 +24,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from controllers.observations import input_dim
 from controllers.validation import ConfigError
 from imitation import config as tconfig
 from imitation.dataset import Dataset, read_chunk, write_chunk
-from imitation.model import export, make_model
+from imitation.model import MLP, export, make_model
 from microsim import scenarios, snapshot
 from microsim.io import write_json
 from microsim.simulate import reseed, simulate, warm_states
@@ -42,110 +47,196 @@ def _threads(cfg):
     return cfg.threads if cfg.threads > 0 else os.cpu_count()
 
 
-class Trainer:
-    """One DAgger run in folder `out`."""
+class GroupMLP(nn.Module):
+    """G MLPs of one architecture (imitation.model.MLP) with stacked parameters: layer l holds weights
+    (G, in, out) and biases (G, 1, out), and one batched product per layer evaluates all members.
+    Member k starts from exactly the weights `make_model` gives its seed."""
 
-    def __init__(self, cfg, out, progress=True):
-        self.cfg, self.out, self.progress = cfg, Path(out), progress
+    def __init__(self, models):
+        super().__init__()
+        lins = [m.linears() for m in models]
+        self.weights = nn.ParameterList([nn.Parameter(torch.stack([ls[l].weight.detach().T for ls in lins]).contiguous())
+                                         for l in range(len(lins[0]))])
+        self.biases = nn.ParameterList([nn.Parameter(torch.stack([ls[l].bias.detach()[None, :] for ls in lins]))
+                                        for l in range(len(lins[0]))])
+        self.sizes = models[0].sizes
+
+    def forward(self, x, keep=None, scale=1.0):
+        """x (G, B, in) -> (G, B); keep[l] (G, B, width) is layer l's dropout mask, scaled by `scale`."""
+        h = x
+        last = len(self.weights) - 1
+        for l, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, w)
+            if l < last:
+                h = torch.relu(h)
+                if keep is not None:
+                    h = h * keep[l] * scale
+        return h.squeeze(-1)
+
+    def member(self, k):
+        """Member k as an imitation.model.MLP (for export and prediction)."""
+        m = MLP(self.sizes[0], tuple(self.sizes[1:-1]), 0.0)
+        with torch.no_grad():
+            for lin, w, b in zip(m.linears(), self.weights, self.biases):
+                lin.weight.copy_(w[k].T)
+                lin.bias.copy_(b[k, 0])
+        return m.eval()
+
+
+class Member:
+    """One DAgger run of a group: its config, folder, dataset, generators and log."""
+
+    def __init__(self, cfg, out):
+        self.cfg, self.out = cfg, Path(out)
         self.cells = scenarios.grid(cfg.scenario) if cfg.dagger.cells == "grid" else [cfg.scenario]
-        self.dim = input_dim(cfg.history)
-        self.data = Dataset(self.dim)
-        self.rng = np.random.default_rng(cfg.seed)
-        self.model = make_model(cfg.history, cfg.model.widths, cfg.model.dropout, cfg.seed)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.dagger.lr)
-        self.torch_gen = torch.Generator().manual_seed(cfg.seed + 1)
-        self.epoch = 0          # epochs completed
+        self.data = Dataset(input_dim(cfg.history))
+        self.rng = np.random.default_rng(cfg.seed)            # cells, rollout seeds, minibatches
+        self.torch_gen = torch.Generator().manual_seed(cfg.seed + 1)  # dropout masks
         self.chunks = []        # (file name, pairs) on disk, in order
         self.log = []
+
+    def draw_rollouts(self, n, controller, policy_path=""):
+        """n rollout configs from random cells, with their seeds (the member's generator)."""
+        idx = self.rng.integers(0, len(self.cells), n)
+        seeds = self.rng.integers(0, 2**62, n)
+        cfgs = [replace(self.cells[k], av=replace(self.cells[k].av, controller=controller, policy=policy_path),
+                        sim=replace(self.cells[k].sim, seed=int(s), record_every=0.0))
+                for k, s in zip(idx, seeds)]
+        return cfgs, [int(k) for k in idx], [int(s) for s in seeds]
+
+    def add_chunk(self, obs, act, steps):
+        name = f"chunk_{len(self.chunks):04d}.npz"
+        write_chunk(self.out / "data" / name, obs, act, steps)
+        self.chunks.append((name, int(len(act))))
+        self.data.add(obs, act, steps)
+
+    def state(self):
+        return {"config": tconfig.as_dict(self.cfg), "numpy_rng": self.rng.bit_generator.state,
+                "torch_gen": self.torch_gen.get_state(), "chunks": self.chunks, "log": self.log}
+
+
+class Trainer:
+    """G DAgger runs of one observation width trained as one group (G = 1: a single `imitation train`).
+
+    Each member keeps its own seed, initial weights, dropout masks, dataset and minibatch draws, so
+    member k ends as it would trained alone, to float tolerance (the batched products may round
+    differently). The loss is the sum of the members' mean losses and Adam is elementwise, so one
+    Adam over the stacked parameters is G independent Adams. An epoch's rollouts of every member run
+    as one simulator batch, each scenario with its member's policy. The group's checkpoint (model,
+    optimizer, every generator) lives in `out`, each member's data chunks, policy and logs in its own
+    folder."""
+
+    def __init__(self, cfgs, outs, out=None, progress=True):
+        if len({c.history for c in cfgs}) != 1 or len({c.model.widths for c in cfgs}) != 1:
+            raise ConfigError("a training group shares scenario.obs.history and model.hidden; got "
+                              f"{sorted({c.history for c in cfgs})} and {sorted({c.model.hidden for c in cfgs})}")
+        self.cfgs, self.progress = list(cfgs), progress
+        self.out = Path(out if out is not None else outs[0])
+        self.members = [Member(c, o) for c, o in zip(cfgs, outs)]
+        self.dim = input_dim(cfgs[0].history)
+        self.model = GroupMLP([make_model(c.history, c.model.widths, c.model.dropout, c.seed) for c in cfgs])
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfgs[0].dagger.lr)
+        self.epoch = 0          # epochs completed by every member
         self._warm = None
-        torch.set_num_threads(_threads(cfg))
+        torch.set_num_threads(_threads(cfgs[0]))
 
     # ---- rollouts ---------------------------------------------------------------------------
 
     def warm(self):
         """End-of-warm-up states of the rollout cells, from the snapshot cache (warmed once)."""
         if self._warm is None:
-            st, wall, cached = warm_states(self.cells, use_cache=True, threads=_threads(self.cfg),
-                                           progress=self.progress)
+            cells = self.members[0].cells
+            st, _, _ = warm_states(cells, use_cache=True, threads=_threads(self.cfgs[0]), progress=self.progress)
             self._warm = [snapshot.State(*(getattr(st, f)[b:b + 1] for f in snapshot.State._fields))
-                          for b in range(len(self.cells))]
+                          for b in range(len(cells))]
         return self._warm
 
-    def rollouts(self, n, controller, policy_path=""):
-        """n rollouts as one batch from random cells; returns (pairs obs, pairs act, steps, metrics)."""
+    def rollouts(self, n, controller):
+        """n rollouts per member, all as one batch; returns per member (obs, act, steps, metrics)."""
         warm = self.warm()
-        idx = self.rng.integers(0, len(self.cells), n)
-        seeds = self.rng.integers(0, 2**62, n)
-        cfgs = [replace(self.cells[k], av=replace(self.cells[k].av, controller=controller, policy=policy_path),
-                        sim=replace(self.cells[k].sim, seed=int(s), record_every=0.0))
-                for k, s in zip(idx, seeds)]
+        cfgs, idx, seeds = [], [], []
+        for m in self.members:
+            c, i, s = m.draw_rollouts(n, controller, str(m.out / POLICY) if controller == "policy" else "")
+            cfgs += c
+            idx += i
+            seeds += s
         state = snapshot.concat([snapshot.State(*(a.copy() for a in warm[k])) for k in idx])
-        reseed(state, [int(s) for s in seeds])
+        reseed(state, seeds)
         c0 = cfgs[0]
         # AV-steps in the control range cannot exceed (slots x share, with margin) x steps
         expect = c0.capacity() * max(c0.av.penetration, 1e-3) * 2.0 * c0.sim.horizon_steps
-        capacity = int(math.ceil(expect * self.cfg.dagger.keep * 1.5 + 100))
-        res = simulate(cfgs, state=state, threads=_threads(self.cfg), collect=self.cfg.dagger.keep,
-                       data_capacity=capacity, salts=[int(s) for s in seeds])
+        capacity = int(math.ceil(expect * self.cfgs[0].dagger.keep * 1.5 + 100))
+        res = simulate(cfgs, state=state, threads=_threads(self.cfgs[0]), collect=self.cfgs[0].dagger.keep,
+                       data_capacity=capacity, salts=seeds)
         d = res.data
         if (d.n > capacity).any():
             raise RuntimeError(f"rollout data overflowed its buffer ({int(d.n.max())} > {capacity} pairs)")
-        obs = np.concatenate([d.obs[b, :d.n[b]] for b in range(n)])
-        act = np.concatenate([d.act[b, :d.n[b]] for b in range(n)])
-        return obs, act, n * c0.sim.horizon_steps, res.metrics, res.wall_s
+        out = []
+        for g in range(len(self.members)):
+            bs = range(g * n, (g + 1) * n)
+            obs = np.concatenate([d.obs[b, :d.n[b]] for b in bs])
+            act = np.concatenate([d.act[b, :d.n[b]] for b in bs])
+            out.append((obs, act, n * c0.sim.horizon_steps, res.metrics[g * n:(g + 1) * n]))
+        return out
 
     # ---- training ---------------------------------------------------------------------------
 
     def train_epoch(self):
-        """steps_per_epoch Adam steps on minibatches of the aggregate; returns the mean loss.
-
-        Minibatch indices come from the run's numpy generator and dropout masks from torch's
-        global generator, whose state is swapped in and out here, so both are checkpointed."""
-        dg = self.cfg.dagger
-        obs, act = torch.from_numpy(self.data.obs), torch.from_numpy(self.data.act)
-        idx = torch.from_numpy(self.rng.integers(0, self.data.n, (dg.steps_per_epoch, dg.batch_size)))
-        outer = torch.random.get_rng_state()
-        torch.random.set_rng_state(self.torch_gen.get_state())
+        """steps_per_epoch Adam steps on each member's minibatches of its own aggregate; returns the
+        members' mean losses. Minibatch indices come from each member's numpy generator, dropout
+        masks from its torch generator, both checkpointed."""
+        dg = self.cfgs[0].dagger
+        G, steps, B = len(self.members), dg.steps_per_epoch, dg.batch_size
+        if steps == 0:
+            return [float("nan")] * G
+        offsets = np.cumsum([0] + [m.data.n for m in self.members])
+        obs = torch.from_numpy(np.concatenate([m.data.obs for m in self.members]))
+        act = torch.from_numpy(np.concatenate([m.data.act for m in self.members]))
+        idx = np.stack([m.rng.integers(0, m.data.n, (steps, B)) + offsets[g] for g, m in enumerate(self.members)], 1)
+        idx = torch.from_numpy(idx)  # (steps, G, B)
+        p = self.cfgs[0].model.dropout
+        widths = self.model.sizes[1:-1]
+        # each member's masks for the whole epoch, drawn from its own generator in one call per layer
+        keep = [torch.stack([torch.rand((steps, B, w), generator=m.torch_gen) >= p for m in self.members], 1)
+                for w in widths] if p > 0 else None
+        scale = 1.0 / (1.0 - p)
         threads = torch.get_num_threads()
-        torch.set_num_threads(1)  # a 32-wide MLP on 128 rows: threading costs more than it gives
-        self.model.train()
-        total = torch.zeros((), dtype=torch.float64)
+        torch.set_num_threads(1)  # 32-wide layers on 128 rows: threading costs more than it gives
+        total = torch.zeros(G, dtype=torch.float64)
         try:
-            for k in range(dg.steps_per_epoch):
-                x, y = obs[idx[k]], act[idx[k]]
-                loss = torch.mean((self.model(x) - y) ** 2)
+            for k in range(steps):
+                j = idx[k]
+                x, y = obs[j], act[j]   # (G, B, D), (G, B)
+                pred = self.model(x, None if keep is None else [kl[k] for kl in keep], scale)
+                losses = torch.mean((pred - y) ** 2, dim=1)
                 self.opt.zero_grad(set_to_none=True)
-                loss.backward()
+                losses.sum().backward()
                 self.opt.step()
-                total += loss.detach()
+                total += losses.detach()
         finally:
-            self.model.eval()
             torch.set_num_threads(threads)
-            self.torch_gen.set_state(torch.random.get_rng_state())
-            torch.random.set_rng_state(outer)
-        return float(total) / dg.steps_per_epoch if dg.steps_per_epoch else float("nan")
+        return (total / steps).tolist()
 
-    def predict(self, obs):
-        self.model.eval()
+    def member_predict(self, g, obs):
+        """Member g's prediction for observations (n, D), no dropout."""
         with torch.no_grad():
-            return self.model(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
+            x = torch.from_numpy(np.asarray(obs, np.float32))
+            h = x
+            last = len(self.model.weights) - 1
+            for l, (w, b) in enumerate(zip(self.model.weights, self.model.biases)):
+                h = torch.addmm(b[g, 0], h, w[g])
+                if l < last:
+                    h = torch.relu(h)
+            return h.squeeze(-1).numpy()
 
     # ---- persistence ------------------------------------------------------------------------
 
-    def _add_chunk(self, obs, act, steps):
-        name = f"chunk_{len(self.chunks):04d}.npz"
-        write_chunk(self.out / "data" / name, obs, act, steps)
-        self.chunks.append((name, int(len(act))))
-        self.data.add(obs, act, steps)
-
     def save(self):
-        ckpt = {
-            "format": "microsim-dagger", "version": 1, "config": tconfig.as_dict(self.cfg), "epoch": self.epoch,
-            "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
-            "numpy_rng": self.rng.bit_generator.state, "torch_gen": self.torch_gen.get_state(),
-            "chunks": self.chunks, "log": self.log,
-        }
+        ckpt = {"format": "microsim-dagger", "version": 2, "epoch": self.epoch,
+                "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                "members": [m.state() for m in self.members]}
         tmp = self.out / f"{CHECKPOINT}.tmp{os.getpid()}"
+        self.out.mkdir(parents=True, exist_ok=True)
         torch.save(ckpt, tmp)
         os.replace(tmp, self.out / CHECKPOINT)
 
@@ -158,82 +249,98 @@ class Trainer:
             fmt = ckpt["format"]
         except Exception as e:  # torch raises many types for a damaged file
             raise CheckpointError(f"checkpoint {path} is corrupt: {type(e).__name__}: {e}") from None
-        if fmt != "microsim-dagger" or ckpt.get("version") != 1:
+        if fmt != "microsim-dagger" or ckpt.get("version") != 2:
             raise CheckpointError(f"checkpoint {path} is not a DAgger checkpoint of this version")
-        mine = tconfig.as_dict(self.cfg)
-        theirs = dict(ckpt["config"])
-        theirs.pop("threads", None)  # results do not depend on the thread count
-        mine.pop("threads", None)
-        if theirs != mine:
-            diff = sorted(_diff(theirs, mine))
-            raise CheckpointError(f"checkpoint {path} was made with another configuration: "
-                                  f"{', '.join(diff[:6])}{' ...' if len(diff) > 6 else ''}")
+        if len(ckpt["members"]) != len(self.members):
+            raise CheckpointError(f"checkpoint {path} holds {len(ckpt['members'])} runs, this group has "
+                                  f"{len(self.members)}")
+        for m, st in zip(self.members, ckpt["members"]):
+            mine, theirs = tconfig.as_dict(m.cfg), dict(st["config"])
+            theirs.pop("threads", None)  # results do not depend on the thread count
+            mine.pop("threads", None)
+            if theirs != mine:
+                diff = sorted(_diff(theirs, mine))
+                raise CheckpointError(f"checkpoint {path} was made with another configuration: "
+                                      f"{', '.join(diff[:6])}{' ...' if len(diff) > 6 else ''}")
         self.model.load_state_dict(ckpt["model"])
         self.opt.load_state_dict(ckpt["optimizer"])
-        self.rng.bit_generator.state = ckpt["numpy_rng"]
-        self.torch_gen.set_state(ckpt["torch_gen"])
-        self.epoch, self.log = ckpt["epoch"], ckpt["log"]
-        self.chunks = []
-        for name, n in ckpt["chunks"]:
-            obs, act, steps = read_chunk(self.out / "data" / name, self.dim, n)
-            self.chunks.append((name, n))
-            self.data.add(obs, act, steps)
+        self.epoch = ckpt["epoch"]
+        for m, st in zip(self.members, ckpt["members"]):
+            m.rng.bit_generator.state = st["numpy_rng"]
+            m.torch_gen.set_state(st["torch_gen"])
+            m.log = st["log"]
+            m.chunks = []
+            for name, n in st["chunks"]:
+                obs, act, steps = read_chunk(m.out / "data" / name, self.dim, n)
+                m.chunks.append((name, n))
+                m.data.add(obs, act, steps)
 
     def export(self):
-        return export(self.model, self.out / POLICY, self.cfg.history, self.cfg.scenario.obs.every,
-                      {"train_config": np.array(json.dumps(tconfig.as_dict(self.cfg)))})
+        for g, m in enumerate(self.members):
+            export(self.model.member(g), m.out / POLICY, m.cfg.history, m.cfg.scenario.obs.every,
+                   {"train_config": np.array(json.dumps(tconfig.as_dict(m.cfg)))})
 
     # ---- the loop ---------------------------------------------------------------------------
 
     def run(self, stop_after=None):
-        """Train to cfg.dagger.epochs (or stop after `stop_after` epochs this call, as an interruption would)."""
-        dg = self.cfg.dagger
-        self.out.mkdir(parents=True, exist_ok=True)
-        write_json(self.out / "config.json", tconfig.as_dict(self.cfg))
+        """Train to dagger.epochs (or stop after `stop_after` epochs this call, as an interruption would)."""
+        dg = self.cfgs[0].dagger
+        for m in self.members:
+            m.out.mkdir(parents=True, exist_ok=True)
+            write_json(m.out / "config.json", tconfig.as_dict(m.cfg))
         t_roll = t_train = 0.0
-        if not self.chunks:
+        if not self.members[0].chunks:
             t0 = time.perf_counter()
-            obs, act, steps, metrics, _ = self.rollouts(dg.initial_rollouts, "expert")
+            res = self.rollouts(dg.initial_rollouts, "expert")
             t_roll += time.perf_counter() - t0
-            self._add_chunk(obs, act, steps)
-            self.log.append({"epoch": 0, "kind": "expert", "pairs": self.data.n, "steps": self.data.steps,
-                             "expert_mpg": float(np.mean([m["mpg"] for m in metrics]))})
+            for m, (obs, act, steps, metrics) in zip(self.members, res):
+                m.add_chunk(obs, act, steps)
+                m.log.append({"epoch": 0, "kind": "expert", "pairs": m.data.n, "steps": m.data.steps,
+                              "expert_mpg": float(np.mean([x["mpg"] for x in metrics]))})
             self.export()
             self.save()
         bar = None
         if self.progress:
             from tqdm import tqdm
-            bar = tqdm(total=dg.epochs, initial=self.epoch, desc="DAgger", unit="epoch", dynamic_ncols=True)
+            bar = tqdm(total=dg.epochs, initial=self.epoch, desc=f"DAgger x{len(self.members)}", unit="epoch",
+                       dynamic_ncols=True)
         done_now = 0
         while self.epoch < dg.epochs and (stop_after is None or done_now < stop_after):
             t0 = time.perf_counter()
-            loss = self.train_epoch()
+            losses = self.train_epoch()
             t1 = time.perf_counter()
             self.export()
-            obs, act, steps, metrics, _ = self.rollouts(dg.rollouts_per_epoch, "policy", str(self.out / POLICY))
+            res = self.rollouts(dg.rollouts_per_epoch, "policy")
             t2 = time.perf_counter()
-            err = float(np.mean((self.predict(obs) - act) ** 2)) if len(act) else float("nan")
-            self._add_chunk(obs, act, steps)
             self.epoch += 1
             done_now += 1
-            entry = {"epoch": self.epoch, "kind": "policy", "loss": loss, "imitation_mse": err,
-                     "val_mpg": float(np.mean([m["mpg"] for m in metrics])),
-                     "val_accel_abs_mean": float(np.mean([m["accel_abs_mean"] for m in metrics])),
-                     "pairs": self.data.n, "steps": self.data.steps, "train_s": t1 - t0, "rollout_s": t2 - t1}
-            self.log.append(entry)
+            for g, (m, (obs, act, steps, metrics)) in enumerate(zip(self.members, res)):
+                err = float(np.mean((self.member_predict(g, obs) - act) ** 2)) if len(act) else float("nan")
+                m.add_chunk(obs, act, steps)
+                m.log.append({"epoch": self.epoch, "kind": "policy", "loss": losses[g], "imitation_mse": err,
+                              "val_mpg": float(np.mean([x["mpg"] for x in metrics])),
+                              "val_accel_abs_mean": float(np.mean([x["accel_abs_mean"] for x in metrics])),
+                              "pairs": m.data.n, "steps": m.data.steps, "group": len(self.members),
+                              "train_s": t1 - t0, "rollout_s": t2 - t1})
             t_train += t1 - t0
             t_roll += t2 - t1
             self.save()
-            write_json(self.out / "progress.json", {"epoch": self.epoch, "epochs": dg.epochs})
+            for m in self.members:
+                write_json(m.out / "progress.json", {"epoch": self.epoch, "epochs": dg.epochs})
             if bar is not None:
-                bar.set_postfix(loss=f"{loss:.4f}", mse=f"{err:.4f}", pairs=self.data.n, steps=self.data.steps,
-                                val_mpg=f"{entry['val_mpg']:.1f}")
+                e = self.members[0].log[-1]
+                bar.set_postfix(loss=f"{e['loss']:.4f}", mse=f"{e['imitation_mse']:.4f}", pairs=e["pairs"],
+                                val_mpg=f"{e['val_mpg']:.1f}")
                 bar.update(1)
         if bar is not None:
             bar.close()
-        write_json(self.out / "train_log.json", {"log": self.log, "rollout_s": t_roll, "train_s": t_train})
-        return {"epoch": self.epoch, "pairs": self.data.n, "steps": self.data.steps, "rollout_s": t_roll,
-                "train_s": t_train, "policy": str(self.out / POLICY), "log": self.log}
+        out = []
+        for m in self.members:
+            write_json(m.out / "train_log.json", {"log": m.log, "rollout_s": t_roll, "train_s": t_train,
+                                                  "group": len(self.members)})
+            out.append({"epoch": self.epoch, "pairs": m.data.n, "steps": m.data.steps, "rollout_s": t_roll,
+                        "train_s": t_train, "policy": str(m.out / POLICY), "log": m.log})
+        return out
 
 
 def _diff(a, b, prefix=""):
@@ -247,9 +354,15 @@ def _diff(a, b, prefix=""):
 
 
 def train(cfg=None, out="out/train", resume=False, progress=True, stop_after=None):
-    """Run (or resume) DAgger; returns a summary dict. Refuses to overwrite an existing run."""
+    """Run (or resume) one DAgger run; returns a summary dict. Refuses to overwrite an existing run."""
     cfg = cfg or tconfig.TrainConfig()
-    trainer = Trainer(cfg, out, progress)
+    return train_group([cfg], [out], out, resume, progress, stop_after)[0]
+
+
+def train_group(cfgs, outs, out, resume=False, progress=True, stop_after=None):
+    """Run (or resume) DAgger for several configs of one observation width as one group (checkpoint
+    in `out`, each run's files in its own folder of `outs`); returns one summary per run."""
+    trainer = Trainer(cfgs, outs, out, progress)
     if resume:
         trainer.load()
     elif (Path(out) / CHECKPOINT).exists():

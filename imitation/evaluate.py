@@ -1,5 +1,6 @@
 """Evaluate a learned policy beside the baseline and the expert: one cell or the 27-cell grid."""
 from dataclasses import replace
+from pathlib import Path
 
 from controllers import policy as policy_file
 from microsim import scenarios
@@ -22,10 +23,22 @@ def methods_for(cfg, policies):
     return out
 
 
-def evaluate(path, cfg=None, grid=False, out="out/evaluate", threads=None, quiet=False):
-    """Metrics (and figures) of the policy at `path` against baseline and expert."""
+def policy_names(paths):
+    """Method names for policy files: "policy" for one; for several, each file's folder (its run)."""
+    paths = [Path(p) for p in (paths if isinstance(paths, (list, tuple)) else [paths])]
+    if len(paths) == 1:
+        return {"policy": paths[0]}
+    names = [p.parent.name or p.stem for p in paths]
+    if len(set(names)) < len(names):
+        names = [str(p) for p in paths]
+    return dict(zip(names, paths))
+
+
+def evaluate(paths, cfg=None, grid=False, out="out/evaluate", threads=None, quiet=False):
+    """Metrics (and figures) of the policy file(s) at `paths` against baseline and expert; on the grid,
+    policies of one observation spec run as one batch."""
     cfg = cfg or scenarios.get("i210")
-    methods = methods_for(cfg, {"policy": path})
+    methods = methods_for(cfg, policy_names(paths))
     if grid:
         return run_methods_grid(methods, out, threads, quiet)
     return {name: run_one(c, f"{out}/{name}", threads=threads, quiet=quiet) for name, c in methods.items()}

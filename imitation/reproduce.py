@@ -75,12 +75,36 @@ def train_config(plan, variant, seed):
     return tconfig.build(_overrides(variant, seed, plan))
 
 
-def _train_one(args):
-    from imitation.dagger import CHECKPOINT, train
-    cfg_over, out = args
-    cfg = tconfig.build(dict(cfg_over))
-    train(cfg, out, resume=(Path(out) / CHECKPOINT).exists(), progress=False)
-    return out
+def _train_worker(groups):
+    """One worker's training groups, one after the other: [(group folder, [(overrides, run folder)])]."""
+    from imitation.dagger import CHECKPOINT, train_group
+    for group_out, runs in groups:
+        cfgs = [tconfig.build(dict(over)) for over, _ in runs]
+        train_group(cfgs, [out for _, out in runs], group_out, resume=(Path(group_out) / CHECKPOINT).exists(),
+                    progress=False)
+    return [g for g, _ in groups]
+
+
+def training_plan(runs, workers):
+    """Split the runs [(variant, seed)] into `workers` contiguous shares of near-equal size, in order
+    of observation width, and each share into groups of one width (a group trains and rolls out as
+    one model and one simulator batch). Returns [[(name, [(variant, seed)])] per worker]."""
+    width = lambda r: VARIANTS[r[0]][0]
+    runs = sorted(runs, key=lambda r: (width(r), list(VARIANTS).index(r[0]), r[1]))
+    shares, start = [], 0
+    for w in range(workers):
+        n = len(runs) // workers + (w < len(runs) % workers)
+        shares.append(runs[start:start + n])
+        start += n
+    plan = []
+    for share in shares:
+        groups = {}
+        for r in share:
+            groups.setdefault(width(r), []).append(r)
+        plan.append([("_".join(f"{v}_s{s}" for v, s in g) if len(g) == 1 else
+                      f"group_h{h}_" + "_".join(f"{v.split('_', 1)[1]}{s}" for v, s in g), g)
+                     for h, g in groups.items()])
+    return [p for p in plan if p]
 
 
 def _is_trained(out, cfg):
@@ -117,15 +141,18 @@ class Study:
     # ---- 1. training ---------------------------------------------------------------------------
 
     def train_all(self, bar):
+        """Every DAgger run, as groups of one observation width (imitation.dagger.Trainer) on
+        `plan.workers` processes of one core each; a group's runs share its model and its batches."""
+        runs = [(v, sd) for v in VARIANTS for sd in range(self.plan.seeds)]
         jobs = []
-        for variant in VARIANTS:
-            for seed in range(self.plan.seeds):
-                cfg = train_config(self.plan, variant, seed)
-                out = self.run_dir(variant, seed)
-                if not _is_trained(out, cfg):
-                    over = tuple((k, v) for k, v in _overrides(variant, seed, self.plan).items())
-                    jobs.append((over, str(out), cfg.dagger.epochs))
-        total = len(VARIANTS) * self.plan.seeds * train_config(self.plan, "imitated_history", 0).dagger.epochs
+        for share in training_plan(runs, self.plan.workers):
+            groups = [(str(self.out / "train" / "groups" / name),
+                       [(tuple(_overrides(v, sd, self.plan).items()), str(self.run_dir(v, sd))) for v, sd in g])
+                      for name, g in share
+                      if not all(_is_trained(self.run_dir(v, sd), train_config(self.plan, v, sd)) for v, sd in g)]
+            if groups:
+                jobs.append(groups)
+        total = len(runs) * train_config(self.plan, "imitated_history", 0).dagger.epochs
         if jobs:
             # the first warm-ups happen here once, so the workers only read the cache
             from microsim.simulate import warm_states
@@ -133,7 +160,7 @@ class Study:
                         threads=self.plan.threads, progress=self.progress)
             import multiprocessing as mp
             with ProcessPoolExecutor(max_workers=self.plan.workers, mp_context=mp.get_context("spawn")) as ex:
-                futs = [ex.submit(_train_one, (over, out)) for over, out, _ in jobs]
+                futs = [ex.submit(_train_worker, groups) for groups in jobs]
                 while not all(f.done() for f in futs):
                     time.sleep(1.0)
                     self._train_progress(bar, total)
@@ -169,12 +196,16 @@ class Study:
         return [(f"{method}_s{s}", policy_config(cfg, p)) for s, p in enumerate(self.policies(method))]
 
     def grid(self):
+        """Every method over the 27 cells; the cells of all seeds of a method run as one batch."""
         res = {}
         for method in METHODS:
+            labelled = self.method_configs(self.base, method)
+            grids = [scenarios.grid(cfg) for _, cfg in labelled]
+            metrics = simulate([c for g in grids for c in g], threads=self.plan.threads).metrics
             per_seed = []
-            for label, cfg in self.method_configs(self.base, method):
-                cells = simulate(scenarios.grid(cfg), threads=self.plan.threads).metrics
-                for c, m in zip(scenarios.grid(cfg), cells):
+            for k, (label, _) in enumerate(labelled):
+                cells = metrics[k * len(grids[k]):(k + 1) * len(grids[k])]
+                for c, m in zip(grids[k], cells):
                     m.update(inflow=c.inflow.rate, end_speed=c.road.end_speed)
                 per_seed.append({"label": label, "cells": cells, "average": grid_average(cells)})
             res[method] = per_seed
@@ -215,11 +246,12 @@ class Study:
         for name, cells in sweeps.items():
             table = {}
             for method in ROBUST_METHODS:
-                seeds = []
-                for s_idx in range(len(self.method_configs(q, method))):
-                    cfgs = [self.method_configs(c, method)[s_idx][1] for _, _, c in cells]
-                    ms = simulate(cfgs, threads=self.plan.threads).metrics
-                    seeds.append([{k: m.get(k) for k in KEYS} for m in ms])
+                # all seeds of a method in one batch: [seed 0's cells, seed 1's cells, ...]
+                n_seeds = len(self.method_configs(q, method))
+                cfgs = [self.method_configs(c, method)[s_idx][1] for s_idx in range(n_seeds) for _, _, c in cells]
+                ms = simulate(cfgs, threads=self.plan.threads).metrics
+                seeds = [[{k: m.get(k) for k in KEYS} for m in ms[s_idx * len(cells):(s_idx + 1) * len(cells)]]
+                         for s_idx in range(n_seeds)]
                 table[method] = [{"x": x, "end_speed": u,
                                   **{k: float(np.mean([s[i][k] for s in seeds])) for k in KEYS},
                                   **{k + "_std": float(np.std([s[i][k] for s in seeds])) for k in KEYS}}

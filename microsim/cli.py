@@ -95,14 +95,23 @@ def run_with_baseline(cfg, out, plot=True, threads=None):
     return m, base
 
 
-def run_grid_batch(cfg, threads=None, quiet=False):
-    cells = scenarios.grid(cfg)
-    res = simulate(cells, threads=threads, progress=not quiet)
-    out = []
-    for c, m in zip(cells, res.metrics):
-        out.append(dict(cell=scenarios.cell_name(c), inflow=c.inflow.rate, end_speed=c.road.end_speed,
-                        controller=c.av.controller, seed=c.sim.seed, **m))
-    return out, res
+def run_grids(methods, threads=None, quiet=False):
+    """{name: the 27 cells' metrics} for each method's config; methods whose scenarios can share a
+    batch (the same observation spec) run as one batch, each scenario with its own policy."""
+    batches = {}
+    for name, cfg in methods.items():
+        batches.setdefault((cfg.obs.history, cfg.obs.every), []).append(name)
+    out = {}
+    for names in batches.values():
+        grids = [scenarios.grid(methods[n]) for n in names]
+        res = simulate([c for g in grids for c in g], threads=threads, progress=not quiet)
+        k = 0
+        for name, cells in zip(names, grids):
+            out[name] = [dict(cell=scenarios.cell_name(c), inflow=c.inflow.rate, end_speed=c.road.end_speed,
+                              controller=c.av.controller, seed=c.sim.seed, **m)
+                         for c, m in zip(cells, res.metrics[k:k + len(cells)])]
+            k += len(cells)
+    return {name: out[name] for name in methods}
 
 
 def _grid_values(cells, key):
@@ -130,7 +139,7 @@ def run_methods_grid(methods, out, threads=None, quiet=False):
     heatmaps and, with several methods, side-by-side comparisons. The first method is the reference."""
     out = Path(out)
     t0 = time.perf_counter()
-    results = {name: run_grid_batch(c, threads, quiet)[0] for name, c in methods.items()}
+    results = run_grids(methods, threads, quiet)
     first = next(iter(methods.values()))
     summary = {"scenario": first.name, "configs": {n: to_dict(c) for n, c in methods.items()},
                "inflows": scenarios.GRID_INFLOWS, "end_speeds": scenarios.GRID_END_SPEEDS, "methods": {}}

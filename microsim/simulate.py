@@ -144,7 +144,12 @@ def warm_states(configs, use_cache=True, threads=None, progress=False):
                     states[b] = snapshot.load(path)[0]
                 except snapshot.SnapshotError:
                     states[b] = None  # a stale or broken cache entry is rebuilt below, never used
-    missing = [b for b, s in enumerate(states) if s is None]
+    # scenarios that share a warm-up (seeds of a policy, say) warm it up once
+    first = {}
+    for b, s in enumerate(states):
+        if s is None:
+            first.setdefault(keys[b], b)
+    missing = list(first.values())
     wall = 0.0
     if missing:
         sub = [replace(configs[b], obs=replace(configs[b].obs, history=0)) for b in missing]
@@ -159,11 +164,14 @@ def warm_states(configs, use_cache=True, threads=None, progress=False):
             if use_cache:
                 snapshot.save(snapshot.cache_dir() / f"{keys[b]}.npz", st, j, {"key": keys[b]})
             states[b] = snapshot.State(*(getattr(st, f)[j:j + 1].copy() for f in snapshot.State._fields))
+    for b, s in enumerate(states):
+        if s is None:
+            states[b] = snapshot.State(*(a.copy() for a in states[first[keys[b]]]))
     state = snapshot.concat(states)
     # warm-ups are all human, so the AV observation history starts empty at its configured size
     B, N = state.x.shape
     state = state._replace(hist=np.zeros((B, N, configs[0].obs.history, 3)), hist_n=np.zeros((B, N), np.int64))
-    return state, wall, len(configs) - len(missing)
+    return state, wall, len(configs) - len(missing)  # scenarios that did not run their own warm-up
 
 
 def reseed(state, seeds):

@@ -126,3 +126,43 @@ def test_evaluate_one_cell_against_baseline_and_expert(tmp_path):
     assert res["policy"]["av_share"] > 0
     assert res["baseline"]["av_share"] == 0
     assert (tmp_path / "ev" / "policy" / "metrics.json").exists()
+
+
+def test_a_group_member_ends_as_it_would_trained_alone(tmp_path):
+    from imitation.dagger import train_group
+    cfgs = [tiny(**{"seed": str(s), "dagger.epochs": "2"}) for s in (0, 1, 2)]
+    group = train_group(cfgs, [tmp_path / f"g{s}" for s in range(3)], tmp_path / "group", progress=False)
+    alone = train(cfgs[1], tmp_path / "alone", progress=False)
+    wg, wa = np.load(tmp_path / "g1" / "policy.npz"), np.load(tmp_path / "alone" / "policy.npz")
+    np.testing.assert_allclose(wg["weights"], wa["weights"], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(wg["biases"], wa["biases"], rtol=1e-5, atol=1e-7)
+    assert group[1]["pairs"] == alone["pairs"]
+    # the members really differ: own seeds, own initial weights, own data
+    w0 = np.load(tmp_path / "g0" / "policy.npz")["weights"]
+    assert not np.allclose(w0, wg["weights"])
+    assert group[0]["pairs"] != group[1]["pairs"] or group[0]["log"][-1]["loss"] != group[1]["log"][-1]["loss"]
+
+
+def test_a_group_killed_mid_epoch_resumes_to_the_same_weights(tmp_path, monkeypatch):
+    from imitation import dagger
+    cfgs = [tiny(**{"seed": str(s)}) for s in (0, 1)]
+    outs = lambda tag: [tmp_path / f"{tag}{s}" for s in range(2)]
+    dagger.train_group(cfgs, outs("a"), tmp_path / "a", progress=False)
+    real, calls = dagger.Trainer.rollouts, []
+
+    def dies_in_epoch_3(self, n, controller):
+        calls.append(controller)
+        if controller == "policy" and calls.count("policy") == 3:
+            raise KeyboardInterrupt  # after that epoch's training and export, before its checkpoint
+        return real(self, n, controller)
+
+    monkeypatch.setattr(dagger.Trainer, "rollouts", dies_in_epoch_3)
+    with pytest.raises(KeyboardInterrupt):
+        dagger.train_group(cfgs, outs("b"), tmp_path / "b", progress=False)
+    monkeypatch.setattr(dagger.Trainer, "rollouts", real)
+    rest = dagger.train_group(cfgs, outs("b"), tmp_path / "b", progress=False, resume=True)
+    assert rest[0]["epoch"] == 4
+    for s in range(2):
+        wa, wb = np.load(tmp_path / f"a{s}" / "policy.npz"), np.load(tmp_path / f"b{s}" / "policy.npz")
+        np.testing.assert_array_equal(wa["weights"], wb["weights"])
+        np.testing.assert_array_equal(wa["biases"], wb["biases"])

@@ -1,4 +1,4 @@
-"""Ballistic update (Treiber & Kanagaraj 2015) with a documented safety bound, REFERENCE.md section 2.
+"""Ballistic update (Treiber & Kanagaraj 2015) with a documented safety bound, docs/model.md section 2.
 
 Safety bound: after the step, a follower must be able to stop behind where its leader would
 stop if both braked at the emergency deceleration bE,

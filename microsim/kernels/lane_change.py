@@ -1,4 +1,4 @@
-"""MOBIL-like lane changes (Kesting, Treiber, Helbing 2007), REFERENCE.md section 3.
+"""MOBIL-like lane changes (Kesting, Treiber, Helbing 2007), docs/model.md section 3.
 
 Two phases, as in pynndescent's generate/apply: proposals are computed from a read-only view
 of the lanes, then applied in priority order (lane order, front first) under three rules:
