@@ -79,3 +79,16 @@ def test_scaling_quick(tmp_path):
     for r in d["bytes"]:
         assert _positive(r["bytes_per_slot"]) and r["bytes_per_slot"] == pytest.approx(
             r["state_bytes_per_slot"] + r["work_bytes_per_slot"])
+
+
+def test_train_speed_quick(tmp_path):
+    from benchmarks import train_speed
+    out = tmp_path / "bench"
+    d = train_speed.main(["--quick", "--out", str(out), "--groups", "1", "2"])
+    assert (out / "train_speed.txt").read_text().strip()
+    assert json.loads((out / "train_speed.json").read_text())["benchmark"] == "train_speed"
+    _machine_ok(d["machine"])
+    assert [g["G"] for g in d["groups"]] == [1, 2]
+    for g in d["groups"]:
+        assert _positive(g["torch_s_per_group_step"]) and _positive(g["rollout_s_per_epoch"])
+        assert g["pairs_trained_on"] > 0
