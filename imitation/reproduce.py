@@ -576,10 +576,15 @@ def diagnostic_rows(s):
         rows.append([title, f"{b['mpg_segments']:.2f}", f"{e['mpg_segments']:.2f}",
                      f"{relative_change(e['mpg_segments'], b['mpg_segments']):+.1f} %",
                      f"{b['accel_abs_mean_paper']:.3f}", f"{e['accel_abs_mean_paper']:.3f}",
-                     f"{relative_change(e['accel_abs_mean_paper'], b['accel_abs_mean_paper']):+.1f} %",
+                     _change(e['accel_abs_mean_paper'], b['accel_abs_mean_paper']),
                      f"{b['outflow_vph_per_lane']:.0f}",
                      f"{relative_change(e['outflow_vph_per_lane'], b['outflow_vph_per_lane']):+.1f} %"])
     return rows
+
+
+def _change(new, base, floor=1e-3):
+    """Relative change in %, or the absolute one where the base is about zero (a noise-free baseline)."""
+    return f"{relative_change(new, base):+.1f} %" if abs(base) > floor else f"{new - base:+.3f} (absolute)"
 
 
 def why(s):
