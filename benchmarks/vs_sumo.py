@@ -426,7 +426,10 @@ def run_libsumo(cfg, tools, scen):
 # ---- microsim ------------------------------------------------------------------------------
 
 def microsim_config(warmup, horizon, overrides=None):
-    ov = {"sim.warmup": float(warmup), "sim.horizon": float(horizon), "sim.record_every": 0.0}
+    """The preset under SUMO's own IDM semantics (v0 = min(v0, limit), no anticipation), which is the
+    model the SUMO modes here run; benchmarks.sumo_twin compares the paper's semantics instead."""
+    ov = {"sim.warmup": float(warmup), "sim.horizon": float(horizon), "sim.record_every": 0.0,
+          "road.limit_model": "desired", "road.approach": False}
     ov.update(overrides or {})
     return scenarios.get(PRESET, ov)
 

@@ -54,7 +54,8 @@ PAPER = {  # docs/model.md section 7, grid averages
 class Plan:
     """How much of the study to run; `quick()` is a tiny version of every step."""
     seeds: int = 5
-    workers: int = 2                 # DAgger runs trained side by side, one core each
+    workers: int = 2                 # processes training DAgger groups side by side
+    train_threads: int = 1           # numba threads of each worker's rollouts (torch always runs on 1)
     threads: int = 2                 # numba threads for the evaluations
     train_overrides: tuple = ()      # (key, value) pairs applied to every TrainConfig
     eval_overrides: tuple = (("sim.horizon", EVAL_HORIZON),)  # applied to every evaluation scenario
@@ -361,7 +362,7 @@ def _kept(path, compute):
 
 def _overrides(variant, seed, plan):
     history, c = VARIANTS[variant]
-    ov = {"seed": seed, "threads": 1, "scenario.obs.history": history, "scenario.av.fs.c": c}
+    ov = {"seed": seed, "threads": plan.train_threads, "scenario.obs.history": history, "scenario.av.fs.c": c}
     ov.update(dict(plan.train_overrides))
     return ov
 
