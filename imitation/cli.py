@@ -88,7 +88,8 @@ def cmd_demo(args):
     methods = methods_for(cell, {"imitated": run / POLICY})
     print(f"\n2/3 {', '.join(methods)} on the cell, with time-space diagrams")
     res = {name: run_one(cfg, out / name, threads=args.threads, quiet=True) for name, cfg in methods.items()}
-    keys = ("mpg", "mpg_paper_code", "accel_abs_mean", "speed_std", "outflow_vph_per_lane", "safety_interventions")
+    keys = ("mpg", "mpg_segments", "mpg_paper_code", "accel_abs_mean", "accel_abs_mean_paper", "speed_std",
+            "outflow_vph_per_lane", "safety_interventions")
     rows = [[k] + [res[m].get(k, float("nan")) for m in methods] for k in keys]
     print("\n3/3 results")
     print(render(["metric"] + list(methods), rows,
