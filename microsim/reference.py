@@ -9,7 +9,7 @@ from the table of docs/model.md section 7 rather than imported. Only the scalar 
 `microsim.rng` are shared, so that the reference consumes the same stream in the same order:
 
     1. at the warm-up step (AV mode only): one uniform per lane, lanes ascending (AV offsets)
-    2. one normal per noisy vehicle, in slot order
+    2. one normal per noisy vehicle, in lane order (lanes ascending, front vehicle first)
     3. one uniform per human who might reconsider its lane (only if frequency*dt < 1),
        lanes ascending, front vehicle first
     4. inflow: one exponential per arrival (Poisson headways only), lanes ascending
@@ -26,8 +26,12 @@ the kernels, documented in their docstrings):
   is recomputed.
 - MOBIL evaluates every other vehicle's acceleration with the noise-free human rule (also for
   AVs), on the lanes as they were before any change of this step.
+- Under road.limit_model = "cap" the hard cap (limit - v)/dt applies after the noise, to the
+  noisy and to the noise-free acceleration alike, and the bounds are applied again after it.
 - Fuel and |accel| metrics use the commanded noise-free acceleration, lowered to the realized
-  one where the safety bound intervened, and the speed at the start of the step.
+  one where the safety bound intervened, and the speed at the start of the step. The paper's
+  |accel| reads the raw command (before noise and failsafes); its segment mpg gathers each
+  evaluated vehicle's distance and fuel in the order the vehicles are integrated.
 
 Not covered: the learned-policy controller (refused below) and the AV observation history and
 data collection (State.hist, hist_n), which never feed back into the dynamics of the others.

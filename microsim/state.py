@@ -4,7 +4,7 @@ Fields (B scenarios, L lanes, N vehicle slots per scenario):
 
     x            (B, N)    float64  rear-bumper position [m]; on rings unwrapped (grows without bound)
     v            (B, N)    float64  speed [m/s]
-    a            (B, N)    float64  last step's metric acceleration (commanded, noise-free, after safety) [m/s^2]
+    a            (B, N)    float64  last step's metric acceleration (commanded, noise-free, after the cap and safety) [m/s^2]
     lane         (B, N)    int32    lane index, 0 = rightmost [-]
     active       (B, N)    bool     slot holds a vehicle on the road
     is_av        (B, N)    bool     vehicle is an AV

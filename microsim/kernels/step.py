@@ -49,13 +49,16 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     sqrt(dt)*N(0, sigma) drawn here, in lane order, for humans and for AVs outside the control
     range. AVs build their local observation: the policy acts on it, the expert's action at that
     state is recorded with it when collecting, and it enters the AV's history every HIST_EVERY
-    steps. With lane changes to come, it stores the accelerations in wk (and each vehicle's IDM
-    free term, limit cap and noise, which MOBIL reuses).
+    steps. Each vehicle's raw command (before the approach rule, bounds and noise) is kept for
+    the paper's |accel|. With lane changes to come, it stores the accelerations in wk (and each
+    vehicle's IDM free term, approach cap and noise, which MOBIL reuses).
 
-    Phase 4: the safety bound and the ballistic update, and the online accumulators, summed in
-    locals and added to st.acc once; the evaluated vehicles' speeds and metric accelerations go
-    to wk.eval_v and eval_a (the AVs' positions among them to eval_av_at), and the sums over
-    them are taken afterwards (`_add_evaluation`).
+    Phase 4: under road.limit_model = cap, the hard speed cap on the noisy and on the noise-free
+    acceleration; then the safety bound and the ballistic update, and the online accumulators,
+    summed in locals and added to st.acc once. The evaluated vehicles' speeds, metric and raw
+    accelerations, distances and slots go to wk.eval_* (the AVs' positions among them to
+    eval_av_at), and the sums over them are taken afterwards (`_add_evaluation`,
+    `_add_paper_metrics`).
 
     Each vehicle's leader is the one before it in the lane, so the loop carries the leader's
     state before and after its update instead of looking it up; on a ring the front vehicle
