@@ -34,7 +34,15 @@ def configure():
     base = Path(os.environ.get("MICROSIM_JIT_CACHE", Path.home() / ".cache" / "microsim" / "numba"))
     here = base / source_hash()
     numba.config.CACHE_DIR = str(here)
-    _prune(base, here)
+
+
+def prune_old(n_keep=4):
+    """Remove all but the n_keep most recently used cache folders (older source versions). The
+    command-line tools call it; importing the package deletes nothing."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    base = Path(os.environ.get("MICROSIM_JIT_CACHE", Path.home() / ".cache" / "microsim" / "numba"))
+    _prune(base, base / source_hash(), n_keep)
 
 
 def _prune(base, keep, n_keep=4):

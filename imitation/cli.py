@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from controllers import jit_cache
 from controllers.validation import ConfigError
 from imitation import config as tconfig
 from imitation.dagger import CheckpointError, train
@@ -134,6 +135,7 @@ def main(argv=None):
     r.add_argument("--out", help="output folder (default results/, or out/reproduce_quick with --quick)")
     r.set_defaults(fn=cmd_reproduce)
     args = ap.parse_args(argv)
+    jit_cache.prune_old()
     try:
         args.fn(args)
     except (ConfigError, CheckpointError, DatasetError) as e:

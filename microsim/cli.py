@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers import jit_cache
 from controllers.validation import ConfigError
 from microsim import plots, scenarios
 from microsim.config import CONTROLLERS, apply_overrides, known_keys, parse_set_args, to_dict
@@ -251,6 +252,7 @@ def main(argv=None):
     g.add_argument("--out", default="out/gap_recovery")
     g.set_defaults(fn=cmd_gap_recovery)
     args = ap.parse_args(argv)
+    jit_cache.prune_old()
     try:
         args.fn(args)
     except ConfigError as e:

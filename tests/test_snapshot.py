@@ -58,3 +58,21 @@ def test_corrupt_cache_entry_is_rebuilt_not_used():
     res = simulate(cfg, use_cache=True)
     assert res.warmups_cached == 0
     assert snapshot.load(path)[0].x.shape[0] == 1  # rewritten with a good snapshot
+
+
+def test_importing_the_package_deletes_no_cache_folder(tmp_path):
+    """Old compile-cache folders are pruned by the command-line tools only, never on import."""
+    import subprocess
+    import sys
+    base = tmp_path / "jit"
+    for k in range(6):
+        (base / f"old{k}").mkdir(parents=True)
+        __import__("os").utime(base / f"old{k}", (1e9 + k, 1e9 + k))  # old5 the most recently used
+    env = {**__import__("os").environ, "MICROSIM_JIT_CACHE": str(base)}
+    env.pop("NUMBA_CACHE_DIR", None)
+    subprocess.run([sys.executable, "-c", "import controllers, microsim, imitation"], check=True, env=env, timeout=120)
+    assert {f"old{k}" for k in range(6)} <= {p.name for p in base.iterdir()}  # numba adds the current one
+    subprocess.run([sys.executable, "-c", "from controllers import jit_cache; jit_cache.prune_old(n_keep=4)"],
+                   check=True, env=env, timeout=120)
+    left = {p.name for p in base.iterdir()}
+    assert len(left) == 4 and {"old3", "old4", "old5"} < left  # the current folder and the 3 newest others
