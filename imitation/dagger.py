@@ -221,14 +221,7 @@ class Trainer:
     def member_predict(self, g, obs):
         """Member g's prediction for observations (n, D), no dropout."""
         with torch.no_grad():
-            x = torch.from_numpy(np.asarray(obs, np.float32))
-            h = x
-            last = len(self.model.weights) - 1
-            for l, (w, b) in enumerate(zip(self.model.weights, self.model.biases)):
-                h = torch.addmm(b[g, 0], h, w[g])
-                if l < last:
-                    h = torch.relu(h)
-            return h.squeeze(-1).numpy()
+            return self.model.member(g)(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
 
     # ---- persistence ------------------------------------------------------------------------
 

@@ -31,7 +31,7 @@ class Result:
     wall_s: float = 0.0                 # simulation loop of the evaluation window [s]
     warmup_wall_s: float = 0.0          # simulation loop of warm-ups actually run [s]
     compile_s: float = 0.0              # JIT compile or cache load [s]
-    warmups_cached: int = 0             # scenarios whose warm-up came from the snapshot cache
+    warmups_cached: int = 0             # scenarios that did not run their own warm-up (cache, or shared in the batch)
     data: object = None                 # Data of (observation, expert action) pairs when collecting
 
 
