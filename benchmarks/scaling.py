@@ -28,8 +28,7 @@ from microsim.config import apply_overrides
 from microsim.energy import COEFFS, setup_arrays
 from microsim.kernels import step as K
 from microsim.params import pack, read
-from microsim.record import RecordBuffers
-from microsim.simulate import _Runner, simulate, warm_states
+from microsim.simulate import Stepper, simulate, warm_states
 from microsim.state import make_state
 
 FULL = dict(
@@ -164,13 +163,13 @@ class _Phases:
     road with lane changes (accelerations sweep, lane changes, move sweep; a road without them
     does both sweeps in one pass, which is bit-identical).
 
-    The buffers (Work, policy placeholder, data, record) come from the simulator's own _Runner,
+    The buffers (Work, policy placeholder, data, record) come from the simulator's own Stepper,
     so they match what run_batch receives; the phase calls mirror run_scenario and must follow
     it when its phases change (`phase_loop_matches_kernel` in the output says whether they do)."""
 
     def __init__(self, cfgs, st):
         P = np.stack([pack(c) for c in cfgs])
-        r = _Runner(P, st, RecordBuffers.none(st.x.shape[0], st.x.shape[1]))
+        r = Stepper(P, st)
         self.P, self.st, self.wk, self.pol, self.data = r.P, r.state, r.work, r.pol, r.data
         self.models = setup_arrays()[0]
         self.n_lanes = st.order.shape[1]
@@ -269,7 +268,7 @@ def bytes_per_slot(plan):
     for name, cfgs, fill in cases:
         st = common.filled_highway_state(cfgs) if fill else make_state(cfgs)
         B, N = st.x.shape
-        work = _Runner(np.stack([pack(c) for c in cfgs]), st, RecordBuffers.none(B, N)).work  # as simulate sizes it
+        work = Stepper(np.stack([pack(c) for c in cfgs]), st).work  # as simulate sizes it
         sb, wb = common.state_bytes(st, work)
         row = {"case": name, "batch": B, "slots": N, "lanes": st.order.shape[1],
                "state_bytes_per_slot": sb / (B * N), "work_bytes_per_slot": wb / (B * N),

@@ -127,7 +127,7 @@ from benchmarks.common import header_line, machine_info, write_text
 from benchmarks.vs_sumo import LEADER_RANGE, MAX_DEPART_DELAY, find_sumo, sumo_options, sumo_scenario
 from controllers.follower_stopper import NO_LEADER_GAP, command_speed
 from controllers.idm import idm_accel, idm_free_accel
-from controllers.kernel import kernel
+from microsim.jit_cache import kernel
 from microsim import energy, scenarios
 from microsim.config import known_keys
 from microsim.io import write_json

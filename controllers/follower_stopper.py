@@ -20,14 +20,14 @@ class FollowerStopperParams:
 
     def __post_init__(self):
         for name in ("dx10", "dx20", "dx30"):
-            check_range(f"av.fs.{name}", getattr(self, name), 0.0, 100.0)
+            check_range(name, getattr(self, name), 0.0, 100.0)
         if not self.dx10 < self.dx20 < self.dx30:
-            bad = "av.fs.dx10" if not self.dx10 < self.dx20 else "av.fs.dx20"
-            raise ConfigError(f"{bad}={getattr(self, bad[6:])!r} breaks dx10 < dx20 < dx30 "
-                              f"(got {self.dx10}, {self.dx20}, {self.dx30})")
+            bad = "dx10" if not self.dx10 < self.dx20 else "dx20"
+            raise ConfigError(f"{bad}={getattr(self, bad)!r} breaks dx10 < dx20 < dx30 "
+                              f"(got {self.dx10}, {self.dx20}, {self.dx30})", bad)
         for name in ("d1", "d2", "d3", "a_max"):
-            check_range(f"av.fs.{name}", getattr(self, name), 0.0, 20.0, lo_open=True)
-        check_range("av.fs.c", self.c, 0.0, 1.0)
+            check_range(name, getattr(self, name), 0.0, 20.0, lo_open=True)
+        check_range("c", self.c, 0.0, 1.0)
 
 
 @kernel

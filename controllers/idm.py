@@ -19,13 +19,13 @@ class IDMParams:
     noise: float = 0.3    # sigma of the acceleration noise; added as sqrt(dt)*N(0, noise) [m/s^2 * s^-1/2]
 
     def __post_init__(self):
-        check_range("idm.v0", self.v0, 0.0, 100.0, lo_open=True)
-        check_range("idm.T", self.T, 0.0, 10.0, lo_open=True)
-        check_range("idm.a", self.a, 0.0, 10.0, lo_open=True)
-        check_range("idm.b", self.b, 0.0, 10.0, lo_open=True)
-        check_range("idm.delta", self.delta, 0.0, 20.0, lo_open=True)
-        check_range("idm.s0", self.s0, 0.0, 50.0)
-        check_range("idm.noise", self.noise, 0.0, 5.0)
+        check_range("v0", self.v0, 0.0, 100.0, lo_open=True)
+        check_range("T", self.T, 0.0, 10.0, lo_open=True)
+        check_range("a", self.a, 0.0, 10.0, lo_open=True)
+        check_range("b", self.b, 0.0, 10.0, lo_open=True)
+        check_range("delta", self.delta, 0.0, 20.0, lo_open=True)
+        check_range("s0", self.s0, 0.0, 50.0)
+        check_range("noise", self.noise, 0.0, 5.0)
 
 
 @kernel

@@ -1,22 +1,14 @@
 """A learned MLP policy as plain arrays, evaluated inside the numba step.
 
-File format (`.npz`, written by imitation.model.export): `format` = "microsim-mlp",
-`version` = 1, `sizes` (L+1,) int64 layer widths from input to output, `weights` (flat
-float64, layer by layer, each (out, in) row-major), `biases` (flat float64), `history` and
-`every_s` (the observation spec it was trained with), and `activation` = "relu".
-Hidden layers use ReLU, the output is linear. Dropout is a training-time device only.
+Hidden layers use ReLU, the output is linear; dropout is a training-time device only. The
+policy file that holds these arrays is read and written by `microsim/policy_file.py`.
 """
 from typing import NamedTuple
 
 import numpy as np
 
 from controllers.kernel import kernel
-from controllers.observations import input_dim
 from controllers.validation import ConfigError
-
-FORMAT = "microsim-mlp"
-VERSION = 1
-
 
 class PolicyArrays(NamedTuple):
     """One policy as its file holds it."""
@@ -55,47 +47,6 @@ def for_kernel(policies, names=None):
             w[k, off:off + n_in * n_out] = pa.weights[off:off + n_in * n_out].reshape(n_out, n_in).T.ravel()
             off += n_in * n_out
     return KernelPolicies(sizes.astype(np.int64), w, np.stack([pa.biases for pa in policies]).astype(np.float64))
-
-
-def load(path):
-    """(PolicyArrays, meta) from a policy file; raises ConfigError on anything malformed."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            fmt, ver = str(z["format"]), int(z["version"])
-            sizes = z["sizes"].astype(np.int64)
-            w, b = z["weights"].astype(np.float64), z["biases"].astype(np.float64)
-            history, every_s = int(z["history"]), float(z["every_s"])
-            act = str(z["activation"])
-    except (OSError, KeyError, ValueError) as e:
-        raise ConfigError(f"av.policy={str(path)!r} is not a readable policy file: {e}") from None
-    if fmt != FORMAT or ver != VERSION:
-        raise ConfigError(f"av.policy={str(path)!r} has format {fmt!r} v{ver}; this code reads {FORMAT!r} v{VERSION}")
-    if act != "relu" or sizes.ndim != 1 or len(sizes) < 2 or sizes[-1] != 1 or (sizes <= 0).any():
-        raise ConfigError(f"av.policy={str(path)!r} has an unsupported layout (sizes {sizes.tolist()}, {act})")
-    n_w = int(sum(sizes[k] * sizes[k + 1] for k in range(len(sizes) - 1)))
-    n_b = int(sizes[1:].sum())
-    if w.size != n_w or b.size != n_b or not (np.isfinite(w).all() and np.isfinite(b).all()):
-        raise ConfigError(f"av.policy={str(path)!r} is corrupt: {w.size} weights and {b.size} biases for sizes "
-                          f"{sizes.tolist()}, or non-finite values")
-    if sizes[0] != input_dim(history):
-        raise ConfigError(f"av.policy={str(path)!r} takes {sizes[0]} inputs but history={history} gives "
-                          f"{input_dim(history)}")
-    return PolicyArrays(sizes, w, b), {"history": history, "every_s": every_s}
-
-
-def save(path, sizes, weights, biases, history, every_s, extra=None):
-    """Write a policy file atomically."""
-    import os
-    from pathlib import Path
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, format=np.array(FORMAT), version=np.array(VERSION), sizes=np.asarray(sizes, np.int64),
-                 weights=np.asarray(weights, np.float64), biases=np.asarray(biases, np.float64),
-                 history=np.array(history), every_s=np.array(float(every_s)), activation=np.array("relu"),
-                 **(extra or {}))
-    os.replace(tmp, path)
 
 
 def max_width(sizes):

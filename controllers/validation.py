@@ -2,7 +2,22 @@
 
 
 class ConfigError(ValueError):
-    """An invalid configuration value; the message names the dotted key, the value and what is allowed."""
+    """An invalid configuration value; the message names the key, the value and what is allowed.
+
+    A config class names its own fields (`key`, at the start of the message); a config that
+    holds it as a field adds that field's name in front (`within`), so the user reads the dotted
+    path they typed (`scenario.av.fs.c` inside a training config, `av.fs.c` in a scenario)."""
+
+    def __init__(self, message, key=None):
+        super().__init__(message)
+        self.key = key
+
+    def within(self, prefix):
+        """The same error as seen from the config that holds this one as its field `prefix`."""
+        msg = str(self)
+        if self.key is None or not msg.startswith(self.key):
+            return self
+        return ConfigError(f"{prefix}.{msg}", f"{prefix}.{self.key}")
 
 
 def check_range(key, value, lo=None, hi=None, lo_open=False, hi_open=False):
@@ -19,10 +34,10 @@ def check_range(key, value, lo=None, hi=None, lo_open=False, hi_open=False):
         right = ")" if hi_open else "]"
         lo_s = "-inf" if lo is None else f"{lo:g}"
         hi_s = "inf" if hi is None else f"{hi:g}"
-        raise ConfigError(f"{key}={value!r} is out of range; allowed {left}{lo_s}, {hi_s}{right}")
+        raise ConfigError(f"{key}={value!r} is out of range; allowed {left}{lo_s}, {hi_s}{right}", key)
 
 
 def check_choice(key, value, choices):
     """Raise ConfigError unless value is one of choices."""
     if value not in choices:
-        raise ConfigError(f"{key}={value!r} is not allowed; choose one of {', '.join(map(str, choices))}")
+        raise ConfigError(f"{key}={value!r} is not allowed; choose one of {', '.join(map(str, choices))}", key)

@@ -2,17 +2,16 @@
 
 Bad input gets one line on stderr naming the key, the value and what is allowed, and exit status 2.
 """
-import argparse
 import json
 import sys
 from pathlib import Path
 
-from controllers import jit_cache
 from controllers.validation import ConfigError
 from imitation import config as tconfig
 from imitation.dagger import CheckpointError, train
 from imitation.dataset import DatasetError
-from microsim.cli import _Parser, build_config
+from microsim import command
+from microsim.runs import build_config, run_one
 from microsim.config import parse_set_args
 from microsim.table import render
 
@@ -68,7 +67,6 @@ def cmd_demo(args):
     imitated policy, then a table and time-space diagrams."""
     from imitation.dagger import CHECKPOINT, POLICY
     from imitation.evaluate import methods_for
-    from microsim.cli import run_one
     out = Path(args.out)
     print("0/3 the ring: 22 humans on 260 m form stop-and-go waves; one Follower Stopper AV removes them")
     ring = {name: run_one(build_config("ring", sets, ctrl), out / name, threads=args.threads, quiet=True)
@@ -107,8 +105,7 @@ def cmd_reproduce(args):
 
 
 def main(argv=None):
-    ap = _Parser(prog="imitation", description="Imitation learning of the non-local expert (DAgger)")
-    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    ap, sub = command.parser("imitation", "Imitation learning of the non-local expert (DAgger)")
     t = sub.add_parser("train", help="train a local MLP policy by DAgger")
     t.add_argument("--config", help="JSON file of training settings (dotted keys or nested groups)")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -134,14 +131,7 @@ def main(argv=None):
     r.add_argument("--quick", action="store_true", help="a tiny version of every step (smoke test)")
     r.add_argument("--out", help="output folder (default results/, or out/reproduce_quick with --quick)")
     r.set_defaults(fn=cmd_reproduce)
-    args = ap.parse_args(argv)
-    jit_cache.prune_old()
-    try:
-        args.fn(args)
-    except (ConfigError, CheckpointError, DatasetError) as e:
-        sys.stderr.write(f"imitation: error: {e}\n")
-        return 2
-    return 0
+    return command.run(ap, argv, (CheckpointError, DatasetError))
 
 
 if __name__ == "__main__":

@@ -19,10 +19,10 @@ class ModelConfig:
         try:
             widths = self.widths
         except ValueError:
-            raise ConfigError(f"model.hidden={self.hidden!r} must be comma-separated positive integers") from None
+            raise ConfigError(f"hidden={self.hidden!r} must be comma-separated positive integers", "hidden") from None
         if not widths or min(widths) < 1 or max(widths) > 4096:
-            raise ConfigError(f"model.hidden={self.hidden!r} must be 1 to 4096 units per layer")
-        check_range("model.dropout", self.dropout, 0.0, 1.0, hi_open=True)
+            raise ConfigError(f"hidden={self.hidden!r} must be 1 to 4096 units per layer", "hidden")
+        check_range("dropout", self.dropout, 0.0, 1.0, hi_open=True)
 
     @property
     def widths(self):
@@ -41,14 +41,14 @@ class DaggerConfig:
     cells: str = "grid"            # rollout cells: "grid" (random among the 27) or "single" (the scenario's own)
 
     def __post_init__(self):
-        check_range("dagger.initial_rollouts", self.initial_rollouts, 1, 10_000)
-        check_range("dagger.epochs", self.epochs, 0, 100_000)
-        check_range("dagger.rollouts_per_epoch", self.rollouts_per_epoch, 1, 10_000)
-        check_range("dagger.steps_per_epoch", self.steps_per_epoch, 0, 10_000_000)
-        check_range("dagger.batch_size", self.batch_size, 1, 1_000_000)
-        check_range("dagger.lr", self.lr, 0.0, 1.0, lo_open=True)
-        check_range("dagger.keep", self.keep, 0.0, 1.0, lo_open=True)
-        check_choice("dagger.cells", self.cells, ("grid", "single"))
+        check_range("initial_rollouts", self.initial_rollouts, 1, 10_000)
+        check_range("epochs", self.epochs, 0, 100_000)
+        check_range("rollouts_per_epoch", self.rollouts_per_epoch, 1, 10_000)
+        check_range("steps_per_epoch", self.steps_per_epoch, 0, 10_000_000)
+        check_range("batch_size", self.batch_size, 1, 1_000_000)
+        check_range("lr", self.lr, 0.0, 1.0, lo_open=True)
+        check_range("keep", self.keep, 0.0, 1.0, lo_open=True)
+        check_choice("cells", self.cells, ("grid", "single"))
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ from imitation import config as tconfig
 from imitation.dataset import Dataset, read_chunk, write_chunk
 from imitation.model import MLP, export, make_model
 from microsim import scenarios, snapshot
-from microsim.io import write_json
+from microsim.io import atomic, write_json
 from microsim.simulate import reseed, simulate, warm_states
 
 CHECKPOINT = "checkpoint.pt"
@@ -99,7 +99,7 @@ class Member:
         """n rollout configs from random cells, with their seeds (the member's generator)."""
         idx = self.rng.integers(0, len(self.cells), n)
         seeds = self.rng.integers(0, 2**62, n)
-        cfgs = [replace(self.cells[k], av=replace(self.cells[k].av, controller=controller, policy=policy_path),
+        cfgs = [replace(self.cells[k].with_controller(controller, policy_path),
                         sim=replace(self.cells[k].sim, seed=int(s), record_every=0.0))
                 for k, s in zip(idx, seeds)]
         return cfgs, [int(k) for k in idx], [int(s) for s in seeds]
@@ -229,10 +229,8 @@ class Trainer:
         ckpt = {"format": "microsim-dagger", "version": 2, "epoch": self.epoch,
                 "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                 "members": [m.state() for m in self.members]}
-        tmp = self.out / f"{CHECKPOINT}.tmp{os.getpid()}"
-        self.out.mkdir(parents=True, exist_ok=True)
-        torch.save(ckpt, tmp)
-        os.replace(tmp, self.out / CHECKPOINT)
+        with atomic(self.out / CHECKPOINT) as tmp:
+            torch.save(ckpt, tmp)
 
     def load(self):
         path = self.out / CHECKPOINT

@@ -1,8 +1,9 @@
 """The aggregated DAgger dataset: in memory for sampling, appended to disk one chunk per epoch."""
-import os
 from pathlib import Path
 
 import numpy as np
+
+from microsim.io import write_npz
 
 
 class DatasetError(ValueError):
@@ -47,12 +48,7 @@ class Dataset:
 
 def write_chunk(path, obs, act, steps):
     """One epoch's new pairs, written atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, obs=np.asarray(obs, np.float32), act=np.asarray(act, np.float32), steps=np.array(steps))
-    os.replace(tmp, path)
+    write_npz(path, obs=np.asarray(obs, np.float32), act=np.asarray(act, np.float32), steps=np.array(steps))
 
 
 def read_chunk(path, dim, n_expected):

@@ -2,22 +2,20 @@
 from dataclasses import replace
 from pathlib import Path
 
-from controllers import policy as policy_file
-from microsim import scenarios
-from microsim.cli import run_methods_grid, run_one
+from microsim import policy_file, scenarios
+from microsim.runs import run_methods_grid, run_one
 
 
 def policy_config(cfg, path):
     """cfg with AVs running the policy file at `path`, observation spec taken from the file."""
     _, meta = policy_file.load(path)
-    return replace(cfg, av=replace(cfg.av, controller="policy", policy=str(path)),
+    return replace(cfg.with_controller("policy", str(path)),
                    obs=replace(cfg.obs, history=meta["history"], every=meta["every_s"]))
 
 
 def methods_for(cfg, policies):
     """{name: config}: baseline, expert, then each named policy file."""
-    out = {"baseline": replace(cfg, av=replace(cfg.av, controller="idm")),
-           "expert": replace(cfg, av=replace(cfg.av, controller="expert"))}
+    out = {"baseline": cfg.with_controller("idm"), "expert": cfg.with_controller("expert")}
     for name, path in policies.items():
         out[name] = policy_config(cfg, path)
     return out

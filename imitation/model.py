@@ -4,7 +4,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from controllers import policy as policy_file
+from controllers.policy import PolicyArrays
+from microsim import policy_file
 from controllers.observations import input_dim
 
 
@@ -43,7 +44,7 @@ def to_arrays(model):
     sizes = np.array([lin[0].in_features] + [m.out_features for m in lin], np.int64)
     w = np.concatenate([m.weight.detach().cpu().double().numpy().ravel() for m in lin])
     b = np.concatenate([m.bias.detach().cpu().double().numpy().ravel() for m in lin])
-    return policy_file.PolicyArrays(sizes, w, b)
+    return PolicyArrays(sizes, w, b)
 
 
 def export(model, path, history, every_s, extra=None):

@@ -21,7 +21,7 @@ import numpy as np
 from imitation import config as tconfig
 from imitation.evaluate import policy_config
 from microsim import plots, scenarios
-from microsim.cli import _grid_values, marks
+from microsim.runs import grid_values as _grid_values, marks  # moves to microsim.runs on merge
 from microsim.io import write_json
 from microsim.metrics import grid_average
 from microsim.simulate import simulate

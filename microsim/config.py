@@ -1,5 +1,5 @@
 """Frozen, validated, composed scenario configs and dotted-path overrides (`--set idm.a=1.0`)."""
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 import math
 
 from controllers.follower_stopper import FollowerStopperParams
@@ -21,10 +21,10 @@ class VehicleParams:
     emergency_decel: float = 9.0   # deceleration the safety bound assumes for leader and follower [m/s^2]
 
     def __post_init__(self):
-        check_range("vehicle.length", self.length, 0.0, 30.0, lo_open=True)
-        check_range("vehicle.accel_min", self.accel_min, -20.0, 0.0, hi_open=True)
-        check_range("vehicle.accel_max", self.accel_max, 0.0, 20.0, lo_open=True)
-        check_range("vehicle.emergency_decel", self.emergency_decel, 0.0, 50.0, lo_open=True)
+        check_range("length", self.length, 0.0, 30.0, lo_open=True)
+        check_range("accel_min", self.accel_min, -20.0, 0.0, hi_open=True)
+        check_range("accel_max", self.accel_max, 0.0, 20.0, lo_open=True)
+        check_range("emergency_decel", self.emergency_decel, 0.0, 50.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -43,14 +43,14 @@ class RoadConfig:
     approach: bool = False         # anticipate the slow segment: never exceed sqrt(u^2 + 2 b d) at distance d before it (Flow had no such rule)
 
     def __post_init__(self):
-        check_choice("road.kind", self.kind, ROAD_KINDS)
-        check_choice("road.limit_model", self.limit_model, LIMIT_MODELS)
-        check_range("road.lanes", self.lanes, 1, 16)
-        check_range("road.speed_limit", self.speed_limit, 0.0, 100.0, lo_open=True)
-        check_range("road.end_speed", self.end_speed, 0.0, self.speed_limit, lo_open=True)
-        check_range("road.entry_length", self.entry_length, 0.0, 1e5)
-        check_range("road.section_length", self.section_length, 1.0, 1e6)
-        check_range("road.slow_length", self.slow_length, 0.0, self.section_length, hi_open=True)
+        check_choice("kind", self.kind, ROAD_KINDS)
+        check_choice("limit_model", self.limit_model, LIMIT_MODELS)
+        check_range("lanes", self.lanes, 1, 16)
+        check_range("speed_limit", self.speed_limit, 0.0, 100.0, lo_open=True)
+        check_range("end_speed", self.end_speed, 0.0, self.speed_limit, lo_open=True)
+        check_range("entry_length", self.entry_length, 0.0, 1e5)
+        check_range("section_length", self.section_length, 1.0, 1e6)
+        check_range("slow_length", self.slow_length, 0.0, self.section_length, hi_open=True)
 
     @property
     def length(self):
@@ -70,9 +70,9 @@ class RingConfig:
     perturbation: float = 0.0      # initial displacement of each lane's rearmost vehicle, as a fraction of the spacing [-]
 
     def __post_init__(self):
-        check_range("ring.vehicles", self.vehicles, 1, 1_000_000)
-        check_range("ring.length", self.length, 1.0, 1e8)
-        check_range("ring.perturbation", self.perturbation, -0.9, 0.9)
+        check_range("vehicles", self.vehicles, 1, 1_000_000)
+        check_range("length", self.length, 1.0, 1e8)
+        check_range("perturbation", self.perturbation, -0.9, 0.9)
 
 
 @dataclass(frozen=True)
@@ -90,11 +90,11 @@ class LaneChangeParams:
     keep_right_bias: float = 0.2   # added to the threshold to the left, taken off it to the right [m/s^2]
 
     def __post_init__(self):
-        check_range("lane_change.frequency", self.frequency, 0.0, 100.0)
-        check_range("lane_change.politeness", self.politeness, 0.0, 1.0)
-        check_range("lane_change.threshold", self.threshold, 0.0, 10.0)
-        check_range("lane_change.safe_decel", self.safe_decel, 0.0, 20.0, lo_open=True)
-        check_range("lane_change.keep_right_bias", self.keep_right_bias, 0.0, 10.0)
+        check_range("frequency", self.frequency, 0.0, 100.0)
+        check_range("politeness", self.politeness, 0.0, 1.0)
+        check_range("threshold", self.threshold, 0.0, 10.0)
+        check_range("safe_decel", self.safe_decel, 0.0, 20.0, lo_open=True)
+        check_range("keep_right_bias", self.keep_right_bias, 0.0, 10.0)
 
 
 @dataclass(frozen=True)
@@ -104,9 +104,9 @@ class InflowConfig:
     headways: str = "deterministic"  # "deterministic" (SUMO-like, lanes staggered) or "poisson"
 
     def __post_init__(self):
-        check_range("inflow.rate", self.rate, 0.0, 10000.0)
-        check_range("inflow.depart_speed", self.depart_speed, 0.0, 100.0)
-        check_choice("inflow.headways", self.headways, HEADWAYS)
+        check_range("rate", self.rate, 0.0, 10000.0)
+        check_range("depart_speed", self.depart_speed, 0.0, 100.0)
+        check_choice("headways", self.headways, HEADWAYS)
 
 
 @dataclass(frozen=True)
@@ -118,11 +118,11 @@ class AVConfig:
     fs: FollowerStopperParams = field(default_factory=FollowerStopperParams)
 
     def __post_init__(self):
-        check_range("av.penetration", self.penetration, 0.0, 1.0)
-        check_choice("av.controller", self.controller, CONTROLLERS)
-        check_range("av.u", self.u, 0.0, 100.0)
+        check_range("penetration", self.penetration, 0.0, 1.0)
+        check_choice("controller", self.controller, CONTROLLERS)
+        check_range("u", self.u, 0.0, 100.0)
         if self.controller == "policy" and not self.policy:
-            raise ConfigError("av.policy='' must name a policy file when av.controller=policy")
+            raise ConfigError("policy='' must name a policy file when controller=policy", "policy")
 
 
 @dataclass(frozen=True)
@@ -132,8 +132,8 @@ class ObsConfig:
     every: float = 2.0             # sampling interval of the history [s]
 
     def __post_init__(self):
-        check_range("obs.history", self.history, 0, 100)
-        check_range("obs.every", self.every, 0.0, 600.0, lo_open=True)
+        check_range("history", self.history, 0, 100)
+        check_range("every", self.every, 0.0, 600.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -145,11 +145,11 @@ class SimConfig:
     record_every: float = 0.0      # trajectory record interval in the evaluation window; 0 = no record [s]
 
     def __post_init__(self):
-        check_range("sim.dt", self.dt, 0.0, 5.0, lo_open=True)
-        check_range("sim.warmup", self.warmup, 0.0, 1e6)
-        check_range("sim.horizon", self.horizon, 0.0, 1e6, lo_open=True)
-        check_range("sim.seed", self.seed, 0, 2**63 - 1)
-        check_range("sim.record_every", self.record_every, 0.0, 1e6)
+        check_range("dt", self.dt, 0.0, 5.0, lo_open=True)
+        check_range("warmup", self.warmup, 0.0, 1e6)
+        check_range("horizon", self.horizon, 0.0, 1e6, lo_open=True)
+        check_range("seed", self.seed, 0, 2**63 - 1)
+        check_range("record_every", self.record_every, 0.0, 1e6)
 
     @property
     def warmup_steps(self):
@@ -165,7 +165,7 @@ class EnergyConfig:
     setup: str = "rav4"            # fleet set-up reported as `mpg`: "rav4" or "paper-code"
 
     def __post_init__(self):
-        check_choice("energy.setup", self.setup, ENERGY_SETUPS)
+        check_choice("setup", self.setup, ENERGY_SETUPS)
 
 
 @dataclass(frozen=True)
@@ -186,17 +186,17 @@ class ScenarioConfig:
         every = self.obs.every / self.sim.dt
         if abs(every - round(every)) > 1e-9 or round(every) < 1:
             raise ConfigError(f"obs.every={self.obs.every:g} must be a whole number (at least 1) of "
-                              f"sim.dt={self.sim.dt:g} s steps")
+                              f"sim.dt={self.sim.dt:g} s steps", "obs.every")
         if self.road.kind == "ring":
             spacing = self.ring.length / self.ring.vehicles
             if spacing <= self.vehicle.length:
                 raise ConfigError(
                     f"ring.length={self.ring.length:g} is too short for ring.vehicles={self.ring.vehicles}: "
-                    f"spacing must exceed vehicle.length={self.vehicle.length:g} m")
+                    f"spacing must exceed vehicle.length={self.vehicle.length:g} m", "ring.length")
             limit = 1.0 - self.vehicle.length / spacing
             if abs(self.ring.perturbation) >= limit:
                 raise ConfigError(f"ring.perturbation={self.ring.perturbation:g} would overlap a neighbour at this "
-                                  f"density; allowed (-{limit:.3g}, {limit:.3g})")
+                                  f"density; allowed (-{limit:.3g}, {limit:.3g})", "ring.perturbation")
 
     @property
     def is_ring(self):
@@ -213,6 +213,11 @@ class ScenarioConfig:
         if self.is_ring:
             return 0.0, self.ring.length
         return self.road.entry_length, self.road.slow_start
+
+    def with_controller(self, controller, policy=""):
+        """The same scenario with its AVs run by `controller` ("idm" is the all-human baseline); a
+        policy file only for the "policy" controller."""
+        return replace(self, av=replace(self.av, controller=controller, policy=policy if controller == "policy" else ""))
 
 
 # ---- dotted-path access ---------------------------------------------------------------------
@@ -322,7 +327,13 @@ def _tree(obj):
 def _build(cls, tree):
     kw = {}
     for f in fields(cls):
-        kw[f.name] = _build(f.type, tree[f.name]) if is_dataclass(f.type) else tree[f.name]
+        if is_dataclass(f.type):
+            try:
+                kw[f.name] = _build(f.type, tree[f.name])
+            except ConfigError as e:
+                raise e.within(f.name) from None
+        else:
+            kw[f.name] = tree[f.name]
     return cls(**kw)
 
 

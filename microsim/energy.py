@@ -7,7 +7,7 @@ grade terms of the v2 fit (z0, z1) vanish and are listed for completeness only.
 """
 import numpy as np
 
-from controllers.kernel import kernel
+from microsim.jit_cache import kernel
 
 MODELS = ("rav4_2019_v1", "rav4_2019_v2", "midsize_sedan_v1")
 RAV4_V1, RAV4_V2, MIDSIZE_SEDAN_V1 = 0, 1, 2

@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from controllers.kernel import kernel
+from microsim.jit_cache import kernel
 from microsim.config import CONTROLLERS
 from microsim.energy import SETUP_NAMES, setup_arrays
 

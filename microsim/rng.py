@@ -13,7 +13,7 @@ import math
 import numba as nb
 import numpy as np
 
-from controllers.kernel import kernel
+from microsim.jit_cache import kernel
 
 _U64 = nb.uint64
 _R = 3.442619855899      # start of the ziggurat tail [-]

@@ -5,10 +5,10 @@ from dataclasses import dataclass, field, replace
 import numba
 import numpy as np
 
-from controllers import policy as policy_file
+from controllers.policy import empty as no_policy, for_kernel
 from controllers.observations import input_dim
 from controllers.validation import ConfigError
-from microsim import snapshot
+from microsim import policy_file, snapshot
 from microsim.accumulators import VEH_UPDATES
 from microsim.energy import COEFFS, SETUP_NAMES, setup_arrays
 from microsim.kernels.step import run_batch
@@ -66,7 +66,7 @@ def load_policies(configs):
         if c.av.controller == "policy" and c.av.policy not in paths:
             paths.append(c.av.policy)
     if not paths:
-        return policy_file.empty(), [0] * len(configs)
+        return no_policy(), [0] * len(configs)
     arrays = []
     for path in paths:
         pol, meta = policy_file.load(path)
@@ -76,18 +76,32 @@ def load_policies(configs):
                               f"{path!r}, trained with history={meta['history']} every={meta['every_s']:g}")
         arrays.append(pol)
     index = [paths.index(c.av.policy) if c.av.controller == "policy" else 0 for c in configs]
-    return policy_file.for_kernel(arrays, paths), index
+    return for_kernel(arrays, paths), index
 
 
-class _Runner:
-    """Holds the batch's parameter rows and buffers, and steps the kernel in chunks (for progress)."""
+class Stepper:
+    """Steps a batch's State in place with the numba kernel, as `simulate` does: the public seam for
+    tests, benchmarks and anything that drives the simulation step by step.
 
-    def __init__(self, P, state, rec, pol=None, data=None):
+    `P` holds one `params.pack` row per scenario; `rec`, `pol` and `data` default to no recording,
+    no policy and no collected pairs. `Stepper.of(configs)` builds P and the policies from configs."""
+
+    def __init__(self, P, state, rec=None, pol=None, data=None):
         B, N = state.x.shape
-        self.P, self.state, self.rec = P, state, rec.arrays()
-        self.pol = pol if pol is not None else policy_file.empty()
+        self.P, self.state = P, state
+        self.rec = (rec if rec is not None else RecordBuffers.none(B, N)).arrays()
+        self.pol = pol if pol is not None else no_policy()
         self.data = data if data is not None else no_data(B)
         self.work = make_work(B, N, input_dim(state.hist.shape[2]), max(int(self.pol.sizes.max()), 1))
+
+    @classmethod
+    def of(cls, configs, state=None):
+        """A stepper for validated configs (one batch), from `state` or their initial State."""
+        configs = list(configs) if isinstance(configs, (list, tuple)) else [configs]
+        _check_batch(configs)
+        pol, index = load_policies(configs)
+        P = np.stack([pack(c, policy=k) for c, k in zip(configs, index)])
+        return cls(P, make_state(configs) if state is None else state, pol=pol)
 
     def _call(self, k):
         # hand scenarios to threads one at a time: cells of a grid differ in cost (their vehicle
@@ -95,7 +109,8 @@ class _Runner:
         with numba.parallel_chunksize(1):
             run_batch(self.P, self.state, self.work, k, _MODELS, COEFFS, self.rec, self.pol, self.data)
 
-    def run(self, n_steps, bar=None, chunk=250):
+    def step(self, n_steps=1, bar=None, chunk=250):
+        """Advance every scenario n_steps (in chunks, updating `bar`); returns the wall time [s]."""
         t0 = time.perf_counter()
         done = 0
         while done < n_steps:
@@ -107,6 +122,7 @@ class _Runner:
         return time.perf_counter() - t0
 
     def compile(self):
+        """Compile the kernel, or load it from the cache; returns the time it took [s]."""
         t0 = time.perf_counter()
         self._call(0)
         return time.perf_counter() - t0
@@ -154,10 +170,10 @@ def warm_states(configs, use_cache=True, threads=None, progress=False):
     if missing:
         sub = [replace(configs[b], obs=replace(configs[b].obs, history=0)) for b in missing]
         st = make_state(sub)
-        runner = _Runner(P[missing], st, RecordBuffers.none(len(sub), st.x.shape[1]))
+        runner = Stepper(P[missing], st)
         runner.compile()
         bar = _progress(w * len(sub), f"warm-up x{len(sub)}", progress)
-        wall = runner.run(w, _ScaledBar(bar, len(sub)) if bar else None)
+        wall = runner.step(w, _ScaledBar(bar, len(sub)) if bar else None)
         if bar:
             bar.close()
         for j, b in enumerate(missing):
@@ -206,7 +222,7 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     pol, pol_index = load_policies(configs)
     salts = salts if salts is not None else [c.sim.seed for c in configs]
     P = np.stack([pack(c, collect, s, k) for c, s, k in zip(configs, salts, pol_index)])
-    compile_s = _Runner(P[:1], make_state(configs[:1]), RecordBuffers.none(1, c0.capacity()), pol).compile()
+    compile_s = Stepper(P[:1], make_state(configs[:1]), pol=pol).compile()
     n_cached = 0
     warm_wall = 0.0
     if state is None:
@@ -226,10 +242,10 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
         D = input_dim(c0.obs.history)
         data = Data(np.zeros((B, data_capacity, D), np.float32), np.zeros((B, data_capacity), np.float32),
                     np.zeros(B, np.int64))
-    runner = _Runner(P, state, rec, pol, data)
+    runner = Stepper(P, state, rec, pol, data)
     updates_before = state.acc[:, VEH_UPDATES].copy()
     bar = _progress(H, "evaluate", progress)
-    wall = runner.run(H, bar)
+    wall = runner.step(H, bar)
     if bar:
         bar.close()
     metrics = []

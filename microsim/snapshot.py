@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from microsim.config import AVConfig, EnergyConfig, ObsConfig, to_dict
-from controllers.jit_cache import source_hash
+from microsim.jit_cache import source_hash
 from microsim.accumulators import NACC
+from microsim.io import write_npz
 from microsim.state import State
 
 SNAPSHOT_VERSION = 4  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
@@ -28,12 +29,7 @@ def save(path, state, b=None, meta=None):
     """Write the state (or scenario b of it) atomically to path (.npz)."""
     arrays = {f: (getattr(state, f)[b:b + 1] if b is not None else getattr(state, f)) for f in State._fields}
     arrays["_meta"] = np.array(json.dumps({"version": SNAPSHOT_VERSION, **(meta or {})}))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-    os.replace(tmp, path)
+    write_npz(path, **arrays)
 
 
 def load(path):

@@ -34,6 +34,7 @@ def test_no_plot(tmp_path):
     (["run", "ring", "--set", "idm.bogus=1"], "unknown key 'idm.bogus'"),
     (["run", "ring", "--set", "noequals"], "KEY=VALUE"),
     (["run", "i210", "--set", "road.end_speed=50"], "road.end_speed=50.0"),
+    (["run", "i210", "--set", "av.fs.dx20=1"], "av.fs.dx10=4.5 breaks dx10 < dx20 < dx30"),
     (["run", "ring", "--grid"], "--grid applies to open roads"),
     (["run", "ring", "--controller", "magic"], "invalid choice"),
     (["run", "nowhere"], "invalid choice"),

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from controllers import policy as policy_file
+from controllers import policy
+from microsim import policy_file
 from controllers.validation import ConfigError
 from imitation import config as tc
 from imitation.dagger import CheckpointError, train
@@ -36,8 +37,8 @@ def test_numba_forward_matches_torch(tmp_path, history):
         want64 = model.double()(torch.from_numpy(x)).numpy()
     w = int(loaded.sizes.max())
     a, b = np.zeros(w), np.zeros(w)
-    k = policy_file.for_kernel([loaded])
-    got = np.array([policy_file.forward(k.sizes, k.weights[0], k.biases[0], row, a, b) for row in x])
+    k = policy.for_kernel([loaded])
+    got = np.array([policy.forward(k.sizes, k.weights[0], k.biases[0], row, a, b) for row in x])
     np.testing.assert_allclose(got, want64, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(got, want32, rtol=1e-5, atol=1e-6)
 
@@ -103,6 +104,9 @@ def test_resume_refuses_corrupt_or_foreign_checkpoints(tmp_path):
     (["train", "--set", "dagger.bogus=1"], "unknown key 'dagger.bogus'"),
     (["train", "--set", "preset=ring"], "imitation trains on open roads"),
     (["train", "--set", "model.hidden=a,b"], "model.hidden"),
+    # a parameter class names its own field; each config above it adds the path the user typed
+    (["train", "--set", "scenario.av.fs.c=2"], "scenario.av.fs.c=2.0 is out of range"),
+    (["train", "--set", "scenario.idm.T=0"], "scenario.idm.T=0.0 is out of range"),
     (["train", "--config", "/nonexistent.json"], "not a readable JSON file"),
     (["evaluate", "/nonexistent.npz"], "not a readable policy file"),
 ])

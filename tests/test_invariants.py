@@ -17,8 +17,7 @@ from microsim import accumulators as ACC
 from microsim.config import (AVConfig, InflowConfig, LaneChangeParams, RingConfig, RoadConfig, ScenarioConfig,
                              SimConfig)
 from microsim.params import pack
-from microsim.record import RecordBuffers
-from microsim.simulate import _Runner
+from microsim.simulate import Stepper
 from microsim.state import State, make_state
 
 DT = 0.4
@@ -55,10 +54,10 @@ class Runner:
         self.cfgs = cfgs
         self.P = np.stack([pack(c) for c in cfgs])
         self.st = make_state(cfgs) if st is None else st
-        self.kernel = _Runner(self.P, self.st, RecordBuffers.none(*self.st.x.shape))  # as simulate() calls it
+        self.kernel = Stepper(self.P, self.st)  # as simulate() calls it
 
     def step(self, n=1):
-        self.kernel.run(n)
+        self.kernel.step(n)
 
 
 def lane_lists(st, b):

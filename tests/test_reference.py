@@ -22,8 +22,7 @@ from microsim import rng as mrng
 from microsim.config import (AVConfig, InflowConfig, LaneChangeParams, RingConfig, RoadConfig, ScenarioConfig,
                              SimConfig)
 from microsim.params import pack
-from microsim.record import RecordBuffers
-from microsim.simulate import _Runner
+from microsim.simulate import Stepper
 from microsim.state import empty_state
 
 RTOL, ATOL = 1e-12, 1e-11  # ATOL for quantities that cross 0 (speeds, accelerations) [SI]
@@ -161,10 +160,10 @@ def check_row(st, b, ref, where):
 def run_and_compare(cfgs, st, n_steps):
     P = np.stack([pack(c) for c in cfgs])
     B, N = st.x.shape
-    kernel = _Runner(P, st, RecordBuffers.none(B, N))  # the kernel, called as simulate() calls it
+    kernel = Stepper(P, st)  # the kernel, called as simulate() calls it
     refs = [R.from_state(st, b) for b in range(B)]
     for t in range(n_steps):
-        kernel.run(1)
+        kernel.step(1)
         for b in range(B):
             refs[b] = R.reference_step(P[b], refs[b])
             check_row(st, b, refs[b], f"scenario {b} ({cfgs[b].name}), step {t + 1}")

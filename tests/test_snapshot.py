@@ -61,7 +61,8 @@ def test_corrupt_cache_entry_is_rebuilt_not_used():
 
 
 def test_importing_the_package_deletes_no_cache_folder(tmp_path):
-    """Old compile-cache folders are pruned by the command-line tools only, never on import."""
+    """Importing changes nothing: no environment variable, not numba's cache setting, and no old
+    compile-cache folder is deleted (the command-line tools prune them)."""
     import subprocess
     import sys
     base = tmp_path / "jit"
@@ -70,9 +71,14 @@ def test_importing_the_package_deletes_no_cache_folder(tmp_path):
         __import__("os").utime(base / f"old{k}", (1e9 + k, 1e9 + k))  # old5 the most recently used
     env = {**__import__("os").environ, "MICROSIM_JIT_CACHE": str(base)}
     env.pop("NUMBA_CACHE_DIR", None)
-    subprocess.run([sys.executable, "-c", "import controllers, microsim, imitation"], check=True, env=env, timeout=120)
+    env.pop("OMP_WAIT_POLICY", None)
+    quiet = ("import os, numba; before = numba.config.CACHE_DIR\n"
+             "import controllers, microsim, imitation, microsim.simulate, imitation.dagger\n"
+             "assert 'OMP_WAIT_POLICY' not in os.environ, 'an import set OMP_WAIT_POLICY'\n"
+             "assert numba.config.CACHE_DIR == before, 'an import moved numba cache folder'")
+    subprocess.run([sys.executable, "-c", quiet], check=True, env=env, timeout=120)
     assert {f"old{k}" for k in range(6)} <= {p.name for p in base.iterdir()}  # numba adds the current one
-    subprocess.run([sys.executable, "-c", "from controllers import jit_cache; jit_cache.prune_old(n_keep=4)"],
+    subprocess.run([sys.executable, "-c", "from microsim import jit_cache; jit_cache.prune_old(n_keep=4)"],
                    check=True, env=env, timeout=120)
     left = {p.name for p in base.iterdir()}
     assert len(left) == 4 and {"old3", "old4", "old5"} < left  # the current folder and the 3 newest others

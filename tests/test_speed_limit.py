@@ -15,8 +15,7 @@ from controllers.idm import IDMParams, equilibrium_gap
 from microsim import scenarios
 from microsim.energy import METERS_PER_MILE, fuel_rate, gallons
 from microsim.metrics import scenario_metrics
-from microsim.record import RecordBuffers
-from microsim.simulate import _Runner, simulate
+from microsim.simulate import Stepper, simulate
 
 END_SPEEDS = (5.0, 6.0, 7.0)                    # [m/s]
 DESIRED_OUTFLOW = (1130.0, 1260.0, 1373.0)      # [veh/h/lane] measured under "desired" before this change
@@ -57,7 +56,7 @@ def test_desired_discharges_less():
 def _one_step(cfg, vehicles, steps=1):
     st, _, P = highway_state(cfg, vehicles)
     st.step[:] = cfg.sim.warmup_steps  # inside the evaluation window
-    _Runner(P, st, RecordBuffers.none(*st.x.shape)).run(steps)
+    Stepper(P, st).step(steps)
     return st
 
 

@@ -1,6 +1,6 @@
 """Open-road boundaries: exits at the downstream end, inflow arrivals and insertion, AV placement."""
 
-from controllers.kernel import kernel
+from microsim.jit_cache import kernel
 from microsim import accumulators as ACC
 from microsim.kernels.lanes import drop_front
 from microsim.kernels.longitudinal import human_accel

@@ -17,7 +17,7 @@ vehicle found overlapping its leader, cannot arise from this update and is count
 """
 import math
 
-from controllers.kernel import kernel
+from microsim.jit_cache import kernel
 
 
 HARD_STOP_RTOL = 1e-9  # [-] relative slack of the hard-stop test v^2 <= 2 bE G

@@ -13,7 +13,7 @@ State, so that nothing but a few pointers crosses a call.
 """
 import numpy as np
 
-from controllers.kernel import kernel
+from microsim.jit_cache import kernel
 from microsim import accumulators as ACC
 from microsim.kernels.lanes import rebuild_lane
 from microsim.kernels.longitudinal import bound_human, clip_accel, human_accel_parts, human_raw

@@ -1,5 +1,5 @@
 """Per-lane ordered slot lists (front first) and their maintenance."""
-from controllers.kernel import kernel
+from microsim.jit_cache import kernel
 
 
 @kernel

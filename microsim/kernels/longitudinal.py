@@ -12,7 +12,7 @@ import numpy as np
 
 from controllers.follower_stopper import NO_LEADER_GAP, fs_command_speed, track_speed
 from controllers.idm import idm_free_accel, idm_interaction
-from controllers.kernel import kernel
+from microsim.jit_cache import kernel
 from microsim.params import CTRL_EXPERT, CTRL_FS
 
 

@@ -10,7 +10,7 @@ human who might reconsider its lane, in the same order; then inflow (Poisson hea
 import numba as nb
 import numpy as np
 
-from controllers.kernel import KERNEL_OPTIONS, kernel
+from microsim.jit_cache import kernel
 from microsim import accumulators as ACC
 from microsim.energy import METERS_PER_MILE, coeff_tuple, fuel_rates
 from microsim.kernels.boundaries import av_mode, exits, inflow, place_avs
@@ -296,7 +296,7 @@ def _copy_words(src, dst):
         dst[q] = src[q]
 
 
-@nb.njit(parallel=True, **KERNEL_OPTIONS)
+@kernel(parallel=True)
 def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec, pol, data):
     """Advance every scenario of the batch by n_steps; scenarios are independent, so prange is race-free."""
     n_lanes = st.order.shape[1]
