@@ -27,6 +27,7 @@ from microsim import scenarios
 from microsim.config import apply_overrides
 from microsim.energy import COEFFS, setup_arrays
 from microsim.kernels import step as K
+from microsim.modes import RoadKind
 from microsim.params import pack, read
 from microsim.simulate import Stepper, simulate, warm_states
 from microsim.state import make_state
@@ -179,20 +180,20 @@ class _Phases:
         for b in range(st.x.shape[0]):
             p = read(self.P, b)
             s = int(st.step[b])
-            ev = s >= int(p.WARMUP_STEPS)
+            ev = s >= int(p.warmup_steps)
             t1 = pc()
             K.sweep(p, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, True, False)
             t2 = pc()
-            if p.LC_ON > 0.0:
+            if p.lc_on > 0.0:
                 K.lane_changes(p, b, st, wk, L, st.rng[b])
             t3 = pc()
             K.sweep(p, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, False, True)
             t4 = pc()
             t5 = t6 = t4
-            if p.RING == 0.0:
+            if int(p.road_kind) != RoadKind.RING:
                 K.exits(p, b, st, L, ev)
                 t5 = pc()
-                K.inflow(p, b, st, L, (s + 1) * p.DT, ev, st.rng[b])
+                K.inflow(p, b, st, L, (s + 1) * p.dt, ev, st.rng[b])
                 t6 = pc()
             st.step[b] = s + 1
             for name, dt in zip(PHASES, (t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):

@@ -785,7 +785,7 @@ def main(argv=None):
     data["settings"] = {"speed_mode": SPEED_MODE, "lane_change_mode_human": LC_MODE_HUMAN if lane_change else LC_MODE_NONE,
                         "lane_change_mode_av": LC_MODE_NONE, "slow_down_s": SLOW_DOWN_S,
                         "leader_range_m": LEADER_RANGE, "max_depart_delay_s": MAX_DEPART_DELAY,
-                        "fs_gap_recovery": FS_GAP_RECOVERY, "fs_a_max": FS_A_MAX, "fuel_model": FUEL_MODEL,
+                        "fs_gap_recovery": FS_GAP_RECOVERY, "fs_amax": FS_A_MAX, "fuel_model": FUEL_MODEL,
                         "energy_setup": ENERGY_SETUP, "approach_zone_m": APPROACH_ZONE,
                         "state_precision": STATE_PRECISION, "speed_tolerance_ms": SPEED_TOL,
                         "safe_velocity_decel": -base.vehicle.accel_min,

@@ -19,7 +19,7 @@ class PolicyArrays(NamedTuple):
 
 class KernelPolicies(NamedTuple):
     """K policies of one architecture, stacked for the step kernel; scenario b runs policy
-    `Params.POL` of its row. Each layer's weights are stored (in, out) row-major, the transpose
+    `Params.pol` of its row. Each layer's weights are stored (in, out) row-major, the transpose
     of the file's, so that `forward`'s inner loop runs over contiguous outputs and vectorises."""
     sizes: np.ndarray    # (L+1,) int64 layer widths
     weights: np.ndarray  # (K, n_weights) float64

@@ -5,12 +5,13 @@ import math
 from controllers.follower_stopper import FollowerStopperParams
 from controllers.idm import IDMParams
 from controllers.validation import ConfigError, check_choice, check_range
+from microsim.modes import Controller, Headways, LimitModel, RoadKind
 
-ROAD_KINDS = ("ring", "highway")
-CONTROLLERS = ("idm", "fs", "expert", "policy")
-HEADWAYS = ("deterministic", "poisson")
+ROAD_KINDS = RoadKind.names()
+CONTROLLERS = Controller.names()
+HEADWAYS = Headways.names()
 ENERGY_SETUPS = ("rav4", "paper-code")
-LIMIT_MODELS = ("cap", "desired")
+LIMIT_MODELS = LimitModel.names()
 
 
 @dataclass(frozen=True)

@@ -7,115 +7,118 @@ LLVM from hoisting anything and measured 8 times slower on the IDM evaluation.
 """
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
-from microsim.jit_cache import kernel
-from microsim.config import CONTROLLERS
+from microsim.modes import Controller, Headways, LimitModel, RoadKind
 from microsim.energy import SETUP_NAMES, setup_arrays
 
 APPROACH_ZONE = 200.0  # [m] the stretch before the slow segment whose mean speed is the `approach_speed` metric
 
 
-class Params(NamedTuple):
-    V0: float  # IDM desired speed [m/s]
-    T: float  # IDM time headway [s]
-    A: float  # IDM max acceleration [m/s^2]
-    B: float  # IDM comfortable deceleration [m/s^2]
-    DELTA: float  # IDM exponent [-]
-    S0: float  # IDM jam distance [m]
-    NOISE: float  # acceleration noise sigma [m/s^2 s^-1/2]
-    LEN: float  # vehicle length [m]
-    A_MIN: float  # lower acceleration bound [m/s^2]
-    A_MAX: float  # upper acceleration bound [m/s^2]
-    B_EMERG: float  # safety-bound deceleration [m/s^2]
-    LC_ON: float  # 1 if lane changes run [-]
-    LC_FREQ: float  # lane reconsiderations per driver [1/s]
-    LC_POLITE: float  # MOBIL politeness [-]
-    LC_THRESH: float  # MOBIL threshold [m/s^2]
-    LC_BSAFE: float  # MOBIL safe deceleration [m/s^2]
-    LC_BIAS: float  # keep-right bias [m/s^2]
-    RING: float  # 1 on a ring road [-]
-    LENGTH: float  # ring circumference or open-road length [m]
-    SPEED_LIMIT: float  # road speed limit [m/s]
-    END_SPEED: float  # slow-segment speed limit [m/s]
-    SLOW_START: float  # slow-segment start, +inf on rings [m]
-    CTRL_START: float  # control range start [m]
-    CTRL_END: float  # control range end [m]
-    RATE: float  # inflow per lane [veh/h/lane]
-    POISSON: float  # 1 for Poisson headways [-]
-    DEPART_SPEED: float  # insertion speed [m/s]
-    PEN: float  # AV penetration [-]
-    CTRL: float  # AV controller code, CTRL_* [-]
-    FS_U: float  # U of the fs controller [m/s]
-    FS_C: float  # gap-recovery gain [1/(m s)]
-    FS_AMAX: float  # FS lower-level bound [m/s^2]
-    FS_DX10: float  # FS dx1 base [m]
-    FS_DX20: float  # FS dx2 base [m]
-    FS_DX30: float  # FS dx3 base [m]
-    FS_D1: float  # FS d1 [m/s^2]
-    FS_D2: float  # FS d2 [m/s^2]
-    FS_D3: float  # FS d3 [m/s^2]
-    DT: float  # time step [s]
-    WARMUP_STEPS: float  # warm-up length in steps [-]
-    HIST_EVERY: float  # observation history interval in steps [-]
-    COLLECT: float  # 1 to record (observation, expert action) pairs [-]
-    KEEP: float  # fraction of AV-steps whose pair is kept [-]
-    SALT: float  # per-scenario salt of the keep decision (an integer below 2^52) [-]
-    LIMIT_CAP: float  # 1 if posted limits cap the acceleration (road.limit_model = cap), 0 if they lower v0 [-]
-    APPROACH: float  # 1 if drivers anticipate the slow segment (road.approach) [-]
-    APPROACH_START: float  # start of the approach zone whose speed is reported, +inf on rings [m]
-    HALF_STEP: float  # first step of the evaluation window's second half (segment mpg) [-]
-    GAL_RAV4: float  # gallons per gram of fuel, set-up "rav4" [gal/g]
-    GAL_PAPER: float  # gallons per gram, set-up "paper-code" [gal/g]
-    POL: float  # index of the scenario's policy among the batch's KernelPolicies [-]
+_FIELDS = (  # (name, meaning [unit]); the order is the row's column order
+    ("v0", "IDM desired speed [m/s]"),
+    ("T", "IDM time headway [s]"),
+    ("a", "IDM maximum acceleration [m/s^2]"),
+    ("b", "IDM comfortable deceleration [m/s^2]"),
+    ("delta", "IDM exponent [-]"),
+    ("s0", "IDM jam distance [m]"),
+    ("noise", "acceleration noise sigma [m/s^2 s^-1/2]"),
+    ("len", "vehicle length [m]"),
+    ("a_min", "lower acceleration bound [m/s^2]"),
+    ("a_max", "upper acceleration bound [m/s^2]"),
+    ("b_emerg", "deceleration the safety bound assumes [m/s^2]"),
+    ("lc_on", "1 if lane changes run [-]"),
+    ("lc_freq", "lane reconsiderations per driver [1/s]"),
+    ("lc_polite", "MOBIL politeness [-]"),
+    ("lc_thresh", "MOBIL threshold [m/s^2]"),
+    ("lc_bsafe", "MOBIL safe deceleration [m/s^2]"),
+    ("lc_bias", "keep-right bias [m/s^2]"),
+    ("road_kind", "modes.RoadKind [-]"),
+    ("length", "ring circumference or open-road length [m]"),
+    ("speed_limit", "road speed limit [m/s]"),
+    ("end_speed", "slow-segment speed limit [m/s]"),
+    ("slow_start", "slow-segment start, +inf on rings [m]"),
+    ("ctrl_start", "control range start [m]"),
+    ("ctrl_end", "control range end [m]"),
+    ("rate", "inflow per lane [veh/h/lane]"),
+    ("headways", "modes.Headways of the inflow [-]"),
+    ("depart_speed", "insertion speed [m/s]"),
+    ("pen", "AV penetration [-]"),
+    ("controller", "modes.Controller of the AVs [-]"),
+    ("fs_u", "U of the fs controller [m/s]"),
+    ("fs_c", "gap-recovery gain [1/(m s)]"),
+    ("fs_amax", "Follower Stopper lower-level bound [m/s^2]"),
+    ("fs_dx10", "Follower Stopper dx1 base [m]"),
+    ("fs_dx20", "Follower Stopper dx2 base [m]"),
+    ("fs_dx30", "Follower Stopper dx3 base [m]"),
+    ("fs_d1", "Follower Stopper d1 [m/s^2]"),
+    ("fs_d2", "Follower Stopper d2 [m/s^2]"),
+    ("fs_d3", "Follower Stopper d3 [m/s^2]"),
+    ("dt", "time step [s]"),
+    ("warmup_steps", "warm-up length in steps [-]"),
+    ("hist_every", "observation history interval in steps [-]"),
+    ("collect", "1 to record (observation, expert action) pairs [-]"),
+    ("keep", "fraction of AV-steps whose pair is kept [-]"),
+    ("salt", "per-scenario salt of the keep decision (an integer below 2^52) [-]"),
+    ("limit_model", "modes.LimitModel: how posted limits act [-]"),
+    ("approach", "1 if drivers anticipate the slow segment (road.approach) [-]"),
+    ("approach_start", "start of the approach zone whose speed is reported, +inf on rings [m]"),
+    ("half_step", "first step of the evaluation window's second half (segment mpg) [-]"),
+    ("gal_rav4", "gallons per gram of fuel, set-up rav4 [gal/g]"),
+    ("gal_paper", "gallons per gram, set-up paper-code [gal/g]"),
+    ("pol", "index of the scenario's policy among the batch's KernelPolicies [-]"),
+)
 
+# the record of one scenario's parameters, every field a float64 (flags 0/1, modes as their codes)
+Params = NamedTuple("Params", [(name, float) for name, _ in _FIELDS])
+Params.__doc__ = "One scenario's parameters:\n" + "\n".join(f"    {n}: {what}" for n, what in _FIELDS)
 
 NAMES = Params._fields
 NPARAM = len(NAMES)
 INDEX = {n: i for i, n in enumerate(NAMES)}
 
-# controller codes (the index in config.CONTROLLERS)
-CTRL_IDM, CTRL_FS, CTRL_EXPERT, CTRL_POLICY = (CONTROLLERS.index(c) for c in ("idm", "fs", "expert", "policy"))
+
+def _make_read():
+    # numba cannot unpack an array into a NamedTuple, so the constructor call is written out from
+    # the field list once; it is inlined into the (cached) kernels that call it
+    src = (f"def read(P, b):\n    \"\"\"The Params of scenario b.\"\"\"\n    r = P[b]\n"
+           f"    return Params({', '.join(f'r[{k}]' for k in range(NPARAM))})\n")
+    ns = {"Params": Params}
+    exec(src, ns)
+    return numba.njit(error_model="numpy")(ns["read"])
 
 
-@kernel
-def read(P, b):
-    """The Params of scenario b."""
-    r = P[b]
-    return Params(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], r[16], r[17], r[18], r[19], r[20], r[21], r[22], r[23], r[24], r[25], r[26], r[27], r[28], r[29], r[30], r[31], r[32], r[33], r[34], r[35], r[36], r[37], r[38], r[39], r[40], r[41], r[42], r[43], r[44], r[45], r[46], r[47], r[48], r[49], r[50])
+read = _make_read()
 
 
 def pack(cfg, collect=0.0, salt=0, policy=0):
     """One row of P for a validated ScenarioConfig; `collect` > 0 records expert-labelled pairs at that
     keep fraction; `policy` is the index of the scenario's policy in the batch."""
-    return _pack(cfg, collect, salt, policy)
-
-
-def _pack(cfg, collect, salt, policy):
     r, idm, veh, lc, inf, av, fs = cfg.road, cfg.idm, cfg.vehicle, cfg.lane_change, cfg.inflow, cfg.av, cfg.av.fs
     ring = cfg.is_ring
     c0, c1 = cfg.control_range()
     _, gal_per_g = setup_arrays()
     vals = Params(
-        V0=idm.v0, T=idm.T, A=idm.a, B=idm.b, DELTA=idm.delta, S0=idm.s0, NOISE=idm.noise,
-        LEN=veh.length, A_MIN=veh.accel_min, A_MAX=veh.accel_max, B_EMERG=veh.emergency_decel,
-        LC_ON=float(lc.enabled and not ring and r.lanes > 1 and lc.frequency > 0),
-        LC_FREQ=lc.frequency, LC_POLITE=lc.politeness, LC_THRESH=lc.threshold,
-        LC_BSAFE=lc.safe_decel, LC_BIAS=lc.keep_right_bias,
-        RING=float(ring), LENGTH=cfg.ring.length if ring else r.length,
-        SPEED_LIMIT=r.speed_limit, END_SPEED=r.speed_limit if ring else r.end_speed,
-        SLOW_START=np.inf if ring else r.slow_start, CTRL_START=c0, CTRL_END=c1,
-        RATE=0.0 if ring else inf.rate, POISSON=float(inf.headways == "poisson"), DEPART_SPEED=inf.depart_speed,
-        PEN=av.penetration, CTRL=float(CONTROLLERS.index(av.controller)),
-        FS_U=av.u, FS_C=fs.c, FS_AMAX=fs.a_max, FS_DX10=fs.dx10, FS_DX20=fs.dx20, FS_DX30=fs.dx30,
-        FS_D1=fs.d1, FS_D2=fs.d2, FS_D3=fs.d3,
-        DT=cfg.sim.dt, WARMUP_STEPS=float(cfg.sim.warmup_steps),
-        HIST_EVERY=float(round(cfg.obs.every / cfg.sim.dt)), COLLECT=float(collect > 0), KEEP=float(collect),
-        SALT=float(int(salt) % 2**52),
-        LIMIT_CAP=float(r.limit_model == "cap"), APPROACH=float(r.approach),
-        APPROACH_START=np.inf if ring else r.slow_start - APPROACH_ZONE,
-        HALF_STEP=float(cfg.sim.warmup_steps + cfg.sim.horizon_steps // 2),
-        GAL_RAV4=gal_per_g[SETUP_NAMES.index("rav4")], GAL_PAPER=gal_per_g[SETUP_NAMES.index("paper-code")],
-        POL=float(policy),
+        v0=idm.v0, T=idm.T, a=idm.a, b=idm.b, delta=idm.delta, s0=idm.s0, noise=idm.noise,
+        len=veh.length, a_min=veh.accel_min, a_max=veh.accel_max, b_emerg=veh.emergency_decel,
+        lc_on=float(lc.enabled and not ring and r.lanes > 1 and lc.frequency > 0),
+        lc_freq=lc.frequency, lc_polite=lc.politeness, lc_thresh=lc.threshold,
+        lc_bsafe=lc.safe_decel, lc_bias=lc.keep_right_bias,
+        road_kind=float(RoadKind.of(r.kind)), length=cfg.ring.length if ring else r.length,
+        speed_limit=r.speed_limit, end_speed=r.speed_limit if ring else r.end_speed,
+        slow_start=np.inf if ring else r.slow_start, ctrl_start=c0, ctrl_end=c1,
+        rate=0.0 if ring else inf.rate, headways=float(Headways.of(inf.headways)), depart_speed=inf.depart_speed,
+        pen=av.penetration, controller=float(Controller.of(av.controller)),
+        fs_u=av.u, fs_c=fs.c, fs_amax=fs.a_max, fs_dx10=fs.dx10, fs_dx20=fs.dx20, fs_dx30=fs.dx30,
+        fs_d1=fs.d1, fs_d2=fs.d2, fs_d3=fs.d3,
+        dt=cfg.sim.dt, warmup_steps=float(cfg.sim.warmup_steps),
+        hist_every=float(round(cfg.obs.every / cfg.sim.dt)), collect=float(collect > 0), keep=float(collect),
+        salt=float(int(salt) % 2**52),
+        limit_model=float(LimitModel.of(r.limit_model)), approach=float(r.approach),
+        approach_start=np.inf if ring else r.slow_start - APPROACH_ZONE,
+        half_step=float(cfg.sim.warmup_steps + cfg.sim.horizon_steps // 2),
+        gal_rav4=gal_per_g[SETUP_NAMES.index("rav4")], gal_paper=gal_per_g[SETUP_NAMES.index("paper-code")],
+        pol=float(policy),
     )
     return np.array(vals, dtype=np.float64)

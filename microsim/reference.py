@@ -50,6 +50,7 @@ from controllers.follower_stopper import NO_LEADER_GAP
 from controllers.idm import GAP_FLOOR
 from microsim import accumulators as ACC
 from microsim import params as PP
+from microsim.modes import Controller, Headways, LimitModel, RoadKind
 from microsim.kernels.boundaries import AV_CREDIT_EPS
 from microsim.rng import exponential, normal, uniform
 
@@ -151,8 +152,10 @@ class _Par:
         names = getattr(PP, "NAMES", None) or PP._NAMES  # column names, in row order
         for k, name in enumerate(names):
             setattr(self, name.lower(), float(P[k]))
-        self.ring = self.ring > 0.0
-        self.ctrl = int(self.ctrl)
+        self.ring = int(self.road_kind) == RoadKind.RING
+        self.ctrl = Controller(int(self.controller))
+        self.poisson = int(self.headways) == Headways.POISSON
+        self.limit_cap = int(self.limit_model) == LimitModel.CAP
         self.warmup_steps = int(self.warmup_steps)
 
 
@@ -186,14 +189,14 @@ def limit_at(p, x):
 
 def hard_cap(p, x, v, acc):
     """limit_model "cap" (Flow's obey_speed_limit): the step may not end above the limit at x."""
-    if p.limit_cap > 0.0 and v + acc * p.dt > limit_at(p, x):
+    if p.limit_cap and v + acc * p.dt > limit_at(p, x):
         return (limit_at(p, x) - v) / p.dt
     return acc
 
 
 def human_raw(p, x, v, leader):
     """Raw IDM at position x; v0 is lowered to the local limit only under limit_model "desired"."""
-    v0 = p.v0 if p.limit_cap > 0.0 else min(p.v0, limit_at(p, x))
+    v0 = p.v0 if p.limit_cap else min(p.v0, limit_at(p, x))
     return idm_free(p, v, v0) if leader is None else idm(p, v, leader[0], leader[1], v0)
 
 
@@ -221,8 +224,8 @@ def follower_stopper(p, gap, v, v_lead, u):
 def av(p, x, v, leader):
     """(raw, commanded) of an AV inside the control range: Follower Stopper ("fs": U = av.u;
     "expert": U = end speed); raw is its output after its own +-a_max clip."""
-    if p.ctrl in (PP.CTRL_FS, PP.CTRL_EXPERT):
-        u = p.end_speed if p.ctrl == PP.CTRL_EXPERT else p.fs_u
+    if p.ctrl in (Controller.FS, Controller.EXPERT):
+        u = p.end_speed if p.ctrl == Controller.EXPERT else p.fs_u
         v_lead, gap = (v, NO_LEADER_GAP) if leader is None else leader
         v_cmd = min(follower_stopper(p, gap, v, v_lead, u), p.speed_limit)
         acc = min(max((v_cmd - v) / p.dt, -p.fs_amax), p.fs_amax)
@@ -279,8 +282,8 @@ def reference_step(P, state):
     N = len(s.x)
     step = s.step
     eval_window = step >= p.warmup_steps
-    av_mode = p.ctrl != PP.CTRL_IDM and p.pen > 0.0
-    if p.ctrl == getattr(PP, "CTRL_POLICY", -1) and (av_mode or s.is_av.any()):
+    av_mode = p.ctrl != Controller.IDM and p.pen > 0.0
+    if p.ctrl == Controller.POLICY and (av_mode or s.is_av.any()):
         raise NotImplementedError("the reference step does not evaluate learned policies")
     rng = s.rng
 
@@ -493,7 +496,7 @@ def reference_step(P, state):
         for l in range(L):
             while s.next_arrival[l] <= t_next:
                 s.waiting[l] += 1
-                s.next_arrival[l] += exponential(rng, headway) if p.poisson > 0.0 else headway
+                s.next_arrival[l] += exponential(rng, headway) if p.poisson else headway
             if s.waiting[l] == 0 or not s.free:
                 continue
             o = lane_order(s.x, s.lane, s.active, l)

@@ -154,14 +154,19 @@ def test_track_speed_respects_a_max(v_cmd, v, dt, a_max):
                                           ("d3", 25.0), ("a_max", 0.0), ("c", -0.001), ("c", 2.0),
                                           ("c", float("nan"))])
 def test_params_reject_bad_values(field, value):
-    with pytest.raises(ConfigError, match=rf"av\.fs\.{field}="):
+    """The parameter class names its own field; a scenario config adds the path the user typed."""
+    from microsim import scenarios
+    from microsim.config import apply_overrides
+    with pytest.raises(ConfigError, match=rf"^{field}="):
         FollowerStopperParams(**{field: value})
+    with pytest.raises(ConfigError, match=rf"^av\.fs\.{field}="):
+        apply_overrides(scenarios.get("i210"), {f"av.fs.{field}": value})
 
 
 @pytest.mark.parametrize("bands", [(6.0, 5.25, 6.0), (4.5, 4.5, 6.0), (4.5, 7.0, 6.0)])
 def test_params_reject_unordered_bands(bands):
     dx10, dx20, dx30 = bands
-    with pytest.raises(ConfigError, match=r"av\.fs.*dx10 < dx20 < dx30"):
+    with pytest.raises(ConfigError, match=r"dx\d0=.*dx10 < dx20 < dx30"):
         FollowerStopperParams(dx10=dx10, dx20=dx20, dx30=dx30)
 
 

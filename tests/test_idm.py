@@ -159,8 +159,13 @@ def test_free_term_integer_like_deltas():
 @pytest.mark.parametrize("field, value", [("v0", 0.0), ("T", -1.0), ("T", 0.0), ("a", 0.0), ("b", -2.0),
                                           ("delta", 0.0), ("s0", -0.1), ("noise", -0.3), ("a", float("nan"))])
 def test_params_reject_bad_values(field, value):
-    with pytest.raises(ConfigError, match=rf"idm\.{field}="):
+    """The parameter class names its own field; a scenario config adds the path the user typed."""
+    from microsim import scenarios
+    from microsim.config import apply_overrides
+    with pytest.raises(ConfigError, match=rf"^{field}="):
         IDMParams(**{field: value})
+    with pytest.raises(ConfigError, match=rf"^idm\.{field}="):
+        apply_overrides(scenarios.get("ring"), {f"idm.{field}": value})
 
 
 def test_params_accept_zero_noise_and_zero_jam_distance():

@@ -5,26 +5,26 @@ from microsim import accumulators as ACC
 from microsim.kernels.lanes import drop_front
 from microsim.kernels.longitudinal import human_accel
 from microsim.rng import exponential, uniform
-from microsim.params import CTRL_IDM
+from microsim.modes import Controller, Headways
 
 AV_CREDIT_EPS = 1e-9  # [-] so that n vehicles at share 1/n give exactly one AV despite rounding
 
 
 @kernel
 def av_mode(p):
-    return int(p.CTRL) != CTRL_IDM and p.PEN > 0.0
+    return int(p.controller) != Controller.IDM and p.pen > 0.0
 
 
 @kernel
 def place_avs(p, b, st, n_lanes, rs):
     """End of warm-up: in each lane, every (1/p)-th vehicle upstream of the slow segment becomes an AV,
     counted front to back from a random offset; the same per-lane credit then drives the inflow."""
-    pen = p.PEN
+    pen = p.pen
     for l in range(n_lanes):
         credit = uniform(rs)
         for k in range(st.count[b, l]):
             i = st.order[b, l, k]
-            if st.x[b, i] >= p.SLOW_START:
+            if st.x[b, i] >= p.slow_start:
                 continue
             credit += pen
             if credit >= 1.0 - AV_CREDIT_EPS:
@@ -40,7 +40,7 @@ def exits(p, b, st, n_lanes, eval_window):
     for l in range(n_lanes):
         n = st.count[b, l]
         m = 0
-        while m < n and st.x[b, st.order[b, l, m]] > p.LENGTH:
+        while m < n and st.x[b, st.order[b, l, m]] > p.length:
             i = st.order[b, l, m]
             st.active[b, i] = False
             st.is_av[b, i] = False
@@ -62,25 +62,25 @@ def insertion_safe(p, b, st, l, v_in):
     if n == 0:
         return True
     tail = st.order[b, l, n - 1]
-    gap = st.x[b, tail] - p.LEN
+    gap = st.x[b, tail] - p.len
     if gap <= 0.0:
         return False
-    return human_accel(p, 0.0, v_in, True, st.v[b, tail], gap) >= -p.B
+    return human_accel(p, 0.0, v_in, True, st.v[b, tail], gap) >= -p.b
 
 
 @kernel
 def inflow(p, b, st, n_lanes, t_next, eval_window, rs):
     """Arrivals up to time t_next join per-lane queues; each lane inserts at most one vehicle per step."""
-    rate = p.RATE
+    rate = p.rate
     if rate <= 0.0:
         return
     headway = 3600.0 / rate
-    v_in = p.DEPART_SPEED
-    avs = av_mode(p) and st.step[b] + 1 > p.WARMUP_STEPS
+    v_in = p.depart_speed
+    avs = av_mode(p) and st.step[b] + 1 > p.warmup_steps
     for l in range(n_lanes):
         while st.next_arrival[b, l] <= t_next:
             st.waiting[b, l] += 1
-            st.next_arrival[b, l] += exponential(rs, headway) if p.POISSON > 0.0 else headway
+            st.next_arrival[b, l] += exponential(rs, headway) if int(p.headways) == Headways.POISSON else headway
         if st.waiting[b, l] == 0 or st.n_free[b] == 0 or not insertion_safe(p, b, st, l, v_in):
             continue
         st.n_free[b] -= 1
@@ -90,7 +90,7 @@ def inflow(p, b, st, n_lanes, t_next, eval_window, rs):
         st.active[b, i] = True
         is_av = False
         if avs:
-            st.av_credit[b, l] += p.PEN
+            st.av_credit[b, l] += p.pen
             if st.av_credit[b, l] >= 1.0 - AV_CREDIT_EPS:
                 st.av_credit[b, l] -= 1.0
                 is_av = True

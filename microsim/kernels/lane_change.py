@@ -28,21 +28,21 @@ def mobil(p, a_c, a_new, d_of, left, has_nl, x_nl, v_nl, xi, vi, has_nf, x_nf, v
     follower's gain; (x, v) of the new leader nl and new follower nf (free_nf, cap_nf: nf's
     free-road term and limit cap). Returns incentive - threshold (> 0: change), or -inf if unsafe.
     """
-    length = p.LEN
+    length = p.len
     if has_nl and x_nl - length - xi <= 0.0:
         return -np.inf
     if has_nf and xi - length - x_nf <= 0.0:
         return -np.inf
-    if a_new < -p.LC_BSAFE:
+    if a_new < -p.lc_bsafe:
         return -np.inf
     d_nf = 0.0
     if has_nf:
         a_nf_new = human_accel_parts(p, v_nf, free_nf, cap_nf, True, vi, xi - length - x_nf)
-        if a_nf_new < -p.LC_BSAFE:
+        if a_nf_new < -p.lc_bsafe:
             return -np.inf
         d_nf = a_nf_new - human_accel_parts(p, v_nf, free_nf, cap_nf, has_nl, v_nl, x_nl - length - x_nf)
-    gain = (a_new - a_c) + p.LC_POLITE * (d_nf + d_of)
-    thr = p.LC_THRESH + (p.LC_BIAS if left else -p.LC_BIAS)
+    gain = (a_new - a_c) + p.lc_polite * (d_nf + d_of)
+    thr = p.lc_thresh + (p.lc_bias if left else -p.lc_bias)
     return gain - thr
 
 
@@ -61,8 +61,8 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
 
     Walking a lane front to back, the insertion index into each neighbour lane only grows, so it
     is carried along rather than searched. Returns the number of proposals."""
-    p_look = p.LC_FREQ * p.DT
-    length = p.LEN
+    p_look = p.lc_freq * p.dt
+    length = p.len
     n_prop = 0
     for l in range(n_lanes):
         n = count[l]
@@ -147,7 +147,7 @@ def lane_changes(p, b, st, wk, n_lanes, rs):
     if n_prop == 0:
         return
     n_acc, n_refused = resolve(prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw, n_prop)
-    if st.step[b] >= p.WARMUP_STEPS:
+    if st.step[b] >= p.warmup_steps:
         st.acc[b, ACC.LANE_CHANGES] += n_acc
         st.acc[b, ACC.LC_CONFLICTS] += n_refused
     for m in range(n_acc):

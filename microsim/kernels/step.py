@@ -20,7 +20,8 @@ from controllers.observations import build_input, observe, push
 from controllers.policy import forward
 from microsim.kernels.longitudinal import (av_accel, bound_human, bounded_av_accel, cap_accel, clip_accel, expert_accel,
                                            free_accel, human_raw, limit_cap)
-from microsim.params import CTRL_EXPERT, CTRL_POLICY, read
+from microsim.modes import Controller, RoadKind
+from microsim.params import read
 from microsim.rng import normal_r, splitmix64
 from microsim.state import RNG_PAD
 
@@ -28,16 +29,16 @@ from microsim.state import RNG_PAD
 @kernel
 def _in_control(p, x):
     """Inside the control range; a ring is one all round, so its unwrapped x needs no modulo."""
-    return p.RING > 0.0 or (p.CTRL_START <= x < p.CTRL_END)
+    return int(p.road_kind) == RoadKind.RING or (p.ctrl_start <= x < p.ctrl_end)
 
 
 @kernel
 def keep_pair(p, s, i):
     """Deterministic keep decision for the (step, slot) pair, from a hash: no random stream is consumed,
     so recording data never changes the dynamics."""
-    h = np.uint64(np.int64(p.SALT)) ^ (np.uint64(s) << np.uint64(21)) ^ np.uint64(i)
+    h = np.uint64(np.int64(p.salt)) ^ (np.uint64(s) << np.uint64(21)) ^ np.uint64(i)
     _, z = splitmix64(h)
-    return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0) < p.KEEP
+    return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0) < p.keep
 
 
 @kernel
@@ -70,16 +71,16 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     obs_in, mlp_a, mlp_b = wk.obs_in[b], wk.mlp_a[b], wk.mlp_b[b]
     ev_v, ev_a, ev_r, ev_d, ev_i, ev_av_at = wk.eval_v[b], wk.eval_a[b], wk.eval_raw[b], wk.eval_d[b], wk.eval_i[b], wk.eval_av_at[b]
     data_obs, data_act = data.obs[b], data.act[b]
-    dt, length, b_e = p.DT, p.LEN, p.B_EMERG
-    ring = p.RING > 0.0
-    sig = p.NOISE * np.sqrt(p.DT)
-    lc_on = p.LC_ON > 0.0
+    dt, length, b_e = p.dt, p.len, p.b_emerg
+    ring = int(p.road_kind) == RoadKind.RING
+    sig = p.noise * np.sqrt(p.dt)
+    lc_on = p.lc_on > 0.0
     keep = do_accel and not do_move  # phase 4 runs later and reads the accelerations back
-    kind = int(p.CTRL)
-    k_pol = int(p.POL)
-    eval_window = s >= p.WARMUP_STEPS
-    collect = p.COLLECT > 0.0 and eval_window
-    push_now = hist.shape[1] > 0 and s % int(p.HIST_EVERY) == 0
+    kind = int(p.controller)
+    k_pol = int(p.pol)
+    eval_window = s >= p.warmup_steps
+    collect = p.collect > 0.0 and eval_window
+    push_now = hist.shape[1] > 0 and s % int(p.hist_every) == 0
     n_data = data.n[b]
     r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]  # the stream, in registers for the loop
     n_upd, n_safe, n_hard, n_coll = 0, 0, 0, 0
@@ -92,7 +93,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
         xo_l, vo_l = 0.0, 0.0
         if ring and n > 0:
             last = order[l, n - 1]
-            xo_l, vo_l = x[last] + p.LENGTH, v[last]
+            xo_l, vo_l = x[last] + p.length, v[last]
         xn_l, vn_l = xo_l, vo_l
         for k in range(n):
             i = np.uint32(order[l, k])  # unsigned: no wraparound code for negative indices on each access
@@ -108,11 +109,11 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                 if is_av[i]:
                     o0, o1, o2 = observe(vi, has, v_l, gap)
                     if _in_control(p, xi):
-                        if kind == CTRL_POLICY or collect:
+                        if kind == Controller.POLICY or collect:
                             build_input(obs_in, o0, o1, o2, hist[i], hist_n[i])
-                        if kind == CTRL_POLICY:
+                        if kind == Controller.POLICY:
                             out = forward(pol.sizes, pol.weights[k_pol], pol.biases[k_pol], obs_in, mlp_a, mlp_b)
-                            r = min(max(out, -p.FS_AMAX), p.FS_AMAX)  # the same lower-level bound as the expert's
+                            r = min(max(out, -p.fs_amax), p.fs_amax)  # the same lower-level bound as the expert's
                             a = bounded_av_accel(p, xi, vi, r)
                         else:
                             r, a = av_accel(p, xi, vi, has, v_l, gap)
@@ -120,7 +121,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                             if n_data < data_obs.shape[0]:
                                 for q in range(obs_in.shape[0]):
                                     data_obs[n_data, q] = obs_in[q]
-                                data_act[n_data] = a if kind == CTRL_EXPERT else expert_accel(p, xi, vi, has, v_l, gap)
+                                data_act[n_data] = a if kind == Controller.EXPERT else expert_accel(p, xi, vi, has, v_l, gap)
                             n_data += 1
                     else:
                         r = human_raw(p, vi, free, has, v_l, gap)
@@ -161,7 +162,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                     n_ctrl += 1
                     s_d += x_new - xi
                     s_ar += abs((v_new - vi) / dt)
-                    if xi >= p.APPROACH_START:  # the control range ends where the slow segment starts
+                    if xi >= p.approach_start:  # the control range ends where the slow segment starts
                         n_appr += 1
                         s_appr += vi
                 x[i], v[i], a_out[i] = x_new, v_new, a_metric
@@ -222,8 +223,8 @@ def _add_paper_metrics(p, acc, s, n, ev_r, ev_d, ev_i, ev_f, seg):
     SEGMENT_M / (1609.344 * (1e-6 + gallons)) per set-up, kept if below SEGMENT_MPG_MAX and taken
     in the window's second half, and starts again. A vehicle's open segment is dropped when it
     leaves the control range (it never accumulates again) and cleared when its slot is reused."""
-    late = s >= p.HALF_STEP
-    dt = p.DT
+    late = s >= p.half_step
+    dt = p.dt
     s_r = 0.0
     for k in range(n):
         s_r += abs(ev_r[k])
@@ -233,8 +234,8 @@ def _add_paper_metrics(p, acc, s, n, ev_r, ev_d, ev_i, ev_f, seg):
         g2 = seg[i, 2] + ev_f[1, k] * dt
         if d >= SEGMENT_M:
             if late:
-                m_rav4 = SEGMENT_M / (METERS_PER_MILE * (SEGMENT_EPS_GAL + g1 * p.GAL_RAV4))
-                m_pap = SEGMENT_M / (METERS_PER_MILE * (SEGMENT_EPS_GAL + g2 * p.GAL_PAPER))
+                m_rav4 = SEGMENT_M / (METERS_PER_MILE * (SEGMENT_EPS_GAL + g1 * p.gal_rav4))
+                m_pap = SEGMENT_M / (METERS_PER_MILE * (SEGMENT_EPS_GAL + g2 * p.gal_paper))
                 if m_rav4 < SEGMENT_MPG_MAX:
                     acc[ACC.SEG_MPG_RAV4] += m_rav4
                     acc[ACC.SEG_N_RAV4] += 1.0
@@ -249,10 +250,10 @@ def _add_paper_metrics(p, acc, s, n, ev_r, ev_d, ev_i, ev_f, seg):
 
 @kernel
 def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
-    ring = p.RING > 0.0
+    ring = int(p.road_kind) == RoadKind.RING
     for i in range(st.x.shape[1]):
         if st.active[b, i]:
-            rec_x[b, f, i] = st.x[b, i] % p.LENGTH if ring else st.x[b, i]
+            rec_x[b, f, i] = st.x[b, i] % p.length if ring else st.x[b, i]
             rec_v[b, f, i] = st.v[b, i]
             rec_lane[b, f, i] = st.lane[b, i]
             rec_av[b, f, i] = st.is_av[b, i]
@@ -266,7 +267,7 @@ def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol
     call would pass every array of the state and the buffers each step (measured: about 0.3 us
     a step, 47 -> 34 ns per update on a 22-vehicle ring)."""
     p = read(P, b)
-    w = int(p.WARMUP_STEPS)
+    w = int(p.warmup_steps)
     for _ in range(n_steps):
         s = st.step[b]
         if s == w and av_mode(p):
@@ -275,16 +276,16 @@ def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol
             f = (s - w) // rec.every
             if f < rec.x.shape[1]:
                 record_frame(p, b, st, f, rec.x, rec.v, rec.lane, rec.av)
-        if p.LC_ON > 0.0:
+        if p.lc_on > 0.0:
             sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, True, False)
             lane_changes(p, b, st, wk, n_lanes, rs)
             sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, False, True)
         else:
             sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, True, True)
-        if p.RING == 0.0:
+        if int(p.road_kind) != RoadKind.RING:
             eval_window = s >= w
             exits(p, b, st, n_lanes, eval_window)
-            inflow(p, b, st, n_lanes, (s + 1) * p.DT, eval_window, rs)
+            inflow(p, b, st, n_lanes, (s + 1) * p.dt, eval_window, rs)
         st.step[b] = s + 1
 
 
