@@ -14,6 +14,12 @@ from the table of docs/model.md section 7 rather than imported. Only the scalar 
        lanes ascending, front vehicle first
     4. inflow: one exponential per arrival (Poisson headways only), lanes ascending
 
+The step is one plain function per phase of docs/architecture.md ("Phases of one step"), each
+taking its inputs as arguments, and `reference_step` calls them in the kernel's order:
+`place_avs` (0, at the warm-up step), `lane_orders` (1), `accelerations` (2),
+`lane_change_proposals` and `apply_lane_changes` (3), `move` and `paper_metrics` (4), `exits`
+and `inflow` (5, open roads).
+
 Semantics mirrored from the kernels where docs/model.md leaves a choice (each is a decision of
 the kernels, documented in their docstrings):
 
@@ -43,6 +49,7 @@ Usage::
 """
 import math
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -269,162 +276,219 @@ def safe_update(x, v, acc, dt, leader_new, length, b_e):
     return x, 0.0, 3
 
 
-# ---- the step --------------------------------------------------------------------------------
+# ---- the step, one function per phase (docs/architecture.md, "Phases of one step") -------------
 
-def reference_step(P, state):
-    """Advance one scenario by one step. P: its packed parameter row; state: a RefState (not modified)."""
-    p = _Par(P)
-    s = state.copy()
-    L = s.n_lanes
-    N = len(s.x)
-    step = s.step
-    eval_window = step >= p.warmup_steps
-    av_mode = p.ctrl != PP.CTRL_IDM and p.pen > 0.0
-    if p.ctrl == getattr(PP, "CTRL_POLICY", -1) and (av_mode or s.is_av.any()):
-        raise NotImplementedError("the reference step does not evaluate learned policies")
-    rng = s.rng
+class Accels(NamedTuple):
+    """One step's per-slot accelerations [m/s^2]; a lane change rewrites its changer's (docs/model.md section 4)."""
+    noise: np.ndarray  # sqrt(dt) sigma z; 0 where nothing was drawn
+    raw: np.ndarray    # the raw command (IDM, or the AV controller's output), for the paper's |accel|
+    cmd: np.ndarray    # noise-free: approach rule and vehicle bounds applied
+    tot: np.ndarray    # applied: clip(cmd + noise), before the hard cap
 
-    # 0. end of warm-up: every (1/p)-th vehicle upstream of the slow segment becomes an AV
-    if step == p.warmup_steps and av_mode:
-        for l in range(L):
-            credit = uniform(rng)
-            for i in lane_order(s.x, s.lane, s.active, l):
-                if s.x[i] >= p.slow_start:
-                    continue
-                credit += p.pen
-                if credit >= 1.0 - AV_CREDIT_EPS:
-                    credit -= 1.0
-                    s.is_av[i] = True
-            s.av_credit[l] = credit
 
-    # 1. lanes, sorted afresh
-    orders = [lane_order(s.x, s.lane, s.active, l) for l in range(L)]
+def road_pos(p, x):
+    """Road position of an unwrapped x: modulo the length on a ring (docs/model.md section 4)."""
+    return x % p.length if p.ring else x
 
-    def leader_of(order, k, x, v):
-        """(x_lead incl. lap offset, v_lead) of the vehicle at rank k, or None."""
-        if k > 0:
-            j = order[k - 1]
-            return x[j], v[j]
-        if p.ring:
-            j = order[-1]
-            return x[j] + p.length, v[j]
-        return None
 
-    def pos(i):
-        return s.x[i] % p.length if p.ring else s.x[i]
+def in_control(p, x):
+    """Whether x lies in the control range [ctrl_start, ctrl_end) (docs/model.md section 4)."""
+    return p.ctrl_start <= road_pos(p, x) < p.ctrl_end
 
-    def controlled(i):
-        return bool(s.is_av[i]) and p.ctrl_start <= pos(i) < p.ctrl_end
 
-    # 2. accelerations
-    sig = p.noise * math.sqrt(p.dt)
-    noise = np.zeros(N)
-    a_cmd = np.zeros(N)
-    a_tot = np.zeros(N)
-    a_raw = np.zeros(N)
-    for l in range(L):
-        o = orders[l]
-        for k, i in enumerate(o):
-            if sig > 0.0 and not controlled(i):  # one normal per noisy vehicle, in lane order, front first
-                noise[i] = sig * normal(rng)
-            ld = leader_of(o, k, s.x, s.v)
-            leader = None if ld is None else (ld[1], ld[0] - p.len - s.x[i])
-            if controlled(i):
-                a_raw[i], a_cmd[i] = av(p, pos(i), s.v[i], leader)
-            else:
-                a_raw[i], a_cmd[i] = human_raw(p, pos(i), s.v[i], leader), human(p, pos(i), s.v[i], leader)
-            a_tot[i] = clip(p, a_cmd[i] + noise[i])
+def controlled(p, s, i):
+    """Slot i is an AV inside the control range, so it runs its controller (docs/model.md section 4)."""
+    return bool(s.is_av[i]) and in_control(p, s.x[i])
 
-    # 3. lane changes (open multi-lane roads): proposals from the snapshot, first claim of a gap wins
-    lc_on = p.lc_on > 0.0
-    if lc_on:
-        x, v = s.x, s.v
 
-        def accel_behind(f, lead):
-            if lead is None:
-                return human(p, x[f], v[f], None)
-            return human(p, x[f], v[f], (v[lead], x[lead] - p.len - x[f]))
+def lane_orders(s):
+    """Phase 1: every lane's active slots sorted afresh, front first (docs/model.md section 2)."""
+    return [lane_order(s.x, s.lane, s.active, l) for l in range(s.n_lanes)]
 
-        def nl_of(i, tl):
-            ahead = [q for q in orders[tl] if x[q] > x[i]]
-            return min(ahead, key=lambda q: x[q]) if ahead else None
 
-        def mobil(l, k, tl):
-            o, ot = orders[l], orders[tl]
-            i = o[k]
-            ahead = [q for q in ot if x[q] > x[i]]
-            behind = [q for q in ot if x[q] <= x[i]]
-            j = len(ahead)
-            nl = min(ahead, key=lambda q: x[q]) if ahead else None
-            nf = max(behind, key=lambda q: x[q]) if behind else None
-            if nl is not None and x[nl] - p.len - x[i] <= 0.0:
-                return -np.inf, j, None, 0.0
-            if nf is not None and x[i] - p.len - x[nf] <= 0.0:
-                return -np.inf, j, None, 0.0
-            a_new = accel_behind(i, nl)
-            if a_new < -p.lc_bsafe:
-                return -np.inf, j, None, 0.0
-            d_n = 0.0
-            if nf is not None:
-                a_n_new = accel_behind(nf, i)
-                if a_n_new < -p.lc_bsafe:
-                    return -np.inf, j, None, 0.0
-                d_n = a_n_new - accel_behind(nf, nl)
-            d_o = 0.0
-            if k + 1 < len(o):
-                of = o[k + 1]
-                ol = o[k - 1] if k > 0 else None
-                d_o = accel_behind(of, ol) - accel_behind(of, i)
-            incentive = (a_new - a_cmd[i]) + p.lc_polite * (d_n + d_o)
-            threshold = p.lc_thresh + (p.lc_bias if tl > l else -p.lc_bias)
-            return incentive - threshold, j, nf, a_new
+def leader_of(p, order, k, x, v):
+    """(x_lead incl. a ring's lap, v_lead) of the vehicle at rank k of a lane, or None (docs/model.md section 2)."""
+    if k > 0:
+        j = order[k - 1]
+        return x[j], v[j]
+    if p.ring:
+        j = order[-1]
+        return x[j] + p.length, v[j]
+    return None
 
-        p_look = p.lc_freq * p.dt
-        proposals = []
-        for l in range(L):
-            for k, i in enumerate(orders[l]):
-                if s.is_av[i]:
-                    continue
-                if p_look < 1.0 and uniform(rng) >= p_look:
-                    continue
-                best = None
-                for tl in (l - 1, l + 1):  # right first: it wins a tie
-                    if 0 <= tl < L:
-                        margin, j, nf, a_new = mobil(l, k, tl)
-                        if margin > (0.0 if best is None else best[0]):
-                            best = (margin, tl, j, nf, a_new)
-                if best is not None:
-                    proposals.append((i, best[1], best[2], best[3], best[4]))
-        claimed, pinned, moved = set(), set(), set()
-        accepted = []
-        for i, tl, j, nf, a_new in proposals:
-            # a gap once; the new follower a check relied on stays; a change whose new follower left is refused
-            if (tl, j) in claimed or i in pinned or (nf is not None and nf in moved):
-                if eval_window:
-                    s.acc[ACC.LC_CONFLICTS] += 1.0
+
+def place_avs(p, s):
+    """Phase 0, end of warm-up: per-lane credits mark AVs upstream of the slow segment (docs/model.md section 4)."""
+    for l in range(s.n_lanes):
+        credit = uniform(s.rng)
+        for i in lane_order(s.x, s.lane, s.active, l):
+            if s.x[i] >= p.slow_start:
                 continue
-            claimed.add((tl, j))
-            moved.add(i)
-            if nf is not None:
-                pinned.add(nf)
-            accepted.append((i, tl, a_new, nl_of(i, tl)))
-        for i, tl, a_new, nl in accepted:
-            s.lane[i] = tl
-            a_cmd[i] = a_new
-            a_raw[i] = human_raw(p, x[i], v[i], None if nl is None else (v[nl], x[nl] - p.len - x[i]))
-            a_tot[i] = clip(p, a_new + noise[i])
-        if eval_window:
-            s.acc[ACC.LANE_CHANGES] += len(accepted)
+            credit += p.pen
+            if credit >= 1.0 - AV_CREDIT_EPS:
+                credit -= 1.0
+                s.is_av[i] = True
+        s.av_credit[l] = credit
 
-    def pos_of(x):
-        return x % p.length if p.ring else x
 
-    # 4. safety bound + ballistic integration, front to back, with the accumulators
-    orders = [lane_order(s.x, s.lane, s.active, l) for l in range(L)]
+def accelerations(p, s, orders):
+    """Phase 2: raw, commanded and applied accelerations, with the noise (docs/model.md sections 1, 4, 5)."""
+    N = len(s.x)
+    sig = p.noise * math.sqrt(p.dt)
+    accels = Accels(noise=np.zeros(N), raw=np.zeros(N), cmd=np.zeros(N), tot=np.zeros(N))
+    for o in orders:
+        for k, i in enumerate(o):
+            if sig > 0.0 and not controlled(p, s, i):  # one normal per noisy vehicle, in lane order, front first
+                accels.noise[i] = sig * normal(s.rng)
+            ld = leader_of(p, o, k, s.x, s.v)
+            leader = None if ld is None else (ld[1], ld[0] - p.len - s.x[i])
+            x = road_pos(p, s.x[i])
+            if controlled(p, s, i):
+                accels.raw[i], accels.cmd[i] = av(p, x, s.v[i], leader)
+            else:
+                accels.raw[i], accels.cmd[i] = human_raw(p, x, s.v[i], leader), human(p, x, s.v[i], leader)
+            accels.tot[i] = clip(p, accels.cmd[i] + accels.noise[i])
+    return accels
+
+
+def accel_behind(p, x, v, f, lead):
+    """MOBIL's noise-free human acceleration of slot f behind slot lead, None: none (docs/model.md section 3)."""
+    if lead is None:
+        return human(p, x[f], v[f], None)
+    return human(p, x[f], v[f], (v[lead], x[lead] - p.len - x[f]))
+
+
+def nearest_ahead(x, order, i):
+    """The slot of lane list `order` nearest ahead of slot i, or None: its new leader (docs/model.md section 3)."""
+    ahead = [q for q in order if x[q] > x[i]]
+    return min(ahead, key=lambda q: x[q]) if ahead else None
+
+
+def mobil(p, x, v, orders, a_cmd, l, k, tl):
+    """(margin, insertion index, new follower, a~_c) of rank k of lane l moving to lane tl (docs/model.md section 3)."""
+    o, ot = orders[l], orders[tl]
+    i = o[k]
+    ahead = [q for q in ot if x[q] > x[i]]
+    behind = [q for q in ot if x[q] <= x[i]]
+    j = len(ahead)
+    nl = min(ahead, key=lambda q: x[q]) if ahead else None
+    nf = max(behind, key=lambda q: x[q]) if behind else None
+    if nl is not None and x[nl] - p.len - x[i] <= 0.0:
+        return -np.inf, j, None, 0.0
+    if nf is not None and x[i] - p.len - x[nf] <= 0.0:
+        return -np.inf, j, None, 0.0
+    a_new = accel_behind(p, x, v, i, nl)
+    if a_new < -p.lc_bsafe:
+        return -np.inf, j, None, 0.0
+    d_n = 0.0
+    if nf is not None:
+        a_n_new = accel_behind(p, x, v, nf, i)
+        if a_n_new < -p.lc_bsafe:
+            return -np.inf, j, None, 0.0
+        d_n = a_n_new - accel_behind(p, x, v, nf, nl)
+    d_o = 0.0
+    if k + 1 < len(o):
+        of = o[k + 1]
+        ol = o[k - 1] if k > 0 else None
+        d_o = accel_behind(p, x, v, of, ol) - accel_behind(p, x, v, of, i)
+    incentive = (a_new - a_cmd[i]) + p.lc_polite * (d_n + d_o)
+    threshold = p.lc_thresh + (p.lc_bias if tl > l else -p.lc_bias)
+    return incentive - threshold, j, nf, a_new
+
+
+def lane_change_proposals(p, s, orders, a_cmd):
+    """Phase 3, generate: each human that looks proposes its better worthwhile side (docs/model.md section 3)."""
+    p_look = p.lc_freq * p.dt
+    proposals = []  # (slot, target lane, insertion index, new follower, a~_c), in lane order, front first
+    for l, o in enumerate(orders):
+        for k, i in enumerate(o):
+            if s.is_av[i]:
+                continue
+            if p_look < 1.0 and uniform(s.rng) >= p_look:
+                continue
+            best = None
+            for tl in (l - 1, l + 1):  # right first: it wins a tie
+                if 0 <= tl < s.n_lanes:
+                    margin, j, nf, a_new = mobil(p, s.x, s.v, orders, a_cmd, l, k, tl)
+                    if margin > (0.0 if best is None else best[0]):
+                        best = (margin, tl, j, nf, a_new)
+            if best is not None:
+                proposals.append((i, best[1], best[2], best[3], best[4]))
+    return proposals
+
+
+def apply_lane_changes(p, s, orders, proposals, accels, eval_window):
+    """Phase 3, apply: conflict-free proposals change lanes and take MOBIL's acceleration (docs/model.md section 3)."""
+    x, v = s.x, s.v
+    claimed, pinned, moved = set(), set(), set()
+    accepted = []
+    for i, tl, j, nf, a_new in proposals:
+        # a gap once; the new follower a check relied on stays; a change whose new follower left is refused
+        if (tl, j) in claimed or i in pinned or (nf is not None and nf in moved):
+            if eval_window:
+                s.acc[ACC.LC_CONFLICTS] += 1.0
+            continue
+        claimed.add((tl, j))
+        moved.add(i)
+        if nf is not None:
+            pinned.add(nf)
+        accepted.append((i, tl, a_new, nearest_ahead(x, orders[tl], i)))
+    for i, tl, a_new, nl in accepted:
+        s.lane[i] = tl
+        accels.cmd[i] = a_new
+        accels.raw[i] = human_raw(p, x[i], v[i], None if nl is None else (v[nl], x[nl] - p.len - x[i]))
+        accels.tot[i] = clip(p, a_new + accels.noise[i])
+    if eval_window:
+        s.acc[ACC.LANE_CHANGES] += len(accepted)
+
+
+def capped(p, x, v, acc):
+    """limit_model "cap": the hard cap at x's road position, then the vehicle bounds again (docs/model.md section 4)."""
+    return clip(p, hard_cap(p, road_pos(p, x), v, acc))
+
+
+def count_safety(p, s, x, v, ld, v1, code, a_m):
+    """Count the safety bound's interventions; returns a_metric, lowered where it acted (docs/model.md section 2)."""
+    if code in (1, 2) and ld is not None and 0.0 <= ld[0] - p.len - x < v * p.dt / 2.0:
+        G = ld[0] - p.len - x
+        if abs(v * v - 2.0 * p.b_emerg * G) <= HARD_STOP_TIE_RTOL * v * v:
+            s.hard_stop_ties += 1
+    if code > 0:
+        s.acc[ACC.SAFETY] += 1.0
+        a_m = min(a_m, (v1 - v) / p.dt)
+        if code == 2:
+            s.acc[ACC.HARD_STOPS] += 1.0
+        elif code == 3:
+            s.acc[ACC.COLLISIONS] += 1.0
+    return a_m
+
+
+def accumulate(p, s, i, x, v, x1, v1, a_m, raw):
+    """Add an evaluated vehicle-step to the network metrics; returns paper_metrics' tuple (docs/model.md section 7)."""
+    is_av = bool(s.is_av[i])
+    s.acc[ACC.VEH_STEPS] += 1.0
+    s.acc[ACC.AV_STEPS] += float(is_av)
+    s.acc[ACC.SUM_V] += v
+    s.acc[ACC.SUM_V2] += v * v
+    s.acc[ACC.DIST] += x1 - x
+    s.acc[ACC.SUM_ABS_A] += abs(a_m)
+    s.acc[ACC.SUM_ABS_A_REAL] += abs((v1 - v) / p.dt)
+    fuel = []
+    for col, human_model, av_model in FUEL_SETUPS:
+        fuel.append(fuel_rate(av_model if is_av else human_model, v, a_m) * p.dt)
+        s.acc[col] += fuel[-1]
+    if p.approach_start <= x:
+        s.acc[ACC.N_APPROACH] += 1.0
+        s.acc[ACC.SUM_V_APPROACH] += v
+    return i, abs(raw), x1 - x, fuel[0], fuel[1]
+
+
+def move(p, s, accels, eval_window):
+    """Phase 4: hard cap, safety bound, ballistic update and accumulators (docs/model.md sections 2, 4, 7)."""
+    orders = lane_orders(s)  # afresh: lane changes moved vehicles
     x0, v0 = s.x.copy(), s.v.copy()
-    evaluated = []  # (slot, |raw|, distance, fuel rav4, fuel paper-code) of this step's evaluated vehicles
-    for l in range(L):
-        o = orders[l]
+    evaluated = []  # accumulate's tuples, in the order the vehicles are integrated
+    for o in orders:
         s.acc[ACC.VEH_UPDATES] += len(o)
         for k, i in enumerate(o):
             if k > 0:
@@ -434,91 +498,12 @@ def reference_step(P, state):
             else:
                 ld = None
             x, v = x0[i], v0[i]
-            # limit_model "cap": the hard cap after the noise, then the vehicle bounds again
-            a_t = clip(p, hard_cap(p, pos_of(x), v, a_tot[i]))
-            x1, v1, code = safe_update(x, v, a_t, p.dt, ld, p.len, p.b_emerg)
-            a_m = clip(p, hard_cap(p, pos_of(x), v, a_cmd[i]))
-            if code in (1, 2) and ld is not None and 0.0 <= ld[0] - p.len - x < v * p.dt / 2.0:
-                G = ld[0] - p.len - x
-                if abs(v * v - 2.0 * p.b_emerg * G) <= HARD_STOP_TIE_RTOL * v * v:
-                    s.hard_stop_ties += 1
-            if code > 0:
-                s.acc[ACC.SAFETY] += 1.0
-                a_m = min(a_m, (v1 - v) / p.dt)
-                if code == 2:
-                    s.acc[ACC.HARD_STOPS] += 1.0
-                elif code == 3:
-                    s.acc[ACC.COLLISIONS] += 1.0
-            if eval_window and p.ctrl_start <= (x % p.length if p.ring else x) < p.ctrl_end:
-                is_av = bool(s.is_av[i])
-                s.acc[ACC.VEH_STEPS] += 1.0
-                s.acc[ACC.AV_STEPS] += float(is_av)
-                s.acc[ACC.SUM_V] += v
-                s.acc[ACC.SUM_V2] += v * v
-                s.acc[ACC.DIST] += x1 - x
-                s.acc[ACC.SUM_ABS_A] += abs(a_m)
-                s.acc[ACC.SUM_ABS_A_REAL] += abs((v1 - v) / p.dt)
-                fuel = []
-                for col, human_model, av_model in FUEL_SETUPS:
-                    fuel.append(fuel_rate(av_model if is_av else human_model, v, a_m) * p.dt)
-                    s.acc[col] += fuel[-1]
-                if p.approach_start <= x:
-                    s.acc[ACC.N_APPROACH] += 1.0
-                    s.acc[ACC.SUM_V_APPROACH] += v
-                evaluated.append((i, abs(a_raw[i]), x1 - x, fuel[0], fuel[1]))
+            x1, v1, code = safe_update(x, v, capped(p, x, v, accels.tot[i]), p.dt, ld, p.len, p.b_emerg)
+            a_m = count_safety(p, s, x, v, ld, v1, code, capped(p, x, v, accels.cmd[i]))
+            if eval_window and in_control(p, x):
+                evaluated.append(accumulate(p, s, i, x, v, x1, v1, a_m, accels.raw[i]))
             s.x[i], s.v[i], s.a[i] = x1, v1, a_m
-    if evaluated:
-        paper_metrics(p, s, step, evaluated)
-
-    if p.ring:
-        s.step = step + 1
-        return s
-
-    # 5a. exits at the downstream end; freed slots pushed lane by lane, front first
-    for l in range(L):
-        gone = [i for i in lane_order(s.x, s.lane, s.active, l) if s.x[i] > p.length]
-        for i in gone:
-            s.active[i] = False
-            s.is_av[i] = False
-            s.free.append(i)
-        s.acc[ACC.EXITED] += len(gone)
-        if eval_window:
-            s.acc[ACC.EXITS] += len(gone)
-
-    # 5b. inflow: arrivals up to the end of this step queue up; at most one insertion per lane
-    if p.rate > 0.0:
-        headway = 3600.0 / p.rate
-        t_next = (step + 1) * p.dt
-        avs = av_mode and step + 1 > p.warmup_steps
-        for l in range(L):
-            while s.next_arrival[l] <= t_next:
-                s.waiting[l] += 1
-                s.next_arrival[l] += exponential(rng, headway) if p.poisson > 0.0 else headway
-            if s.waiting[l] == 0 or not s.free:
-                continue
-            o = lane_order(s.x, s.lane, s.active, l)
-            if o:
-                tail = o[-1]
-                gap = s.x[tail] - p.len
-                if gap <= 0.0 or human(p, 0.0, p.depart_speed, (s.v[tail], gap)) < -p.b:
-                    continue
-            i = s.free.pop()
-            s.x[i], s.v[i], s.a[i] = 0.0, p.depart_speed, 0.0
-            s.lane[i] = l
-            s.active[i] = True
-            new_av = False
-            if avs:
-                s.av_credit[l] += p.pen
-                if s.av_credit[l] >= 1.0 - AV_CREDIT_EPS:
-                    s.av_credit[l] -= 1.0
-                    new_av = True
-            s.is_av[i] = new_av
-            s.seg[i] = 0.0
-            s.waiting[l] -= 1
-            s.acc[ACC.ENTERED] += 1.0
-
-    s.step = step + 1
-    return s
+    return evaluated
 
 
 def paper_metrics(p, s, step, evaluated):
@@ -537,6 +522,79 @@ def paper_metrics(p, s, step, evaluated):
                         s.acc[col] += value
                         s.acc[col + 1] += 1.0
             s.seg[i] = 0.0
+
+
+def exits(p, s, eval_window):
+    """Phase 5: exits past the downstream end; freed slots go on the stack lane by lane (docs/model.md section 4)."""
+    for l in range(s.n_lanes):
+        gone = [i for i in lane_order(s.x, s.lane, s.active, l) if s.x[i] > p.length]
+        for i in gone:
+            s.active[i] = False
+            s.is_av[i] = False
+            s.free.append(i)
+        s.acc[ACC.EXITED] += len(gone)
+        if eval_window:
+            s.acc[ACC.EXITS] += len(gone)
+
+
+def inflow(p, s, step, av_mode):
+    """Phase 5: arrivals queue per lane; at most one insertion per lane and step (docs/model.md section 4)."""
+    headway = 3600.0 / p.rate
+    t_next = (step + 1) * p.dt
+    avs = av_mode and step + 1 > p.warmup_steps
+    for l in range(s.n_lanes):
+        while s.next_arrival[l] <= t_next:
+            s.waiting[l] += 1
+            s.next_arrival[l] += exponential(s.rng, headway) if p.poisson > 0.0 else headway
+        if s.waiting[l] == 0 or not s.free:
+            continue
+        o = lane_order(s.x, s.lane, s.active, l)
+        if o:
+            tail = o[-1]
+            gap = s.x[tail] - p.len
+            if gap <= 0.0 or human(p, 0.0, p.depart_speed, (s.v[tail], gap)) < -p.b:
+                continue
+        i = s.free.pop()
+        s.x[i], s.v[i], s.a[i] = 0.0, p.depart_speed, 0.0
+        s.lane[i] = l
+        s.active[i] = True
+        new_av = False
+        if avs:
+            s.av_credit[l] += p.pen
+            if s.av_credit[l] >= 1.0 - AV_CREDIT_EPS:
+                s.av_credit[l] -= 1.0
+                new_av = True
+        s.is_av[i] = new_av
+        s.seg[i] = 0.0
+        s.waiting[l] -= 1
+        s.acc[ACC.ENTERED] += 1.0
+
+
+def reference_step(P, state):
+    """One step of one scenario, phase by phase. P: its packed parameter row; state: a RefState (not modified)."""
+    p = _Par(P)
+    s = state.copy()
+    step = s.step
+    eval_window = step >= p.warmup_steps
+    av_mode = p.ctrl != PP.CTRL_IDM and p.pen > 0.0
+    if p.ctrl == getattr(PP, "CTRL_POLICY", -1) and (av_mode or s.is_av.any()):
+        raise NotImplementedError("the reference step does not evaluate learned policies")
+    if step == p.warmup_steps and av_mode:
+        place_avs(p, s)
+    orders = lane_orders(s)
+    accels = accelerations(p, s, orders)
+    if p.lc_on > 0.0:
+        proposals = lane_change_proposals(p, s, orders, accels.cmd)
+        apply_lane_changes(p, s, orders, proposals, accels, eval_window)
+    evaluated = move(p, s, accels, eval_window)
+    if evaluated:
+        paper_metrics(p, s, step, evaluated)
+    if not p.ring:
+        exits(p, s, eval_window)
+        if p.rate > 0.0:
+            inflow(p, s, step, av_mode)
+    s.step = step + 1
+    return s
 
 
 def reference_run(P, state, n_steps):
