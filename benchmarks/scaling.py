@@ -20,8 +20,13 @@ import time
 
 import numpy as np
 
-from benchmarks import common
-from benchmarks.common import Budget, fmt_rate, render
+from benchmarks.cli import parser
+from benchmarks.figures import bar_plot, line_plot
+from benchmarks.machine import load_average, machine_info, thread_counts
+from benchmarks.report import finish, fmt_rate, log
+from benchmarks.timing import Budget, measure, public, warm_up
+from benchmarks.workloads import (RING_WARMUP_S, copy_state, filled_highway_state, highway_config, ring_config,
+                                  ring_start, state_bytes)
 from controllers.validation import ConfigError
 from microsim import scenarios
 from microsim.config import apply_overrides
@@ -30,7 +35,9 @@ from microsim.kernels import step as K
 from microsim.params import pack, read
 from microsim.record import RecordBuffers
 from microsim.simulate import _Runner, simulate, warm_states
+from microsim.simulate import set_threads
 from microsim.state import make_state
+from microsim.table import render
 
 FULL = dict(
     ring_vehicles=(10, 22, 100, 300, 1_000, 3_000, 10_000, 30_000, 100_000),
@@ -40,7 +47,7 @@ FULL = dict(
     batches=(1, 2, 4, 8, 16, 32, 64, 128, 256),
     thread_workloads=(("ring", 1_000, 1, 8), ("ring", 100_000, 1, 2), ("highway", 20_000, 5, 2)),
     phase_vehicles=100_000, phase_lanes=5, phase_steps=40,
-    budget=Budget(max_work=2e8, min_steps=300, target_s=1.0, repeats=3), ring_warmup_s=common.RING_WARMUP_S,
+    budget=Budget(max_work=2e8, min_steps=300, target_s=1.0, repeats=3), ring_warmup_s=RING_WARMUP_S,
 )
 QUICK = dict(
     ring_vehicles=(10, 100, 1_000), highway_vehicles=(200, 2_000),
@@ -57,33 +64,32 @@ PHASES = ("accelerations (with noise)", "lane_changes", "move (with the accumula
 # ---- workloads -----------------------------------------------------------------------------
 
 def ring_batch(n, lanes=1, B=1):
-    return lambda steps: [common.ring_config(n, lanes=lanes, steps=steps, seed=s) for s in range(B)]
+    return lambda steps: [ring_config(n, lanes=lanes, steps=steps, seed=s) for s in range(B)]
 
 
 def highway_batch(n, lanes, B=1):
     preset = "highway-1lane" if lanes == 1 else "i210"
-    return lambda steps: [common.highway_config(n, lanes=lanes, steps=steps, seed=s, preset=preset)
+    return lambda steps: [highway_config(n, lanes=lanes, steps=steps, seed=s, preset=preset)
                           for s in range(B)]
 
 
 def run_workload(kind, n, lanes, B, t, budget, ring_warmup_s):
-    """One measurement, rings timed after ring_warmup_s (common.ring_start); None if the budget
+    """One measurement, rings timed after ring_warmup_s (workloads.ring_start); None if the budget
     skips it; {"skipped": reason} if the config is out of range."""
     try:
         (ring_batch(n, lanes, B) if kind == "ring" else highway_batch(n, lanes, B))(1)
     except ConfigError as e:
         return {"skipped": str(e)}
     if kind == "ring":
-        r = common.measure(ring_batch(n, lanes, B), n * lanes * B, t, budget,
-                           make_state=common.ring_start(n, lanes, ring_warmup_s))
+        r = measure(ring_batch(n, lanes, B), n * lanes * B, t, budget, make_state=ring_start(n, lanes, ring_warmup_s))
     else:
-        r = common.measure(highway_batch(n, lanes, B), n * B, t, budget, make_state=common.filled_highway_state)
+        r = measure(highway_batch(n, lanes, B), n * B, t, budget, make_state=filled_highway_state)
     if r is None:
         return None
     cfg = r["result"].configs[0]
     r.update(kind=kind, vehicles=n * lanes if kind == "ring" else n, lanes=lanes, slots=cfg.capacity(),
              lane_changes=int(sum(m["lane_changes"] for m in r["result"].metrics)))
-    return common.public(r)
+    return public(r)
 
 
 # ---- (a) .. (d) ----------------------------------------------------------------------------
@@ -116,14 +122,14 @@ def by_lanes(plan, budget, log):
         log(f"(b) ring {L} lanes: {fmt_rate(r['vups'])} M/s")
     for L in plan["lanes"]:
         cfg = scenarios.get("highway-1lane" if L == 1 else "i210", {"road.lanes": L, **plan["highway_lanes_sim"]})
-        common.set_threads(1)
+        set_threads(1)
         warm, warm_wall, _ = warm_states([cfg], use_cache=False, threads=1)
         per_step = float(warm.active.sum())
         H = cfg.sim.horizon_steps
         make = lambda steps, cfg=cfg: [apply_overrides(cfg, {"sim.horizon": steps * cfg.sim.dt})]
-        r = common.measure(make, per_step, 1, budget, make_state=lambda cfgs, w=warm: common.copy_state(w), steps=H)
+        r = measure(make, per_step, 1, budget, make_state=lambda cfgs, w=warm: copy_state(w), steps=H)
         m = r["result"].metrics[0]
-        r = common.public(r)
+        r = public(r)
         r.update(kind="highway", lanes=L, vehicles=int(per_step), slots=cfg.capacity(), warmup_s=cfg.sim.warmup,
                  warmup_wall_s=warm_wall, lane_changes=int(m["lane_changes"]),
                  vehicles_waiting=int(m["vehicles_waiting"]),
@@ -208,13 +214,13 @@ def _run_kernel(cfgs, st, steps):
 
 
 def phases(plan, log):
-    common.set_threads(1)
+    set_threads(1)
     n, L, steps = plan["phase_vehicles"], plan["phase_lanes"], plan["phase_steps"]
-    cfgs = [common.highway_config(n, lanes=L, steps=steps)]
-    base = common.filled_highway_state(cfgs)
+    cfgs = [highway_config(n, lanes=L, steps=steps)]
+    base = filled_highway_state(cfgs)
     # untimed: compile the Python-facing entry points and settle the first transient step
-    tiny_cfg = [common.highway_config(40, lanes=L, steps=1)]
-    tiny = _Phases(tiny_cfg, common.filled_highway_state(tiny_cfg))
+    tiny_cfg = [highway_config(40, lanes=L, steps=1)]
+    tiny = _Phases(tiny_cfg, filled_highway_state(tiny_cfg))
     scratch = {k: 0.0 for k in PHASES}
     for _ in range(3):
         tiny.step(scratch)
@@ -225,8 +231,8 @@ def phases(plan, log):
         tiny.step(over)
     dispatch_us = {k: v / reps * 1e6 for k, v in over.items()}
 
-    ph = _Phases(cfgs, common.copy_state(base))
-    kernel_state = common.copy_state(base)
+    ph = _Phases(cfgs, copy_state(base))
+    kernel_state = copy_state(base)
     times = {k: 0.0 for k in PHASES}
     vehicles = 0
     for _ in range(steps):
@@ -257,20 +263,20 @@ def phases(plan, log):
 # ---- (f) bytes -----------------------------------------------------------------------------
 
 def bytes_per_slot(plan):
-    cases = [("ring 22 vehicles, 1 lane", [common.ring_config(22)], None),
-             (f"ring {plan['ring_lane_total']} vehicles, 8 lanes", [common.ring_config(plan["ring_lane_total"] // 8, 8)],
+    cases = [("ring 22 vehicles, 1 lane", [ring_config(22)], None),
+             (f"ring {plan['ring_lane_total']} vehicles, 8 lanes", [ring_config(plan["ring_lane_total"] // 8, 8)],
               None),
              ("i210 (5 lanes)", [scenarios.get("i210")], None),
              ("i210 grid batch (27 x 5 lanes)", scenarios.grid(scenarios.get("i210")), None),
              ("highway 8 lanes", [scenarios.get("i210", {"road.lanes": 8})], None),
              (f"highway {plan['phase_vehicles']} vehicles, {plan['phase_lanes']} lanes",
-              [common.highway_config(plan["phase_vehicles"], lanes=plan["phase_lanes"])], "filled")]
+              [highway_config(plan["phase_vehicles"], lanes=plan["phase_lanes"])], "filled")]
     rows = []
     for name, cfgs, fill in cases:
-        st = common.filled_highway_state(cfgs) if fill else make_state(cfgs)
+        st = filled_highway_state(cfgs) if fill else make_state(cfgs)
         B, N = st.x.shape
         work = _Runner(np.stack([pack(c) for c in cfgs]), st, RecordBuffers.none(B, N)).work  # as simulate sizes it
-        sb, wb = common.state_bytes(st, work)
+        sb, wb = state_bytes(st, work)
         row = {"case": name, "batch": B, "slots": N, "lanes": st.order.shape[1],
                "state_bytes_per_slot": sb / (B * N), "work_bytes_per_slot": wb / (B * N),
                "bytes_per_slot": (sb + wb) / (B * N), "total_mb": (sb + wb) / 1e6}
@@ -359,39 +365,24 @@ def plots(out, data, threads):
                 for s in names]
 
     ylab = "vehicle-updates per second [millions]"
-    common.line_plot(out / "scaling_vehicles.png", series_of(data["vehicles"], "vehicles"),
-                     "vehicles on the road", ylab, "(a) speed against road size (batch 1, 1 thread)")
-    common.line_plot(out / "scaling_lanes.png", series_of(data["lanes"], "lanes"),
-                     "lanes", ylab, "(b) speed against lanes (batch 1, 1 thread)", logx=False)
+    line_plot(out / "scaling_vehicles.png", series_of(data["vehicles"], "vehicles"),
+              "vehicles on the road", ylab, "(a) speed against road size (batch 1, 1 thread)")
+    line_plot(out / "scaling_lanes.png", series_of(data["lanes"], "lanes"),
+              "lanes", ylab, "(b) speed against lanes (batch 1, 1 thread)", logx=False)
     c = data["batch"]
-    common.line_plot(out / "scaling_batch.png",
-                     [(f"{t} thread{'s' if t > 1 else ''}", [r["batch"] for r in c if r["threads"] == t],
-                       [r["vups"] / 1e6 for r in c if r["threads"] == t]) for t in threads],
-                     "batch size [scenarios]", ylab, "(c) 22-vehicle ring: speed against batch size")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from microsim.io import save_figure
-
+    line_plot(out / "scaling_batch.png",
+              [(f"{t} thread{'s' if t > 1 else ''}", [r["batch"] for r in c if r["threads"] == t],
+                [r["vups"] / 1e6 for r in c if r["threads"] == t]) for t in threads],
+              "batch size [scenarios]", ylab, "(c) 22-vehicle ring: speed against batch size")
     e = data["phases"]
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    names = [r["phase"] for r in e["phases"]]
-    vals = [r["ns_per_vehicle"] for r in e["phases"]]
-    ax.bar(names, vals, color="tab:blue")
-    for i, v in enumerate(vals):
-        ax.text(i, v, f"{v:.1f}", ha="center", va="bottom", fontsize=8)
-    ax.set_ylabel("ns per vehicle per step")
-    ax.set_title(f"(e) cost by phase, {e['vehicles_mean']:.0f} vehicles, {e['lanes']} lanes "
-                 f"(compiled step: {e['kernel_ns_per_vehicle']:.0f} ns)", fontsize=9)
-    ax.tick_params(axis="x", labelsize=8)
-    save_figure(fig, out / "scaling_phases.png")
-    plt.close(fig)
+    bar_plot(out / "scaling_phases.png", [r["phase"] for r in e["phases"]], [r["ns_per_vehicle"] for r in e["phases"]],
+             "ns per vehicle per step",
+             f"(e) cost by phase, {e['vehicles_mean']:.0f} vehicles, {e['lanes']} lanes "
+             f"(compiled step: {e['kernel_ns_per_vehicle']:.0f} ns)")
 
 
 def main(argv=None):
-    ap = common.parser(__doc__.splitlines()[0])
+    ap = parser(__doc__.splitlines()[0])
     ap.add_argument("--target-s", type=float, default=None, help="wall seconds one measurement aims at")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
@@ -400,10 +391,9 @@ def main(argv=None):
     budget = Budget(max_work=b.max_work, min_steps=b.min_steps,
                     target_s=args.target_s if args.target_s is not None else b.target_s,
                     repeats=args.repeats or b.repeats, pilot_updates=b.pilot_updates)
-    threads = common.thread_counts(args.threads)
-    log = lambda s: print(s, flush=True)
-    warm_s = common.warm_up(threads)
-    load0 = common.load_average()
+    threads = thread_counts(args.threads)
+    warm_s = warm_up(threads)
+    load0 = load_average()
     data = {"benchmark": "scaling", "quick": args.quick,
             "units": {"vups": "vehicle-updates per second", "ns_per_update": "ns", "ns_per_vehicle": "ns",
                       "bytes_per_slot": "bytes"},
@@ -416,10 +406,10 @@ def main(argv=None):
     data["threads"] = by_threads(plan, threads, budget, log)
     data["phases"] = phases(plan, log)
     data["bytes"] = bytes_per_slot(plan)
-    data["machine"] = {**common.machine_info(threads), "load_average_1_5_15min": load0}
+    data["machine"] = machine_info(threads, load=load0)
     args.out.mkdir(parents=True, exist_ok=True)
     plots(args.out, data, threads)
-    common.finish(args.out, "scaling", data, tables(data, threads), t_start)
+    finish(args.out, "scaling", data, tables(data, threads), t_start)
     return data
 
 

@@ -18,16 +18,21 @@ import time
 
 import numpy as np
 
-from benchmarks import common
-from benchmarks.common import Budget, fmt_rate, render
+from benchmarks.cli import parser
+from benchmarks.figures import line_plot
+from benchmarks.machine import machine_info, thread_counts
+from benchmarks.report import finish, fmt_rate, log
+from benchmarks.timing import Budget, measure, public, warm_up
+from benchmarks.workloads import RING_SPACING, RING_WARMUP_S, copy_state, ring_config, ring_start
 from microsim import scenarios
 from microsim.accumulators import VEH_UPDATES
 from microsim.config import apply_overrides
-from microsim.simulate import warm_states
+from microsim.simulate import set_threads, warm_states
+from microsim.table import render
 
 FULL = dict(vehicles=(22, 1_000, 100_000), batches=(1, 2, 4, 8, 16, 32, 64),
             budget=Budget(max_work=2e8, min_steps=300, target_s=1.5, repeats=3),
-            i210=dict(), i210_batches=(1, 27), warmup_threads=2, ring_warmup_s=common.RING_WARMUP_S)
+            i210=dict(), i210_batches=(1, 27), warmup_threads=2, ring_warmup_s=RING_WARMUP_S)
 QUICK = dict(vehicles=(22, 200), batches=(1, 4),
              budget=Budget(max_work=2e6, min_steps=50, target_s=0.05, repeats=1, pilot_updates=2e4),
              i210={"sim.warmup": 20.0, "sim.horizon": 8.0}, i210_batches=(1, 27), warmup_threads=2,
@@ -45,11 +50,11 @@ def ring_rows(plan, threads, budget, log):
                                           f"max_work={budget.max_work:.3g} vehicle-updates"})
                 continue
             for t in threads:
-                make = lambda steps, n=n, B=B: [common.ring_config(n, steps=steps, seed=s) for s in range(B)]
-                r = common.measure(make, per_step, t, budget,
-                                   make_state=common.ring_start(n, warmup_s=plan["ring_warmup_s"]))
-                r.update(vehicles=n, ring_length_m=n * common.RING_SPACING, noise=r["result"].configs[0].idm.noise)
-                rows.append(common.public(r))
+                make = lambda steps, n=n, B=B: [ring_config(n, steps=steps, seed=s) for s in range(B)]
+                r = measure(make, per_step, t, budget,
+                            make_state=ring_start(n, warmup_s=plan["ring_warmup_s"]))
+                r.update(vehicles=n, ring_length_m=n * RING_SPACING, noise=r["result"].configs[0].idm.noise)
+                rows.append(public(r))
                 log(f"ring {n:>7} x B={B:<3} t={t}: {r['steps']:>8} steps  {fmt_rate(r['vups'])} M/s")
     return rows, skipped
 
@@ -91,14 +96,13 @@ def i210_rows(plan, threads, budget, log):
         per_step = float(sub.active.sum())
         for t in threads:
             make = lambda steps, idx=idx: [apply_overrides(cells[i], {"sim.horizon": steps * cfg.sim.dt}) for i in idx]
-            r = common.measure(make, per_step, t, budget, make_state=lambda cfgs, sub=sub: common.copy_state(sub),
-                               steps=H)
+            r = measure(make, per_step, t, budget, make_state=lambda cfgs, sub=sub: copy_state(sub), steps=H)
             res = r["result"]
             r.update(cells=[scenarios.cell_name(cells[i]) for i in idx], lanes=cfg.road.lanes,
                      horizon_s=cfg.sim.horizon, vehicles_start=int(per_step),
                      lane_changes=int(sum(m["lane_changes"] for m in res.metrics)),
                      collisions=int(sum(m["collisions"] for m in res.metrics)))
-            rows.append(common.public(r))
+            rows.append(public(r))
             log(f"i210 eval B={B:<2} t={t}: {r['steps']} steps  {fmt_rate(r['vups'])} M/s")
     return rows, {"cached_start_states": n_cached, "start_state_wall_s": warm_wall}, warm
 
@@ -106,7 +110,7 @@ def i210_rows(plan, threads, budget, log):
 def i210_warmup(plan, log):
     cfg = scenarios.get("i210", plan["i210"])
     cells = scenarios.grid(cfg)
-    t = common.set_threads(plan["warmup_threads"])
+    t = set_threads(plan["warmup_threads"])
     st, wall, _ = warm_states(cells, use_cache=False, threads=t)
     updates = float(st.acc[:, VEH_UPDATES].sum())
     on_road = st.active.sum(axis=1)
@@ -144,12 +148,12 @@ def plot(path, rows, threads):
             rs = sorted((r for r in rows if r["vehicles"] == n and r["threads"] == t), key=lambda r: r["batch"])
             series.append((f"{n} vehicles, {t} thread{'s' if t > 1 else ''}",
                            [r["batch"] for r in rs], [r["vups"] / 1e6 for r in rs]))
-    common.line_plot(path, series, "batch size [scenarios]", "vehicle-updates per second [millions]",
-                     "Noisy ring: simulator speed against batch size", logx=True)
+    line_plot(path, series, "batch size [scenarios]", "vehicle-updates per second [millions]",
+              "Noisy ring: simulator speed against batch size", logx=True)
 
 
 def main(argv=None):
-    ap = common.parser(__doc__.splitlines()[0])
+    ap = parser(__doc__.splitlines()[0])
     ap.add_argument("--max-work", type=float, default=None, help="vehicle-updates per measurement, at most")
     ap.add_argument("--min-steps", type=int, default=None, help="steps per measurement, at least")
     ap.add_argument("--target-s", type=float, default=None, help="wall seconds one measurement aims at")
@@ -162,10 +166,9 @@ def main(argv=None):
                             target_s=args.target_s if args.target_s is not None else b.target_s,
                             repeats=args.repeats or b.repeats, pilot_updates=b.pilot_updates)
     budget = plan["budget"]
-    threads = common.thread_counts(args.threads)
-    log = lambda s: print(s, flush=True)
-    warm_s = common.warm_up(threads)
-    data = {"benchmark": "sim_speed", "quick": args.quick, "machine": common.machine_info(threads),
+    threads = thread_counts(args.threads)
+    warm_s = warm_up(threads)
+    data = {"benchmark": "sim_speed", "quick": args.quick, "machine": machine_info(threads),
             "units": {"vups": "vehicle-updates per second", "wall_s": "s", "ns_per_update": "ns"},
             "settings": {"max_work": budget.max_work, "min_steps": budget.min_steps, "target_s": budget.target_s,
                          "repeats": budget.repeats, "threads": threads, "warm_up_s": warm_s,
@@ -186,9 +189,9 @@ def main(argv=None):
         if not same:
             tables[-2] += ("\nWARNING: the cached start states differ from a fresh warm-up with this code "
                            "(stale snapshot cache?)")
-    data["machine"] = {**common.machine_info(threads), "load_average_1_5_15min": data["machine"]["load_average_1_5_15min"]}
+    data["machine"] = machine_info(threads, load=data["machine"]["load_average_1_5_15min"])
     plot(args.out / "sim_speed.png", rows, threads)
-    common.finish(args.out, "sim_speed", data, tables, t_start)
+    finish(args.out, "sim_speed", data, tables, t_start)
     return data
 
 

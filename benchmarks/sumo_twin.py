@@ -123,18 +123,20 @@ from typing import NamedTuple
 
 import numpy as np
 
-from benchmarks.common import header_line, machine_info, write_text
-from benchmarks.vs_sumo import LEADER_RANGE, MAX_DEPART_DELAY, find_sumo, sumo_options, sumo_scenario
+from benchmarks.cli import parser
+from benchmarks.machine import machine_info
+from benchmarks.report import finish, fmt_value, log
+from benchmarks.vs_sumo import (LEADER_RANGE, MAX_DEPART_DELAY, find_sumo, start_libsumo, sumo_options,
+                                sumo_scenario)
 from controllers.follower_stopper import NO_LEADER_GAP, command_speed
 from controllers.idm import idm_accel, idm_free_accel
 from controllers.kernel import kernel
 from microsim import energy, scenarios
 from microsim.config import known_keys
-from microsim.io import write_json
+from microsim.io import write_json, write_text
 from microsim.simulate import simulate
 from microsim.table import render
 
-DEFAULT_OUT = Path("out") / "bench"
 PRESET = "i210"
 DEFAULT_CELLS = ((2100.0, 5.0), (2100.0, 6.0), (2100.0, 7.0))  # (inflow [veh/h/lane], end speed [m/s])
 DEFAULT_HORIZON = 1200.0   # [s] the authors' evaluation window (3000 steps)
@@ -587,15 +589,8 @@ def run_cell(tools, cfg, seed, folder, lane_change, log, t_start):
         "--save-state.precision", str(STATE_PRECISION), "--save-state.rng", "true"]
     name = f"q{cfg.inflow.rate:g} u{cfg.road.end_speed:g}"
     w, H = cfg.sim.warmup_steps, cfg.sim.horizon_steps
-    old_home = os.environ.get("SUMO_HOME")
-    if tools.home and not old_home:
-        os.environ["SUMO_HOME"] = str(tools.home)   # read by SUMO at start
-    try:
-        with _sumo_stdout(sumo_log):
-            ls.start(opts)
-    finally:
-        if old_home is None:
-            os.environ.pop("SUMO_HOME", None)
+    with _sumo_stdout(sumo_log):
+        start_libsumo(tools, opts)
     rows, phases = {}, {}
     try:
         s = Session(ls, cfg, scen, lane_change)
@@ -684,14 +679,8 @@ def run_microsim(cells, warmup, horizon, seed, lane_change):
 # ---- tables --------------------------------------------------------------------------------
 
 def _f(v, digits=2):
-    if v is None:
-        return "n/a"
-    if isinstance(v, (bool, np.bool_)):
-        return "yes" if v else "no"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    v = float(v)
-    return "-" if v != v else f"{v:.{digits}f}"
+    """A table cell; n/a for a metric not reported."""
+    return fmt_value(v, digits, missing="n/a")
 
 
 COLUMNS = (("outflow vph/lane", "outflow_vph_per_lane", 0), ("mean v", "mean_speed", 2), ("std v", "speed_std", 2),
@@ -740,17 +729,15 @@ def parse_cells(text):
 
 
 def _parser():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
+    ap = parser(__doc__.splitlines()[0], repeats_help=None, threads=False,
+                quick_help=(f"tiny run for the smoke test (warm-up {QUICK['warmup']:g} s, "
+                            f"horizon {QUICK['horizon']:g} s, one cell at 1000 veh/h/lane)"))
     ap.add_argument("--cells", type=parse_cells, default=None,
                     help="INFLOW:END_SPEED,... [veh/h/lane:m/s] (default 2100:5,2100:6,2100:7; quick 1000:5)")
     ap.add_argument("--warmup", type=float, default=None, help="warm-up [s] (default: the preset's 3600; quick 120)")
     ap.add_argument("--horizon", type=float, default=None,
                     help=f"evaluation window [s] (default {DEFAULT_HORIZON:g}; quick {QUICK['horizon']:g})")
     ap.add_argument("--seed", type=int, default=0, help="seed of the noise, the AV offsets, SUMO and microsim")
-    ap.add_argument("--quick", action="store_true",
-                    help=f"tiny run for the smoke test (warm-up {QUICK['warmup']:g} s, horizon {QUICK['horizon']:g} s, "
-                         "one cell at 1000 veh/h/lane)")
     ap.add_argument("--no-lane-change", action="store_true",
                     help="no lane changes on either side (LC mode 0 in SUMO, lane_change.enabled=false in microsim)")
     ap.add_argument("--keep", action="store_true", help="keep the SUMO files (network, state, log) in DIR/sumo_twin_files")
@@ -760,7 +747,6 @@ def _parser():
 def main(argv=None):
     args = _parser().parse_args(argv)
     t_start = time.perf_counter()
-    log = lambda s: print(s, flush=True)
     base = scenarios.get(PRESET)
     cells = args.cells or (QUICK["cells"] if args.quick else DEFAULT_CELLS)
     warmup = args.warmup if args.warmup is not None else (QUICK["warmup"] if args.quick else base.sim.warmup)
@@ -828,8 +814,7 @@ def main(argv=None):
                              **ms_rows[((q, u), method, label)]})
     data.update({"rows": rows, "sumo_runs": sumo_runs, "sumo_wall_s": sumo_wall, "microsim": ms_info,
                  "microsim_model": microsim_model(), "microsim_missing_keys": missing})
-    machine = machine_info([1])
-    data["machine"] = machine
+    data["machine"] = machine_info([1])
     example = twin_config(cells[0][0], cells[0][1], warmup, horizon, args.seed)
     twin_rows = [r for r in rows if r["simulator"] == "SUMO twin"]
     tables = [comparison_table(rows, example, lane_change), checks_table(twin_rows)]
@@ -841,13 +826,7 @@ def main(argv=None):
              f"road.approach={model['approach']}; the twin is Flow's: hard cap, no approach rule"]
     if missing:
         notes.append(f"microsim does not report {', '.join(missing)}: n/a")
-    data["notes"] = notes
-    text = "\n\n".join(tables) + "\n" + "".join(f"\n- {n}" for n in notes) + "\n"
-    data["total_s"] = time.perf_counter() - t_start
-    print("\n" + text)
-    write_json(out / "sumo_twin.json", data)
-    write_text(out / "sumo_twin.txt", header_line(machine) + "\n\n" + text)
-    log(f"wrote {out / 'sumo_twin.json'} and sumo_twin.txt ({data['total_s']:.1f} s)")
+    finish(out, "sumo_twin", data, tables, t_start, notes=notes)
     return data
 
 

@@ -51,7 +51,6 @@ printed message and a `skipped` entry (with the reason) in the JSON; microsim al
 
 Writes DIR/vs_sumo.json and DIR/vs_sumo.txt (default DIR: out/bench).
 """
-import argparse
 import importlib
 import math
 import os
@@ -64,17 +63,20 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field, replace
 from importlib import metadata
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-from benchmarks.common import machine_info
+from benchmarks.cli import parser
+from benchmarks.machine import load_average, machine_info
+from benchmarks.report import finish, fmt_value, log
+from benchmarks.timing import best_of
 from microsim import scenarios
 from microsim.accumulators import VEH_UPDATES
-from microsim.io import write_json
+from microsim.config import ScenarioConfig
 from microsim.simulate import set_threads, simulate
 from microsim.table import render
 
-DEFAULT_OUT = Path("out") / "bench"
 PRESET = "i210"
 MAX_DEPART_DELAY = 60.0   # [s] SUMO drops a vehicle that waited this long to enter; bounds the backlog
 SLOW_SPEED = 1.0          # [m/s] a vehicle-step below this counts as stopped
@@ -159,6 +161,18 @@ def _env(tools):
     if tools.home and not env.get("SUMO_HOME"):
         env["SUMO_HOME"] = str(tools.home)
     return env
+
+
+def start_libsumo(tools, options):
+    """libsumo.start(options), with SUMO_HOME set while SUMO reads it at start (as the binary gets it, _env)."""
+    old_home = os.environ.get("SUMO_HOME")
+    if tools.home and not old_home:
+        os.environ["SUMO_HOME"] = str(tools.home)
+    try:
+        tools.libsumo.start(options)
+    finally:
+        if old_home is None:
+            os.environ.pop("SUMO_HOME", None)
 
 
 def _fmt(v):
@@ -340,16 +354,9 @@ def run_libsumo(cfg, tools, scen):
     x0, x1 = cfg.road.entry_length, cfg.road.slow_start
     w, H = cfg.sim.warmup_steps, cfg.sim.horizon_steps
     var_ids = (ls.VAR_LANE_INDEX, ls.VAR_LANEPOSITION, ls.VAR_ROAD_ID, ls.VAR_SPEED)
-    old_home = os.environ.get("SUMO_HOME")
-    if tools.home and not old_home:
-        os.environ["SUMO_HOME"] = str(tools.home)   # read by SUMO at start, as the binary gets it
-    try:
-        t_load = time.perf_counter()
-        ls.start([tools.sumo or "sumo"] + sumo_options(cfg, scen, stats))
-        load_s = time.perf_counter() - t_load
-    finally:
-        if old_home is None:
-            os.environ.pop("SUMO_HOME", None)
+    t_load = time.perf_counter()
+    start_libsumo(tools, [tools.sumo or "sumo"] + sumo_options(cfg, scen, stats))
+    load_s = time.perf_counter() - t_load
     sec = SectionStats()
     ids, lane_of = set(), {}
     updates, exits, lane_changes, collisions, step_s = 0, 0, 0, 0, 0.0
@@ -437,16 +444,16 @@ def microsim_config(warmup, horizon, overrides=None):
 def run_microsim(cfg, threads, repeats):
     """Best of `repeats` uncached runs on `threads` threads (after an untimed pilot)."""
     simulate(microsim_config(cfg.sim.dt * 5, cfg.sim.dt * 5), threads=threads, use_cache=False)
-    best, walls, cpus = None, [], []
-    for _ in range(max(1, repeats)):
+
+    def once():
         c0 = time.process_time()
         res = simulate(cfg, threads=threads, use_cache=False)
-        cpus.append(time.process_time() - c0)
-        walls.append(res.warmup_wall_s + res.wall_s)
-        if best is None or walls[-1] <= min(walls):
-            best = res
-    row = _microsim_row(cfg, best, walls, set_threads(threads))
-    row["cpu_s"] = min(cpus)
+        return res, time.process_time() - c0
+
+    wall = lambda run: run[0].warmup_wall_s + run[0].wall_s   # the warm-up loop and the evaluation loop
+    (best, _), runs = best_of(repeats, once, wall)
+    row = _microsim_row(cfg, best, [wall(run) for run in runs], set_threads(threads))
+    row["cpu_s"] = min(cpu for _, cpu in runs)
     row["cpu_note"] = "process CPU time of the whole simulate() call (all numba threads, set-up included)"
     return row
 
@@ -502,20 +509,12 @@ def microsim_behaviour(cfg, threads, label):
 
 # ---- tables --------------------------------------------------------------------------------
 
-def _f(v, digits=2):
-    if v is None or (isinstance(v, float) and v != v):
-        return "-"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    return f"{v:.{digits}f}"
-
-
 def speed_table(rows):
     body = []
     for r in rows:
-        body.append([r["mode"], _f(r.get("threads", 1)), r["steps"], _f(r["vehicles_mean"], 0),
-                     f"{r['vehicle_updates'] / 1e6:.2f}", _f(r["wall_s"], 2), _f(r.get("cpu_s"), 2),
-                     f"{r['vups'] / 1e6:.3f}"])
+        body.append([r["mode"], fmt_value(r.get("threads", 1)), r["steps"], fmt_value(r["vehicles_mean"], 0),
+                     f"{r['vehicle_updates'] / 1e6:.2f}", fmt_value(r["wall_s"], 2),
+                     fmt_value(r.get("cpu_s"), 2), f"{r['vups'] / 1e6:.3f}"])
     return render(["mode", "threads", "steps", "veh on road (mean)", "Mveh-updates", "wall s", "cpu s", "Mvups"],
                   body, title="Speed: warm-up + horizon, vehicle-updates per second (Mvups) = veh-updates / wall s")
 
@@ -530,177 +529,232 @@ def ratio_table(sumo_rows, ms_rows):
                   title="Speed ratios (microsim over SUMO; > 1: microsim faster)")
 
 
+# (header, row key, decimals) of the behaviour table
+BEHAVIOUR_COLUMNS = (("on road @warm-up", "vehicles_end_of_warmup", 2), ("on road end", "vehicles_final", 2),
+                     ("waiting end", "vehicles_waiting", 2), ("dropped", "vehicles_discarded", 2),
+                     ("unserved", "unserved", 2), ("outflow vph/lane", "outflow_vph_per_lane", 0),
+                     ("mean v", "mean_speed", 2), ("std v", "speed_std", 2), ("v<1", "share_below_1ms", 3),
+                     ("v>8", "share_above_8ms", 3), ("stop&go", "stop_and_go", 2), ("lane chg", "lane_changes", 2),
+                     ("collis.", "collisions", 2))
+
+
 def behaviour_table(rows, cfg):
     body = []
     for r in rows:
-        unserved = (r["vehicles_waiting"] + r["vehicles_discarded"]
-                    if r.get("vehicles_waiting") is not None and r.get("vehicles_discarded") is not None else None)
-        body.append([r["mode"], _f(r.get("vehicles_end_of_warmup")), _f(r["vehicles_final"]),
-                     _f(r["vehicles_waiting"]), _f(r.get("vehicles_discarded")), _f(unserved),
-                     _f(r.get("outflow_vph_per_lane"), 0), _f(r.get("mean_speed")), _f(r.get("speed_std")),
-                     _f(r.get("share_below_1ms"), 3), _f(r.get("share_above_8ms"), 3),
-                     "yes" if r.get("stop_and_go") else ("-" if "stop_and_go" not in r else "no"),
-                     _f(r.get("lane_changes")), _f(r.get("collisions"))])
-    return render(["mode", "on road @warm-up", "on road end", "waiting end", "dropped", "unserved",
-                   "outflow vph/lane",
-                   "mean v", "std v", "v<1", "v>8", "stop&go", "lane chg", "collis."], body,
+        waiting, dropped = r.get("vehicles_waiting"), r.get("vehicles_discarded")
+        r = {**r, "unserved": waiting + dropped if waiting is not None and dropped is not None else None}
+        body.append([r["mode"]] + [fmt_value(r.get(k), d) for _, k, d in BEHAVIOUR_COLUMNS])
+    return render(["mode"] + [c[0] for c in BEHAVIOUR_COLUMNS], body,
                   title=(f"Behaviour: section [{cfg.road.entry_length:g}, {cfg.road.slow_start:g}) m over the "
                          f"{cfg.sim.horizon:g} s after {cfg.sim.warmup:g} s (speeds m/s; v<1, v>8: shares of "
                          "vehicle-steps; waiting: microsim queue, SUMO insertion backlog; dropped: SUMO "
                          "--max-depart-delay; unserved = waiting + dropped)"))
 
 
-# ---- main ----------------------------------------------------------------------------------
+# ---- the plan ------------------------------------------------------------------------------
 
-def _header(machine, tools, threads):
+@dataclass(frozen=True)
+class Plan:
+    """What one run measures, from the command line."""
+    cfg: ScenarioConfig       # microsim's config of every run; SUMO's scenario is generated from it
+    quick: bool               # the smoke-test sizes (QUICK)
+    repeats: int              # timed microsim runs per thread count, best reported [-]
+    sumo_repeats: int         # runs of each SUMO mode, best reported [-]
+    max_depart_delay: float   # SUMO's --max-depart-delay [s]
+    out: Path                 # output directory
+    keep: bool                # keep the generated SUMO files in out/vs_sumo_scenario
+
+
+def _parser():
+    ap = parser(__doc__.splitlines()[0], threads=False,
+                quick_help=(f"tiny run for the smoke test (warm-up {QUICK['warmup']:g} s, "
+                            f"horizon {QUICK['horizon']:g} s)"),
+                repeats_help="timed microsim runs, best reported (default 3, quick 1)")
+    ap.add_argument("--warmup", type=float, default=None, help="warm-up [s] (default: the preset's)")
+    ap.add_argument("--horizon", type=float, default=None,
+                    help="evaluation window after warm-up [s] (default: the preset's)")
+    ap.add_argument("--sumo-repeats", type=int, default=1, help="runs of each SUMO mode, best reported (default 1)")
+    ap.add_argument("--max-depart-delay", type=float, default=MAX_DEPART_DELAY,
+                    help=f"SUMO's --max-depart-delay [s] (default {MAX_DEPART_DELAY:g})")
+    ap.add_argument("--keep", action="store_true", help="keep the generated SUMO files in DIR/vs_sumo_scenario")
+    return ap
+
+
+def make_plan(args):
+    """The Plan of a parsed command line: the QUICK or FULL sizes, --warmup and --horizon over the preset's."""
+    sizes = QUICK if args.quick else FULL
+    base = scenarios.get(PRESET)
+    warmup = args.warmup if args.warmup is not None else sizes.get("warmup", base.sim.warmup)
+    horizon = args.horizon if args.horizon is not None else sizes.get("horizon", base.sim.horizon)
+    return Plan(cfg=microsim_config(warmup, horizon), quick=args.quick, repeats=args.repeats or sizes["repeats"],
+                sumo_repeats=args.sumo_repeats, max_depart_delay=args.max_depart_delay, out=Path(args.out),
+                keep=args.keep)
+
+
+# ---- the runs ------------------------------------------------------------------------------
+
+class SumoRuns(NamedTuple):
+    """What the SUMO modes left: their rows and why any did not run."""
+    rows: list        # one row per mode that ran, the binary's first
+    scenario: dict    # the generated scenario for the JSON (edges, offsets, routes XML), None if not built
+    skipped: list     # {"mode", "reason"} of every mode that did not run
+    errors: list      # {"mode", "error"} of every failure
+
+
+def sumo_modes(plan, tools):
+    """The sumo binary, then libsumo, each the best of plan.sumo_repeats runs. A mode that cannot run
+    is skipped with the reason, and a failing one is reported and skipped: microsim still runs."""
+    cfg = plan.cfg
+    rows, scenario, skipped, errors = [], None, [], []
+
+    def skip(mode, reason):
+        log(f"SKIPPED {mode}: {reason}")
+        skipped.append({"mode": mode, "reason": reason})
+
+    if tools.cli_skip and tools.lib_skip:
+        skip("sumo binary", tools.cli_skip)
+        skip("libsumo", tools.lib_skip)
+        return SumoRuns(rows, scenario, skipped, errors)
+    folder = plan.out / "vs_sumo_scenario" if plan.keep else Path(tempfile.mkdtemp(prefix="vs_sumo_"))
+    try:
+        scen = sumo_scenario(cfg, folder, tools, plan.max_depart_delay)
+        scenario = {k: scen[k] for k in ("edges", "offsets", "max_depart_delay", "end")}
+        scenario["routes_xml"] = Path(scen["routes"]).read_text()
+        for mode, why, run in (("sumo binary", tools.cli_skip, run_sumo_cli), ("libsumo", tools.lib_skip, run_libsumo)):
+            if why:
+                skip(mode, why)
+                continue
+            log(f"running {mode} ({cfg.sim.warmup:g} + {cfg.sim.horizon:g} s) ...")
+            try:
+                row, tries = best_of(plan.sumo_repeats, lambda: run(cfg, tools, scen), wall=lambda r: r["wall_s"])
+            except Exception as e:  # report and go on: the other modes still run
+                err = f"{type(e).__name__}: {e}"
+                log(f"ERROR in {mode}: {err}")
+                errors.append({"mode": mode, "error": err})
+                skipped.append({"mode": mode, "reason": f"failed: {err}"})
+                continue
+            row["wall_s_all"] = [r["wall_s"] for r in tries]
+            log(f"  {row['wall_s']:.1f} s, {row['vups'] / 1e6:.3f} Mvups")
+            rows.append(row)
+    except Exception as e:
+        err = f"{type(e).__name__}: {e}"
+        log(f"ERROR building the SUMO scenario: {err}")
+        errors.append({"mode": "scenario", "error": err})
+        for mode in ("sumo binary", "libsumo"):
+            skipped.append({"mode": mode, "reason": f"scenario failed: {err}"})
+    finally:
+        if not plan.keep:
+            shutil.rmtree(folder, ignore_errors=True)
+    return SumoRuns(rows, scenario, skipped, errors)
+
+
+def microsim_modes(cfg, repeats):
+    """(timed rows: best of `repeats` on 2 threads, then 1; behaviour rows: recorded runs as
+    configured and with idm.noise=0, as SUMO's IDM has no noise)."""
+    log(f"running microsim ({cfg.sim.warmup:g} + {cfg.sim.horizon:g} s) on 2 threads, then 1 ...")
+    timed = [run_microsim(cfg, t, repeats) for t in (2, 1)]
+    quiet = microsim_config(cfg.sim.warmup, cfg.sim.horizon, {"idm.noise": 0.0})
+    behaviour = [microsim_behaviour(cfg, 2, "microsim (idm.noise=%g)" % cfg.idm.noise),
+                 microsim_behaviour(quiet, 2, "microsim (idm.noise=0)")]
+    for r in timed:
+        log(f"  {r['mode']}: {r['wall_s']:.2f} s, {r['vups'] / 1e6:.2f} Mvups")
+    return timed, behaviour
+
+
+# ---- the report ----------------------------------------------------------------------------
+
+def _sumo_pair(sumo_rows):
+    """(the binary's row, libsumo's row), None for a mode that did not run."""
+    cli = next((r for r in sumo_rows if r["mode"] == "sumo binary"), None)
+    lib = next((r for r in sumo_rows if r["mode"].startswith("libsumo")), None)
+    return cli, lib
+
+
+def results(plan, tools, sumo, ms_rows, behaviour, load_start):
+    """The JSON: the settings, every mode's rows, the speed ratios, the machine (load at load_start)."""
+    cfg = plan.cfg
+    data = {"benchmark": "vs_sumo", "quick": plan.quick, "scenario": PRESET,
+            "warmup_s": cfg.sim.warmup, "horizon_s": cfg.sim.horizon, "dt_s": cfg.sim.dt,
+            "versions": tools.versions,
+            "units": {"wall_s": "s", "vups": "vehicle-updates per second", "speeds": "m/s",
+                      "outflow_vph_per_lane": "veh/h/lane", "shares": "fraction of section vehicle-steps"},
+            "settings": {"max_depart_delay_s": plan.max_depart_delay, "repeats_microsim": plan.repeats,
+                         "section_m": [cfg.road.entry_length, cfg.road.slow_start],
+                         "slow_speed_ms": SLOW_SPEED, "fast_speed_ms": FAST_SPEED, "stop_and_go_share": WAVE_SHARE},
+            "skipped": sumo.skipped, "errors": sumo.errors}
+    if sumo.scenario is not None:
+        data["sumo_scenario"] = sumo.scenario
+    data["sumo"] = sumo.rows
+    cli, lib = _sumo_pair(sumo.rows)
+    if cli and lib:
+        # the binary and libsumo run the same deterministic simulation; their counts must agree
+        data["sumo_cli_matches_libsumo"] = (cli["vehicle_updates"] == lib["vehicle_updates"]
+                                            and cli["statistics"].get("vehicles") == lib["statistics"].get("vehicles"))
+    data["microsim"] = ms_rows
+    data["microsim_behaviour"] = behaviour
+    data["ratios"] = [{"microsim": m["mode"], "sumo": s["mode"], "vups_ratio": m["vups"] / s["vups"],
+                       "wall_ratio": s["wall_s"] / m["wall_s"]} for m in ms_rows for s in sumo.rows]
+    threads = sorted({r["threads"] for r in ms_rows})
+    data["machine"] = {**machine_info(threads, load=load_start), "microsim_threads": threads}
+    return data
+
+
+def tables(data, cfg):
+    """Speed, the speed ratios when SUMO ran, behaviour (SUMO's from libsumo, else from the binary)."""
+    sumo_rows, ms_rows = data["sumo"], data["microsim"]
+    cli, lib = _sumo_pair(sumo_rows)
+    out = [speed_table(sumo_rows + ms_rows)]
+    if sumo_rows:
+        out.append(ratio_table(sumo_rows, ms_rows))
+    sumo_behaviour = lib or cli
+    out.append(behaviour_table(([sumo_behaviour] if sumo_behaviour else []) + data["microsim_behaviour"], cfg))
+    return out
+
+
+def notes(data):
+    """The lines under the tables: where SUMO's behaviour comes from, its own timings, what was skipped."""
+    cli, lib = _sumo_pair(data["sumo"])
+    out = []
+    if lib:
+        match = data.get("sumo_cli_matches_libsumo")
+        out.append("SUMO behaviour from the libsumo run"
+                   + (" (the binary run is the same simulation: identical vehicle counts)" if match else "")
+                   + (" -- WARNING: the binary and libsumo runs disagree on vehicle counts" if match is False else ""))
+        out.append(f"libsumo: {lib['simulation_step_s']:.2f} s of its wall time inside simulationStep() "
+                   f"({lib['vups_step_only'] / 1e6:.3f} Mvups; SUMO's step plus evaluating the subscriptions, "
+                   "leader search included), the rest reading the results in Python")
+    if data["microsim"] and data["microsim"][0]["threads"] > 1:
+        out.append("microsim parallelises over the batch only (prange); this benchmark's batch of 1 runs on one "
+                   "thread whatever the thread count")
+    if cli and cli.get("sumo_reported"):
+        rep = cli["sumo_reported"]
+        out.append(f"sumo binary's own report: simulation loop {rep['duration_s']} s, "
+                   f"{(rep['ups'] or 0) / 1e6:.3f} Mvups (wall s above: the whole process)")
+    for s in data["skipped"]:
+        out.append(f"SKIPPED {s['mode']}: {s['reason']}")
+    return out
+
+
+def _header(machine, tools):
     return (f"{machine['cpu_model']} | {machine['logical_cores']} logical cores | python {machine['python']} | "
-            f"numba {machine['numba']} (max threads {machine['numba_num_threads_max']}, measured {threads}) | "
+            f"numba {machine['numba']} (max threads {machine['numba_num_threads_max']}, "
+            f"measured {machine['microsim_threads']}) | "
             f"SUMO binary: {(tools.versions.get('sumo_binary') or '?') if tools.sumo else 'not found'} | "
             f"libsumo: {tools.versions['libsumo_api'][1] if tools.libsumo else 'not found'} | "
             f"load {machine['load_average_1_5_15min']}")
 
 
+# ---- main ----------------------------------------------------------------------------------
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
-    ap.add_argument("--warmup", type=float, default=None, help="warm-up [s] (default: the preset's)")
-    ap.add_argument("--horizon", type=float, default=None,
-                    help="evaluation window after warm-up [s] (default: the preset's)")
-    ap.add_argument("--quick", action="store_true",
-                    help=f"tiny run for the smoke test (warm-up {QUICK['warmup']:g} s, horizon {QUICK['horizon']:g} s)")
-    ap.add_argument("--repeats", type=int, default=None, help="timed microsim runs, best reported (default 3, quick 1)")
-    ap.add_argument("--sumo-repeats", type=int, default=1, help="runs of each SUMO mode, best reported (default 1)")
-    ap.add_argument("--max-depart-delay", type=float, default=MAX_DEPART_DELAY,
-                    help=f"SUMO's --max-depart-delay [s] (default {MAX_DEPART_DELAY:g})")
-    ap.add_argument("--keep", action="store_true", help="keep the generated SUMO files in DIR/vs_sumo_scenario")
-    args = ap.parse_args(argv)
-    t_start = time.perf_counter()
-    load_start = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    plan = QUICK if args.quick else FULL
-    base = scenarios.get(PRESET)
-    warmup = args.warmup if args.warmup is not None else plan.get("warmup", base.sim.warmup)
-    horizon = args.horizon if args.horizon is not None else plan.get("horizon", base.sim.horizon)
-    repeats = args.repeats or plan["repeats"]
-    cfg = microsim_config(warmup, horizon)
-    log = lambda s: print(s, flush=True)
-
+    t_start, load_start = time.perf_counter(), load_average()
+    plan = make_plan(_parser().parse_args(argv))
     tools = find_sumo()
-    data = {"benchmark": "vs_sumo", "quick": args.quick, "scenario": PRESET,
-            "warmup_s": cfg.sim.warmup, "horizon_s": cfg.sim.horizon, "dt_s": cfg.sim.dt,
-            "versions": tools.versions,
-            "units": {"wall_s": "s", "vups": "vehicle-updates per second", "speeds": "m/s",
-                      "outflow_vph_per_lane": "veh/h/lane", "shares": "fraction of section vehicle-steps"},
-            "settings": {"max_depart_delay_s": args.max_depart_delay, "repeats_microsim": repeats,
-                         "section_m": [cfg.road.entry_length, cfg.road.slow_start],
-                         "slow_speed_ms": SLOW_SPEED, "fast_speed_ms": FAST_SPEED, "stop_and_go_share": WAVE_SHARE},
-            "skipped": [], "errors": []}
-    sumo_rows = []
-
-    def skip(mode, reason):
-        log(f"SKIPPED {mode}: {reason}")
-        data["skipped"].append({"mode": mode, "reason": reason})
-
-    if tools.cli_skip and tools.lib_skip:
-        skip("sumo binary", tools.cli_skip)
-        skip("libsumo", tools.lib_skip)
-    else:
-        tmp = Path(args.out) / "vs_sumo_scenario" if args.keep else Path(tempfile.mkdtemp(prefix="vs_sumo_"))
-        try:
-            scen = sumo_scenario(cfg, tmp, tools, args.max_depart_delay)
-            data["sumo_scenario"] = {k: scen[k] for k in ("edges", "offsets", "max_depart_delay", "end")}
-            data["sumo_scenario"]["routes_xml"] = Path(scen["routes"]).read_text()
-            for mode, why, run in (("sumo binary", tools.cli_skip, run_sumo_cli),
-                                   ("libsumo", tools.lib_skip, run_libsumo)):
-                if why:
-                    skip(mode, why)
-                    continue
-                log(f"running {mode} ({cfg.sim.warmup:g} + {cfg.sim.horizon:g} s) ...")
-                try:
-                    row = None
-                    walls = []
-                    for _ in range(max(1, args.sumo_repeats)):
-                        r = run(cfg, tools, scen)
-                        walls.append(r["wall_s"])
-                        if row is None or r["wall_s"] < row["wall_s"]:
-                            row = r
-                    row["wall_s_all"] = walls
-                except Exception as e:  # report and go on: the other modes still run
-                    log(f"ERROR in {mode}: {type(e).__name__}: {e}")
-                    data["errors"].append({"mode": mode, "error": f"{type(e).__name__}: {e}"})
-                    data["skipped"].append({"mode": mode, "reason": f"failed: {type(e).__name__}: {e}"})
-                    continue
-                log(f"  {row['wall_s']:.1f} s, {row['vups'] / 1e6:.3f} Mvups")
-                sumo_rows.append(row)
-        except Exception as e:
-            log(f"ERROR building the SUMO scenario: {type(e).__name__}: {e}")
-            data["errors"].append({"mode": "scenario", "error": f"{type(e).__name__}: {e}"})
-            for mode in ("sumo binary", "libsumo"):
-                data["skipped"].append({"mode": mode, "reason": f"scenario failed: {type(e).__name__}: {e}"})
-        finally:
-            if not args.keep:
-                shutil.rmtree(tmp, ignore_errors=True)
-    data["sumo"] = sumo_rows
-    cli = next((r for r in sumo_rows if r["mode"] == "sumo binary"), None)
-    lib = next((r for r in sumo_rows if r["mode"].startswith("libsumo")), None)
-    if cli and lib:
-        # the binary and libsumo run the same deterministic simulation; their counts must agree
-        data["sumo_cli_matches_libsumo"] = (cli["vehicle_updates"] == lib["vehicle_updates"]
-                                            and cli["statistics"].get("vehicles") == lib["statistics"].get("vehicles"))
-
-    log(f"running microsim ({cfg.sim.warmup:g} + {cfg.sim.horizon:g} s) on 2 threads, then 1 ...")
-    ms_rows = [run_microsim(cfg, t, repeats) for t in (2, 1)]
-    threads_measured = sorted({r["threads"] for r in ms_rows})
-    behaviour = [microsim_behaviour(cfg, 2, "microsim (idm.noise=%g)" % cfg.idm.noise)]
-    quiet = microsim_config(cfg.sim.warmup, cfg.sim.horizon, {"idm.noise": 0.0})
-    quiet_row = microsim_behaviour(quiet, 2, "microsim (idm.noise=0)")
-    behaviour.append(quiet_row)
-    for r in ms_rows:
-        log(f"  {r['mode']}: {r['wall_s']:.2f} s, {r['vups'] / 1e6:.2f} Mvups")
-    data["microsim"] = ms_rows
-    data["microsim_behaviour"] = behaviour
-    data["ratios"] = [{"microsim": m["mode"], "sumo": s["mode"], "vups_ratio": m["vups"] / s["vups"],
-                       "wall_ratio": s["wall_s"] / m["wall_s"]} for m in ms_rows for s in sumo_rows]
-    machine = machine_info(threads_measured)
-    machine["microsim_threads"] = threads_measured
-    machine["load_average_1_5_15min"] = load_start   # at the start; the end is below
-    data["machine"] = machine
-
-    tables = [speed_table(sumo_rows + ms_rows)]
-    if sumo_rows:
-        tables.append(ratio_table(sumo_rows, ms_rows))
-    beh_rows = ([lib] if lib else []) + behaviour
-    if cli and not lib:
-        beh_rows = [cli] + behaviour
-    tables.append(behaviour_table(beh_rows, cfg))
-    notes = []
-    if lib:
-        match = data.get("sumo_cli_matches_libsumo")
-        notes.append("SUMO behaviour from the libsumo run"
-                     + (" (the binary run is the same simulation: identical vehicle counts)" if match else "")
-                     + (" -- WARNING: the binary and libsumo runs disagree on vehicle counts" if match is False else ""))
-        notes.append(f"libsumo: {lib['simulation_step_s']:.2f} s of its wall time inside simulationStep() "
-                     f"({lib['vups_step_only'] / 1e6:.3f} Mvups; SUMO's step plus evaluating the subscriptions, "
-                     "leader search included), the rest reading the results in Python")
-    if ms_rows and ms_rows[0]["threads"] > 1:
-        notes.append("microsim parallelises over the batch only (prange); this benchmark's batch of 1 runs on one "
-                     "thread whatever the thread count")
-    if cli and cli.get("sumo_reported"):
-        rep = cli["sumo_reported"]
-        notes.append(f"sumo binary's own report: simulation loop {rep['duration_s']} s, "
-                     f"{(rep['ups'] or 0) / 1e6:.3f} Mvups (wall s above: the whole process)")
-    for s in data["skipped"]:
-        notes.append(f"SKIPPED {s['mode']}: {s['reason']}")
-    text = _header(machine, tools, threads_measured) + "\n\n" + "\n\n".join(tables) + "\n" + \
-        "".join(f"\n- {n}" for n in notes) + "\n"
-    data["notes"] = notes
-    data["total_s"] = time.perf_counter() - t_start
-    data["machine"]["load_average_end_1_5_15min"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    print("\n" + text)
-    out = Path(args.out)
-    write_json(out / "vs_sumo.json", data)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "vs_sumo.txt").write_text(text)
-    print(f"wrote {out / 'vs_sumo.json'} and vs_sumo.txt ({data['total_s']:.1f} s)")
+    sumo = sumo_modes(plan, tools)
+    ms_rows, behaviour = microsim_modes(plan.cfg, plan.repeats)
+    data = results(plan, tools, sumo, ms_rows, behaviour, load_start)
+    finish(plan.out, "vs_sumo", data, tables(data, plan.cfg), t_start, notes=notes(data),
+           header=_header(data["machine"], tools))
     return data
 
 

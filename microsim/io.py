@@ -22,13 +22,18 @@ def _plain(o):
     return o
 
 
-def write_json(path, obj):
-    """Write obj as indented JSON via a temporary file and an atomic rename (NaN/inf become null)."""
+def write_text(path, text):
+    """Write text via a temporary file and an atomic rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(_plain(obj), indent=2, allow_nan=False) + "\n")
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def write_json(path, obj):
+    """Write obj as indented JSON via a temporary file and an atomic rename (NaN/inf become null)."""
+    write_text(path, json.dumps(_plain(obj), indent=2, allow_nan=False) + "\n")
 
 
 def save_figure(fig, path, dpi=110):
