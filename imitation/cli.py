@@ -99,7 +99,8 @@ def cmd_demo(args):
 
 
 def cmd_reproduce(args):
-    from imitation.reproduce import reproduce, terminal_summary
+    from imitation.report import terminal_summary
+    from imitation.reproduce import reproduce
     out = args.out or ("out/reproduce_quick" if args.quick else "results")
     s = reproduce(out, quick=args.quick)
     print(terminal_summary(s))

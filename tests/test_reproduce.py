@@ -2,7 +2,8 @@
 import json
 import time
 
-from imitation.reproduce import METHODS, reproduce
+from imitation.plan import METHODS
+from imitation.reproduce import reproduce
 
 
 def test_quick_reproduction_end_to_end_and_resume(tmp_path):

@@ -1,0 +1,311 @@
+"""The study: DAgger training of every variant and seed, then the evaluations (grid, ablation,
+robustness, diagnostics), each part kept on disk and skipped when done, with the wall time each
+took; `Study.run` does them in order and writes summary.json, the figures and REPRODUCTION.md."""
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from imitation import config as tconfig
+from imitation import report
+from imitation.evaluate import policy_config
+from imitation.plan import (HUMAN_A, KEYS, LC_FREQUENCY, METHODS, PENETRATIONS, ROBUST_METHODS, VARIANTS,
+                            train_config, train_overrides)
+from microsim import scenarios
+from microsim.io import write_json
+from microsim.metrics import grid_average
+from microsim.simulate import simulate
+
+
+def _train_worker(groups):
+    """One worker's training groups, one after the other: [(group folder, [(overrides, run folder)])]."""
+    from imitation.dagger import CHECKPOINT, train_group
+    for group_out, runs in groups:
+        cfgs = [tconfig.build(dict(over)) for over, _ in runs]
+        train_group(cfgs, [out for _, out in runs], group_out, resume=(Path(group_out) / CHECKPOINT).exists(),
+                    progress=False)
+    return [g for g, _ in groups]
+
+
+def training_plan(runs, workers):
+    """Split the runs [(variant, seed)] into `workers` contiguous shares of near-equal size, in order
+    of observation width, and each share into groups of one width (a group trains and rolls out as
+    one model and one simulator batch). Returns [[(name, [(variant, seed)])] per worker]."""
+    width = lambda r: VARIANTS[r[0]][0]
+    runs = sorted(runs, key=lambda r: (width(r), list(VARIANTS).index(r[0]), r[1]))
+    shares, start = [], 0
+    for w in range(workers):
+        n = len(runs) // workers + (w < len(runs) % workers)
+        shares.append(runs[start:start + n])
+        start += n
+    plan = []
+    for share in shares:
+        groups = {}
+        for r in share:
+            groups.setdefault(width(r), []).append(r)
+        plan.append([("_".join(f"{v}_s{s}" for v, s in g) if len(g) == 1 else
+                      f"group_h{h}_" + "_".join(f"{v.split('_', 1)[1]}{s}" for v, s in g), g)
+                     for h, g in groups.items()])
+    return [p for p in plan if p]
+
+
+def _is_trained(out, cfg):
+    p = Path(out) / "progress.json"
+    return p.exists() and json.loads(p.read_text())["epoch"] >= cfg.dagger.epochs and (Path(out) / "policy.npz").exists()
+
+
+class Study:
+    """The study of one plan in the folder `out`."""
+
+    def __init__(self, out, plan, progress=True):
+        self.out, self.plan, self.progress = Path(out), plan, progress
+        self.base = scenarios.get("i210", dict(plan.eval_overrides))  # every evaluation's scenario
+        path = self.out / "timings.json"
+        # wall seconds each part took when it actually ran, accumulated over resumed invocations
+        self.timings = json.loads(path.read_text()) if path.exists() else {}
+
+    # ---- bookkeeping -------------------------------------------------------------------------
+
+    def _timed(self, name, fn, done_before):
+        """Run a part; its time counts only if it was not already done on disk."""
+        t0 = time.perf_counter()
+        r = fn()
+        if not done_before:
+            self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+            self.timings["total"] = sum(v for k, v in self.timings.items() if k != "total")
+            write_json(self.out / "timings.json", self.timings)
+        return r
+
+    def run_dir(self, variant, seed):
+        return self.out / "train" / f"{variant}_s{seed}"
+
+    def policies(self, variant):
+        return [self.run_dir(variant, s) / "policy.npz" for s in range(self.plan.seeds)]
+
+    # ---- 1. training ---------------------------------------------------------------------------
+
+    def train_all(self, bar):
+        """Every DAgger run, as groups of one observation width (imitation.dagger.Trainer) on
+        `plan.workers` processes of one core each; a group's runs share its model and its batches."""
+        runs = [(v, sd) for v in VARIANTS for sd in range(self.plan.seeds)]
+        jobs = []
+        for share in training_plan(runs, self.plan.workers):
+            groups = [(str(self.out / "train" / "groups" / name),
+                       [(tuple(train_overrides(self.plan, v, sd).items()), str(self.run_dir(v, sd))) for v, sd in g])
+                      for name, g in share
+                      if not all(_is_trained(self.run_dir(v, sd), train_config(self.plan, v, sd)) for v, sd in g)]
+            if groups:
+                jobs.append(groups)
+        total = len(runs) * train_config(self.plan, "imitated_history", 0).dagger.epochs
+        if jobs:
+            # the first warm-ups happen here once, so the workers only read the cache
+            from microsim.simulate import warm_states
+            warm_states(scenarios.grid(train_config(self.plan, "imitated_history", 0).scenario),
+                        threads=self.plan.threads, progress=self.progress)
+            import multiprocessing as mp
+            with ProcessPoolExecutor(max_workers=self.plan.workers, mp_context=mp.get_context("spawn")) as ex:
+                futs = [ex.submit(_train_worker, groups) for groups in jobs]
+                while not all(f.done() for f in futs):
+                    time.sleep(1.0)
+                    self._train_progress(bar, total)
+                for f in futs:
+                    f.result()  # re-raise a worker's error
+        self._train_progress(bar, total)
+
+    def _train_progress(self, bar, total):
+        done = 0
+        for variant in VARIANTS:
+            for seed in range(self.plan.seeds):
+                p = self.run_dir(variant, seed) / "progress.json"
+                if p.exists():
+                    try:
+                        done += json.loads(p.read_text())["epoch"]
+                    except (OSError, ValueError):
+                        pass
+        if bar is not None:
+            bar.n = bar.initial + min(done, total)
+            bar.set_postfix_str(f"DAgger epochs {done}/{total}")
+            bar.refresh()
+
+    # ---- 2. grid ------------------------------------------------------------------------------
+
+    def method_configs(self, base, method):
+        """[(label, config)] for a method; imitated methods give one per seed."""
+        if method == "baseline":
+            return [("baseline", replace(base, av=replace(base.av, controller="idm")))]
+        if method == "expert":
+            return [("expert", replace(base, av=replace(base.av, controller="expert")))]
+        c = VARIANTS[method][1]
+        cfg = replace(base, av=replace(base.av, fs=replace(base.av.fs, c=c)))
+        return [(f"{method}_s{s}", policy_config(cfg, p)) for s, p in enumerate(self.policies(method))]
+
+    def grid(self):
+        """Every method over the 27 cells; the cells of all seeds of a method run as one batch."""
+        res = {}
+        for method in METHODS:
+            labelled = self.method_configs(self.base, method)
+            grids = [scenarios.grid(cfg) for _, cfg in labelled]
+            metrics = simulate([c for g in grids for c in g], threads=self.plan.threads).metrics
+            per_seed = []
+            for k, (label, _) in enumerate(labelled):
+                cells = metrics[k * len(grids[k]):(k + 1) * len(grids[k])]
+                for c, m in zip(grids[k], cells):
+                    m.update(inflow=c.inflow.rate, end_speed=c.road.end_speed)
+                per_seed.append({"label": label, "cells": cells, "average": grid_average(cells)})
+            res[method] = per_seed
+        return res
+
+    # ---- 3. ablation ---------------------------------------------------------------------------
+
+    def ablation(self):
+        cell = replace(self.base, inflow=replace(self.base.inflow, rate=2100.0),
+                       road=replace(self.base.road, end_speed=5.0))
+        out = {}
+        cases = (("without gap recovery", "imitated_no_gap_recovery"), ("without history", "imitated_current"),
+                 ("final approach", "imitated_history"), ("expert", "expert"), ("baseline", "baseline"))
+        for title, method in cases:
+            label, cfg = self.method_configs(cell, method)[0]
+            res = simulate(cfg, record=True, threads=self.plan.threads)
+            tr = res.trajectories[0]
+            report.timespace(tr, cfg, self.out / "ablation" / f"timespace_{method}.png",
+                             f"{title} ({label}): 2100 veh/h/lane, 5 m/s")
+            out[method] = {"title": title, "label": label, **{k: res.metrics[0].get(k) for k in KEYS},
+                           **av_gap_stats(tr, cfg)}
+        return out
+
+    # ---- 4. robustness -------------------------------------------------------------------------
+
+    def robustness(self):
+        q = replace(self.base, inflow=replace(self.base.inflow, rate=2100.0))
+        sweeps = {
+            "penetration": [(p, u, replace(q, road=replace(q.road, end_speed=u), av=replace(q.av, penetration=p)))
+                            for p in PENETRATIONS for u in scenarios.GRID_END_SPEEDS],
+            "human_a": [(a, 5.0, replace(q, road=replace(q.road, end_speed=5.0), idm=replace(q.idm, a=a)))
+                        for a in HUMAN_A],
+            "lane_change_frequency": [(f, 5.0, replace(q, road=replace(q.road, end_speed=5.0),
+                                                       lane_change=replace(q.lane_change, frequency=f)))
+                                      for f in LC_FREQUENCY],
+        }
+        out = {}
+        for name, cells in sweeps.items():
+            table = {}
+            for method in ROBUST_METHODS:
+                # all seeds of a method in one batch: [seed 0's cells, seed 1's cells, ...]
+                n_seeds = len(self.method_configs(q, method))
+                cfgs = [self.method_configs(c, method)[s_idx][1] for s_idx in range(n_seeds) for _, _, c in cells]
+                ms = simulate(cfgs, threads=self.plan.threads).metrics
+                seeds = [[{k: m.get(k) for k in KEYS} for m in ms[s_idx * len(cells):(s_idx + 1) * len(cells)]]
+                         for s_idx in range(n_seeds)]
+                table[method] = [{"x": x, "end_speed": u,
+                                  **{k: float(np.mean([s[i][k] for s in seeds])) for k in KEYS},
+                                  **{k + "_std": float(np.std([s[i][k] for s in seeds])) for k in KEYS}}
+                                 for i, (x, u, _) in enumerate(cells)]
+            out[name] = table
+        return out
+
+    # ---- 5. diagnostics: what drives the differences from the paper -------------------------
+
+    def diagnostics(self):
+        """Baseline and expert over the grid with one thing changed: no lane changes; no human noise;
+        SUMO's native limit semantics (`desired`) instead of the paper's hard cap; the approach rule
+        on; the 600 s window of the DAgger rollouts instead of the evaluations' 1200 s."""
+        out = {}
+        short = min(600.0, self.base.sim.horizon / 2)
+        for name, change in (("no_lane_changes", lambda c: replace(c, lane_change=replace(c.lane_change, enabled=False))),
+                             ("no_noise", lambda c: replace(c, idm=replace(c.idm, noise=0.0))),
+                             ("desired", lambda c: replace(c, road=replace(c.road, limit_model="desired"))),
+                             ("approach", lambda c: replace(c, road=replace(c.road, approach=True))),
+                             ("window_600", lambda c: replace(c, sim=replace(c.sim, horizon=short)))):
+            for method in ("baseline", "expert"):
+                cfg = change(self.method_configs(self.base, method)[0][1])
+                out[f"{method}_{name}"] = grid_average(simulate(scenarios.grid(cfg), threads=self.plan.threads).metrics)
+        return out
+
+    # ---- 6. summary, figures, report --------------------------------------------------------
+
+    def summary(self, grid, ablation, robust, diagnostics):
+        s = {"methods": {}, "ablation": ablation, "robustness": robust, "diagnostics": diagnostics,
+             "timings_s": self.timings,
+             "plan": {"seeds": self.plan.seeds, "train_overrides": dict(self.plan.train_overrides),
+                      "eval_overrides": dict(self.plan.eval_overrides)}}
+        for m in METHODS:
+            avgs = [r["average"] for r in grid[m]]
+            s["methods"][m] = {k: float(np.mean([a[k] for a in avgs])) for k in KEYS}
+            s["methods"][m].update({k + "_seed_std": float(np.std([a[k] for a in avgs])) for k in KEYS})
+            s["methods"][m]["seeds"] = len(avgs)
+        logs = []
+        for v in VARIANTS:
+            for seed in range(self.plan.seeds):
+                p = self.run_dir(v, seed) / "train_log.json"
+                if p.exists():
+                    lg = json.loads(p.read_text())
+                    logs.append({"run": f"{v}_s{seed}", "rollout_s": lg["rollout_s"], "train_s": lg["train_s"],
+                                 "pairs": lg["log"][-1]["pairs"], "steps": lg["log"][-1]["steps"]})
+        s["training"] = logs
+        write_json(self.out / "summary.json", s)
+        return s
+
+    def run(self):
+        bar = None
+        epochs = train_config(self.plan, "imitated_history", 0).dagger.epochs
+        total = len(VARIANTS) * self.plan.seeds * epochs + 5
+        if self.progress:
+            from tqdm import tqdm
+            bar = tqdm(total=total, desc="reproduce", unit="step", dynamic_ncols=True)
+        trained = all(_is_trained(self.run_dir(v, sd), train_config(self.plan, v, sd))
+                      for v in VARIANTS for sd in range(self.plan.seeds))
+        self._timed("train", lambda: self.train_all(bar), trained)
+        steps = (("grid", self.grid), ("ablation", self.ablation), ("robustness", self.robustness),
+                 ("diagnostics", self.diagnostics))
+        res = {}
+        for name, fn in steps:
+            if bar is not None:
+                bar.set_postfix_str(name)
+            path = self.out / name / f"{name}.json"
+            res[name] = self._timed(name, lambda: _kept(path, fn), path.exists())
+            if bar is not None:
+                bar.update(1)
+        self._timed("figures", lambda: report.figures(self.out, res["grid"], res["robustness"]), "figures" in self.timings)
+        summary = self.summary(res["grid"], res["ablation"], res["robustness"], res["diagnostics"])
+        (self.out / "REPRODUCTION.md").write_text(report.report(summary, self.plan))
+        if bar is not None:
+            bar.update(1)
+            bar.close()
+        return summary
+
+
+def _kept(path, compute):
+    """A part's result from disk if a run already wrote it, else computed and written atomically."""
+    if path.exists():
+        return json.loads(path.read_text())
+    out = compute()
+    write_json(path, out)
+    return out
+
+
+def av_gap_stats(traj, cfg):
+    """Gaps [m] of AVs to their leaders inside the control range, over all recorded frames."""
+    gaps = []
+    c0, c1 = cfg.control_range()
+    for f in range(len(traj.t)):
+        occ = traj.lane[f] >= 0
+        for lane in range(traj.lanes):
+            idx = np.nonzero(occ & (traj.lane[f] == lane))[0]
+            if len(idx) < 2:
+                continue
+            order = idx[np.argsort(-traj.x[f, idx])]
+            xs = traj.x[f, order]
+            g = xs[:-1] - xs[1:] - cfg.vehicle.length
+            followers = order[1:]
+            sel = traj.av[f, followers] & (xs[1:] >= c0) & (xs[1:] < c1)
+            gaps.append(g[sel])
+    g = np.concatenate(gaps) if gaps else np.zeros(0)
+    if not len(g):
+        return {"av_gap_mean_m": None}
+    return {"av_gap_mean_m": float(g.mean()), "av_gap_p90_m": float(np.percentile(g, 90)),
+            "av_gap_max_m": float(g.max()), "av_gap_share_over_50m": float((g > 50.0).mean())}
+
+
