@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 TORCH  := torch==2.13.0
 OUT    ?= out
 
-.PHONY: demo test bench reproduce install install-test clean
+.PHONY: demo test test-fast bench reproduce install install-test clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,10 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed-test
 	$(PY) -m pytest
+
+# the edit loop: everything but the tests marked slow (DAgger, the reproduction, the benchmarks)
+test-fast: $(VENV)/.installed-test
+	$(PY) -m pytest -m "not slow"
 
 reproduce: $(VENV)/.installed
 	$(PY) -m imitation reproduce --out results

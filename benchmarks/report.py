@@ -2,10 +2,9 @@
 import time
 from pathlib import Path
 
-import numpy as np
-
 from benchmarks.machine import load_average
 from microsim.io import write_json, write_text
+from microsim.table import fmt
 
 DEFAULT_OUT = Path("out") / "bench"
 
@@ -21,15 +20,8 @@ def fmt_rate(v):
 
 
 def fmt_value(v, digits=2, missing="-"):
-    """A table cell: `missing` for None, "-" for NaN, yes/no for a flag, an integer as is, else `digits` decimals."""
-    if v is None:
-        return missing
-    if isinstance(v, (bool, np.bool_)):
-        return "yes" if v else "no"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    v = float(v)
-    return "-" if v != v else f"{v:.{digits}f}"
+    """A benchmark table cell: microsim.table.fmt with "-" for NaN."""
+    return fmt(v, digits, missing, nan="-")
 
 
 def header_line(m):

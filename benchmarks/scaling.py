@@ -25,7 +25,7 @@ from benchmarks.figures import bar_plot, line_plot
 from benchmarks.machine import load_average, machine_info, thread_counts
 from benchmarks.report import finish, fmt_rate, log
 from benchmarks.timing import Budget, measure, public, warm_up
-from benchmarks.workloads import (RING_WARMUP_S, copy_state, filled_highway_state, highway_config, ring_config,
+from benchmarks.workloads import (RING_WARMUP_S, filled_highway_state, highway_config, ring_config,
                                   ring_start, state_bytes)
 from controllers.validation import ConfigError
 from microsim import scenarios
@@ -35,7 +35,7 @@ from microsim.kernels import step as K
 from microsim.modes import RoadKind
 from microsim.params import pack, read
 from microsim.simulate import Stepper, set_threads, simulate, warm_states
-from microsim.state import make_state
+from microsim.state import copy_state, make_state
 from microsim.table import render
 
 FULL = dict(

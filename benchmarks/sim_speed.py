@@ -23,11 +23,12 @@ from benchmarks.figures import line_plot
 from benchmarks.machine import machine_info, thread_counts
 from benchmarks.report import finish, fmt_rate, log
 from benchmarks.timing import Budget, measure, public, warm_up
-from benchmarks.workloads import RING_SPACING, RING_WARMUP_S, copy_state, ring_config, ring_start
+from benchmarks.workloads import RING_SPACING, RING_WARMUP_S, ring_config, ring_start
 from microsim import scenarios
 from microsim.accumulators import VEH_UPDATES
 from microsim.config import apply_overrides
 from microsim.simulate import set_threads, warm_states
+from microsim.state import copy_state
 from microsim.table import render
 
 FULL = dict(vehicles=(22, 1_000, 100_000), batches=(1, 2, 4, 8, 16, 32, 64),

@@ -7,7 +7,7 @@ from microsim import scenarios
 from microsim.config import apply_overrides
 from microsim.simulate import reseed, warm_states
 from microsim.snapshot import concat
-from microsim.state import State, make_state
+from microsim.state import make_state
 
 RING_SPACING = 260.0 / 22.0   # ring length per vehicle of the Sugiyama ring [m]
 RING_WARMUP_S = 300.0         # rings are timed after this long, with their waves formed [s]
@@ -87,11 +87,6 @@ def filled_highway_state(configs):
             st.order[b, l, :per_lane] = s
             st.count[b, l] = per_lane
     return st
-
-
-def copy_state(st):
-    """An independent copy of every array of a State (one start state for many timed runs)."""
-    return State(*(np.array(a, copy=True) for a in st))
 
 
 def state_bytes(state, work=None):

@@ -86,6 +86,3 @@ def build(overrides=None, base=None):
         cfg = replace(cfg)  # validates preset
     return apply_overrides(cfg, ov)
 
-
-def as_dict(cfg):
-    return to_dict(cfg)

@@ -32,8 +32,10 @@ from imitation import config as tconfig
 from imitation.dataset import Dataset, read_chunk, write_chunk
 from imitation.model import MLP, export, make_model
 from microsim import scenarios, snapshot
+from microsim.config import to_dict
 from microsim.io import atomic, write_json
 from microsim.simulate import reseed, simulate, warm_states
+from microsim.state import copy_state, scenarios_of
 
 CHECKPOINT = "checkpoint.pt"
 POLICY = "policy.npz"
@@ -111,7 +113,7 @@ class Member:
         self.data.add(obs, act, steps)
 
     def state(self):
-        return {"config": tconfig.as_dict(self.cfg), "numpy_rng": self.rng.bit_generator.state,
+        return {"config": to_dict(self.cfg), "numpy_rng": self.rng.bit_generator.state,
                 "torch_gen": self.torch_gen.get_state(), "chunks": self.chunks, "log": self.log}
 
 
@@ -148,8 +150,7 @@ class Trainer:
         if self._warm is None:
             cells = self.members[0].cells
             st, _, _ = warm_states(cells, use_cache=True, threads=_threads(self.cfgs[0]), progress=self.progress)
-            self._warm = [snapshot.State(*(getattr(st, f)[b:b + 1] for f in snapshot.State._fields))
-                          for b in range(len(cells))]
+            self._warm = [scenarios_of(st, b) for b in range(len(cells))]
         return self._warm
 
     def rollouts(self, n, controller):
@@ -161,7 +162,7 @@ class Trainer:
             cfgs += c
             idx += i
             seeds += s
-        state = snapshot.concat([snapshot.State(*(a.copy() for a in warm[k])) for k in idx])
+        state = snapshot.concat([copy_state(warm[k]) for k in idx])
         reseed(state, seeds)
         c0 = cfgs[0]
         # AV-steps in the control range cannot exceed (slots x share, with margin) x steps
@@ -247,7 +248,7 @@ class Trainer:
             raise CheckpointError(f"checkpoint {path} holds {len(ckpt['members'])} runs, this group has "
                                   f"{len(self.members)}")
         for m, st in zip(self.members, ckpt["members"]):
-            mine, theirs = tconfig.as_dict(m.cfg), dict(st["config"])
+            mine, theirs = to_dict(m.cfg), dict(st["config"])
             theirs.pop("threads", None)  # results do not depend on the thread count
             mine.pop("threads", None)
             if theirs != mine:
@@ -270,7 +271,7 @@ class Trainer:
     def export(self):
         for g, m in enumerate(self.members):
             export(self.model.member(g), m.out / POLICY, m.cfg.history, m.cfg.scenario.obs.every,
-                   {"train_config": np.array(json.dumps(tconfig.as_dict(m.cfg)))})
+                   {"train_config": np.array(json.dumps(to_dict(m.cfg)))})
 
     # ---- the loop ---------------------------------------------------------------------------
 
@@ -279,7 +280,7 @@ class Trainer:
         dg = self.cfgs[0].dagger
         for m in self.members:
             m.out.mkdir(parents=True, exist_ok=True)
-            write_json(m.out / "config.json", tconfig.as_dict(m.cfg))
+            write_json(m.out / "config.json", to_dict(m.cfg))
         t_roll = t_train = 0.0
         if not self.members[0].chunks:
             t0 = time.perf_counter()

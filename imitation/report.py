@@ -5,6 +5,7 @@ import numpy as np
 from imitation.claims import CLAIMS, verdict
 from imitation.plan import EVAL_HORIZON, HUMAN_A, LC_FREQUENCY, METHODS, PENETRATIONS, ROBUST_METHODS
 from microsim import plots, scenarios
+from microsim.io import atomic
 from microsim.runs import ACCEL, ACCEL_PAPER, MPG, MPG_PAPER, OUTFLOW, compare_heatmap, grid_values, marks
 from microsim.table import relative_change, render
 
@@ -194,7 +195,8 @@ def figures(out, grid, robust):
     for method in ("baseline", "expert"):
         src = out / "ablation" / f"timespace_{method}.png"
         if src.exists():
-            (fig / f"fig1_timespace_{method}.png").write_bytes(src.read_bytes())
+            with atomic(fig / f"fig1_timespace_{method}.png") as tmp:
+                tmp.write_bytes(src.read_bytes())
     grid_figures(grid, fig)
     robustness_figures(robust, fig)
 

@@ -15,7 +15,7 @@ from imitation.evaluate import policy_config
 from imitation.plan import (HUMAN_A, KEYS, LC_FREQUENCY, METHODS, PENETRATIONS, ROBUST_METHODS, VARIANTS,
                             train_config, train_overrides)
 from microsim import scenarios
-from microsim.io import write_json
+from microsim.io import write_json, write_text
 from microsim.metrics import grid_average
 from microsim.simulate import simulate
 
@@ -270,7 +270,7 @@ class Study:
                 bar.update(1)
         self._timed("figures", lambda: report.figures(self.out, res["grid"], res["robustness"]), "figures" in self.timings)
         summary = self.summary(res["grid"], res["ablation"], res["robustness"], res["diagnostics"])
-        (self.out / "REPRODUCTION.md").write_text(report.report(summary, self.plan))
+        write_text(self.out / "REPRODUCTION.md", report.report(summary, self.plan))
         if bar is not None:
             bar.update(1)
             bar.close()

@@ -17,11 +17,6 @@ GRID_KEYS = ("mpg", "mpg_paper_code", "mpg_segments", "mpg_segments_paper_code",
              "accel_abs_mean_realized", "mean_speed", "speed_std", "approach_speed", "outflow_vph_per_lane")
 
 
-def network_mpg(distance_m, fuel_g, setup):
-    """Miles travelled over gallons burnt, with the set-up's gallon conversion."""
-    return mpg(distance_m, fuel_g, setup)
-
-
 def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting):
     """The metrics of one scenario from its accumulator row."""
     n = acc[ACC.VEH_STEPS]
@@ -32,8 +27,8 @@ def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting):
         "speed_std": math.sqrt(var_v),
         "accel_abs_mean": acc[ACC.SUM_ABS_A] / n if n > 0 else float("nan"),
         "accel_abs_mean_realized": acc[ACC.SUM_ABS_A_REAL] / n if n > 0 else float("nan"),
-        "mpg": network_mpg(acc[ACC.DIST], acc[FUEL_COLUMNS[cfg.energy.setup]], cfg.energy.setup),
-        "mpg_by_setup": {s: network_mpg(acc[ACC.DIST], acc[c], s) for s, c in FUEL_COLUMNS.items()},
+        "mpg": mpg(acc[ACC.DIST], acc[FUEL_COLUMNS[cfg.energy.setup]], cfg.energy.setup),
+        "mpg_by_setup": {s: mpg(acc[ACC.DIST], acc[c], s) for s, c in FUEL_COLUMNS.items()},
         "energy_setup": cfg.energy.setup,
         "distance_m": acc[ACC.DIST],
         "vehicle_steps_control_range": int(n),

@@ -15,7 +15,7 @@ from microsim.kernels.step import run_batch
 from microsim.metrics import scenario_metrics
 from microsim.params import pack
 from microsim.record import RecordBuffers
-from microsim.state import Data, make_state, make_work, no_data
+from microsim.state import Data, copy_state, make_state, make_work, no_data, scenarios_of
 
 _MODELS, _ = setup_arrays()
 assert SETUP_NAMES == ("rav4", "paper-code")  # the kernel's two fuel columns, in this order
@@ -179,10 +179,10 @@ def warm_states(configs, use_cache=True, threads=None, progress=False):
         for j, b in enumerate(missing):
             if use_cache:
                 snapshot.save(snapshot.cache_dir() / f"{keys[b]}.npz", st, j, {"key": keys[b]})
-            states[b] = snapshot.State(*(getattr(st, f)[j:j + 1].copy() for f in snapshot.State._fields))
+            states[b] = scenarios_of(st, j, copy=True)
     for b, s in enumerate(states):
         if s is None:
-            states[b] = snapshot.State(*(a.copy() for a in states[first[keys[b]]]))
+            states[b] = copy_state(states[first[keys[b]]])
     state = snapshot.concat(states)
     # warm-ups are all human, so the AV observation history starts empty at its configured size
     B, N = state.x.shape

@@ -16,7 +16,7 @@ from microsim.config import AVConfig, EnergyConfig, ObsConfig, to_dict
 from microsim.jit_cache import source_hash
 from microsim.accumulators import NACC
 from microsim.io import write_npz
-from microsim.state import State
+from microsim.state import State, scenarios_of
 
 SNAPSHOT_VERSION = 4  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
 
@@ -27,7 +27,7 @@ class SnapshotError(ValueError):
 
 def save(path, state, b=None, meta=None):
     """Write the state (or scenario b of it) atomically to path (.npz)."""
-    arrays = {f: (getattr(state, f)[b:b + 1] if b is not None else getattr(state, f)) for f in State._fields}
+    arrays = (scenarios_of(state, b) if b is not None else state)._asdict()
     arrays["_meta"] = np.array(json.dumps({"version": SNAPSHOT_VERSION, **(meta or {})}))
     write_npz(path, **arrays)
 

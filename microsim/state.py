@@ -92,6 +92,17 @@ class Data(NamedTuple):
     n: np.ndarray        # (B,) int64 pairs written (may exceed M: the rest were dropped)
 
 
+def scenarios_of(state, b, copy=False):
+    """Scenarios b (an int or a slice) of a batch State, as a batch State (views, or copies)."""
+    sl = slice(b, b + 1) if isinstance(b, (int, np.integer)) else b
+    return State(*(a[sl].copy() if copy else a[sl] for a in state))
+
+
+def copy_state(state):
+    """An independent copy of every array of a State."""
+    return State(*(a.copy() for a in state))
+
+
 def no_data(batch):
     return Data(np.zeros((batch, 0, 1), np.float32), np.zeros((batch, 0), np.float32), np.zeros(batch, np.int64))
 

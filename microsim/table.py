@@ -1,10 +1,21 @@
 """Plain-text tables for the terminal."""
+import numpy as np
 
 
-def fmt(v, digits=3):
-    if isinstance(v, float):
+
+def fmt(v, digits=3, missing="None", nan="nan"):
+    """One table cell, the project's one number format: `missing` for None, yes/no for a flag, an
+    integer as is, a float with `digits` decimals (3 significant digits from 1e5 up), `nan` for NaN."""
+    if v is None:
+        return missing
+    if isinstance(v, (bool, np.bool_)):
+        return "yes" if v else "no"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
         if v != v:
-            return "nan"
+            return nan
         return f"{v:.{digits}f}" if abs(v) < 1e5 else f"{v:.3g}"
     return str(v)
 

@@ -3,14 +3,20 @@ import os
 from hypothesis import HealthCheck, settings
 
 # The first call of a numba kernel compiles it, which blows hypothesis' default deadline.
-settings.register_profile("dev", deadline=None, max_examples=50,
+# Every run draws the same examples (derandomize), so a test that passed once passes again: a
+# property failure is found by `HYPOTHESIS_PROFILE=explore`, which draws fresh ones, or `make fuzz`.
+settings.register_profile("default", deadline=None, max_examples=50, derandomize=True,
                           suppress_health_check=[HealthCheck.too_slow])
-settings.register_profile("ci", deadline=None, max_examples=50, derandomize=True,
+settings.register_profile("explore", deadline=None, max_examples=200,
                           suppress_health_check=[HealthCheck.too_slow])
-settings.load_profile("ci" if os.environ.get("CI") else os.environ.get("HYPOTHESIS_PROFILE", "dev"))
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 
 import pytest
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: DAgger, the reproduction and the benchmarks (make test-fast skips them)")
 
 
 def pytest_addoption(parser):

@@ -7,6 +7,8 @@ import pytest
 
 from benchmarks import scaling, sim_speed
 
+pytestmark = pytest.mark.slow  # make test-fast skips this file
+
 
 def _positive(x):
     return isinstance(x, (int, float)) and math.isfinite(x) and x > 0

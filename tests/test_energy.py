@@ -7,7 +7,6 @@ from hypothesis import given, strategies as st
 
 from microsim import energy
 from microsim.energy import MODELS, fuel_rate, mpg
-from microsim.metrics import network_mpg
 
 V1, V2, SEDAN = "rav4_2019_v1", "rav4_2019_v2", "midsize_sedan_v1"
 BETA0_V1 = 0.19446296304000468   # RAV4 v1 floor, at all speeds [g/s]
@@ -171,7 +170,7 @@ def test_rav4_v2_steady_speed_mpg_in_published_range(v):
     # docs/model.md section 8: a RAV4-class car at a steady 20..30 m/s comes out at roughly 40..60 mpg
     T = 100.0
     grams = fuel_rate(V2, v, 0.0) * T
-    m = network_mpg(v * T, grams, "rav4")
+    m = mpg(v * T, grams, "rav4")
     assert 40.0 <= m <= 60.0
     assert mpg(v * T, grams, "rav4") == pytest.approx(m, rel=1e-15)
 
@@ -188,7 +187,7 @@ def test_constant_speed_trajectory_mpg_by_hand():
     hand = v * 3600.0 / (1609.344 * 1.268 * 0.8794299952045872)
     assert hand == pytest.approx(9.32056788356 / 0.185852872320, rel=1e-11)
     assert hand == pytest.approx(50.1502493193, abs=1e-9)
-    assert network_mpg(v * T, f * T, "rav4") == pytest.approx(hand, rel=1e-12)
+    assert mpg(v * T, f * T, "rav4") == pytest.approx(hand, rel=1e-12)
     assert mpg(v * T, f * T, "rav4") == pytest.approx(hand, rel=1e-12)
     # the same trajectory summed step by step (dt = 0.4) gives the same number
     steps = int(T / 0.4)

@@ -58,6 +58,7 @@ def test_corrupt_or_mismatched_policy_files_are_rejected(tmp_path):
         policy_file.load(tmp_path / "dims.npz")
 
 
+@pytest.mark.slow
 def test_dagger_end_to_end_imitation_error_falls(tmp_path):
     # the error is measured on each epoch's own rollouts, so it is noisy from one epoch to the next
     s = train(tiny(**{"dagger.epochs": "8", "dagger.steps_per_epoch": "300"}), tmp_path / "run", progress=False)
@@ -71,6 +72,7 @@ def test_dagger_end_to_end_imitation_error_falls(tmp_path):
     assert len(log["log"]) == 9
 
 
+@pytest.mark.slow
 def test_resume_gives_the_same_final_weights(tmp_path):
     cfg = tiny()
     whole = train(cfg, tmp_path / "a", progress=False)
@@ -85,6 +87,7 @@ def test_resume_gives_the_same_final_weights(tmp_path):
     assert [e.get("loss") for e in whole["log"]] == [e.get("loss") for e in rest["log"]]
 
 
+@pytest.mark.slow
 def test_resume_refuses_corrupt_or_foreign_checkpoints(tmp_path):
     cfg = tiny(**{"dagger.epochs": "1"})
     train(cfg, tmp_path / "r", progress=False)
@@ -118,6 +121,7 @@ def test_cli_bad_input_one_line_exit_2(args, needle, tmp_path):
     assert len(lines) == 1 and needle in lines[0], p.stderr
 
 
+@pytest.mark.slow
 def test_evaluate_one_cell_against_baseline_and_expert(tmp_path):
     from imitation.evaluate import evaluate
     from microsim import scenarios
@@ -132,6 +136,7 @@ def test_evaluate_one_cell_against_baseline_and_expert(tmp_path):
     assert (tmp_path / "ev" / "policy" / "metrics.json").exists()
 
 
+@pytest.mark.slow
 def test_a_group_member_ends_as_it_would_trained_alone(tmp_path):
     from imitation.dagger import train_group
     cfgs = [tiny(**{"seed": str(s), "dagger.epochs": "2"}) for s in (0, 1, 2)]
@@ -147,6 +152,7 @@ def test_a_group_member_ends_as_it_would_trained_alone(tmp_path):
     assert group[0]["pairs"] != group[1]["pairs"] or group[0]["log"][-1]["loss"] != group[1]["log"][-1]["loss"]
 
 
+@pytest.mark.slow
 def test_a_group_killed_mid_epoch_resumes_to_the_same_weights(tmp_path, monkeypatch):
     from imitation import dagger
     cfgs = [tiny(**{"seed": str(s)}) for s in (0, 1)]

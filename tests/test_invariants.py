@@ -18,7 +18,7 @@ from microsim.config import (AVConfig, InflowConfig, LaneChangeParams, RingConfi
                              SimConfig)
 from microsim.params import pack
 from microsim.simulate import Stepper
-from microsim.state import State, make_state
+from microsim.state import State, copy_state, make_state
 
 DT = 0.4
 
@@ -322,7 +322,7 @@ def test_one_sweep_step_equals_the_two_sweeps_of_a_lane_change_step(preset, over
     start = simulate(cfg, use_cache=False).state
     assert start.is_av[0, start.active[0]].any()
     models, p = setup_arrays()[0], read(pack(cfg)[None], 0)
-    one, two = (State(*(a.copy() for a in start)) for _ in range(2))
+    one, two = (copy_state(start) for _ in range(2))
     for _ in range(50):
         for st, passes in ((one, [(True, True)]), (two, [(True, False), (False, True)])):
             wk = make_work(1, st.x.shape[1])

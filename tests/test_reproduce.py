@@ -1,9 +1,12 @@
 """`imitation reproduce --quick`: a tiny version of every step, end to end, and resumable."""
 import json
-import time
+
+import pytest
 
 from imitation.plan import METHODS
 from imitation.reproduce import reproduce
+
+pytestmark = pytest.mark.slow  # make test-fast skips this file
 
 
 def test_quick_reproduction_end_to_end_and_resume(tmp_path):
@@ -20,8 +23,14 @@ def test_quick_reproduction_end_to_end_and_resume(tmp_path):
     for f in ("fig1_timespace_baseline.png", "fig3_gap_recovery.png", "fig4_mpg.png", "fig6_penetration.png"):
         assert (out / "figures" / f).stat().st_size > 5_000, f
     assert s["ablation"]["imitated_no_gap_recovery"]["av_gap_mean_m"] > 0
-    # a second run finds every part done and only redraws the report
-    t0 = time.perf_counter()
+    # a second run finds every part done and only redraws the report: no part's file is rewritten,
+    # and timings.json, which a part adds its wall time to only when it runs, is unchanged
+    parts = [out / n / f"{n}.json" for n in ("grid", "ablation", "robustness", "diagnostics")]
+    parts += sorted((out / "train").glob("*/policy.npz")) + sorted((out / "train").glob("*/data/chunk_*.npz"))
+    assert len(parts) > 4 + 2 * 3
+    before = {p: p.stat().st_mtime_ns for p in parts}
+    timings = (out / "timings.json").read_text()
     again = reproduce(out, quick=True, progress=False)
-    assert time.perf_counter() - t0 < 0.5 * s["timings_s"]["total"] + 5
+    assert {p: p.stat().st_mtime_ns for p in parts} == before
+    assert (out / "timings.json").read_text() == timings
     assert again["methods"] == s["methods"]

@@ -10,6 +10,8 @@ import pytest
 
 from benchmarks import sumo_twin
 
+pytestmark = pytest.mark.slow  # make test-fast skips this file
+
 TWIN = "SUMO twin"
 FINITE_KEYS = ("outflow_vph_per_lane", "mean_speed", "speed_std", "approach_speed", "accel_abs_mean_paper",
                "accel_abs_mean", "mpg", "lane_changes_per_vkm", "distance_m")

@@ -8,6 +8,8 @@ import pytest
 
 from benchmarks import vs_sumo
 
+pytestmark = pytest.mark.slow  # make test-fast skips this file
+
 SUMO_MODES = ("sumo binary", "libsumo")
 ROW_KEYS = ("wall_s", "vups", "steps", "vehicle_updates", "vehicles_final", "vehicles_waiting")
 SECTION_KEYS = ("mean_speed", "speed_std", "share_below_1ms", "share_above_8ms")
