@@ -105,6 +105,8 @@ HARD_STOP_TIE_RTOL = 1e-9
 @dataclass
 class RefState:
     """One scenario's state as plain arrays (N slots, L lanes). `free` is the free-slot stack, top last."""
+    # duplicates: the fields repeat microsim.state.State's names on purpose, one scenario's worth,
+    # so the comparison in tests/test_reference.py goes field by field
     x: np.ndarray
     v: np.ndarray
     a: np.ndarray
@@ -214,6 +216,7 @@ def human(p, x, v, leader):
 
 def follower_stopper(p, gap, v, v_lead, u):
     """Stern et al. 2018 v_cmd with the gap-recovery term c (docs/model.md section 5)."""
+    # duplicates: written again from docs/model.md on purpose; the oracle shares no model code with the kernels
     dv = min(v_lead - v, 0.0)
     dx1 = p.fs_dx10 + dv ** 2 / (2.0 * p.fs_d1)
     dx2 = p.fs_dx20 + dv ** 2 / (2.0 * p.fs_d2)

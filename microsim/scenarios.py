@@ -8,6 +8,7 @@ from microsim.config import (InflowConfig, LaneChangeParams, RingConfig, RoadCon
 GRID_INFLOWS = tuple(range(1900, 2301, 50))   # [veh/h/lane]
 GRID_END_SPEEDS = (5.0, 6.0, 7.0)             # [m/s]
 
+# duplicates: the presets are data of the same shape, spelled out so each reads as a whole
 _PRESETS = {
     "ring": (
         "22 vehicles on a 260 m single-lane ring from rest (Sugiyama 2008; Stern 2018)",

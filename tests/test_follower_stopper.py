@@ -171,8 +171,12 @@ def test_params_reject_unordered_bands(bands):
 
 
 def test_unordered_band_error_names_the_dotted_key():
-    with pytest.raises(ConfigError, match=r"av\.fs\.dx10"):
+    from microsim import scenarios
+    from microsim.config import apply_overrides
+    with pytest.raises(ConfigError, match=r"^dx10=6.0 breaks"):
         FollowerStopperParams(dx10=6.0)
+    with pytest.raises(ConfigError, match=r"^av\.fs\.dx10=6.0 breaks"):
+        apply_overrides(scenarios.get("i210"), {"av.fs.dx10": 6.0})
 
 
 def test_params_accept_original_controller():
