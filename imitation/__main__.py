@@ -1,9 +1,5 @@
 import sys
 
-from microsim.command import prepare_process
-
-prepare_process()  # before torch starts its threads
-
-from imitation.cli import main  # noqa: E402
+from imitation.cli import main  # its main sets the process up before anything starts threads
 
 sys.exit(main())

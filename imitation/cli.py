@@ -8,7 +8,6 @@ from pathlib import Path
 
 from controllers.validation import ConfigError
 from imitation import config as tconfig
-from imitation.dagger import CheckpointError, train
 from imitation.dataset import DatasetError
 from microsim import command
 from microsim.runs import build_config, run_one
@@ -43,6 +42,7 @@ def _flatten(d, prefix=""):
 
 
 def cmd_train(args):
+    from imitation.dagger import train
     cfg = _train_config(args)
     out = args.out or f"out/train_seed{cfg.seed}"
     s = train(cfg, out, resume=args.resume)
@@ -65,7 +65,7 @@ def cmd_evaluate(args):
 def cmd_demo(args):
     """The short story on one cell: warm it up, baseline against expert, a briefly trained
     imitated policy, then a table and time-space diagrams."""
-    from imitation.dagger import CHECKPOINT, POLICY
+    from imitation.dagger import CHECKPOINT, POLICY, train
     from imitation.evaluate import methods_for
     out = Path(args.out)
     print("0/3 the ring: 22 humans on 260 m form stop-and-go waves; one Follower Stopper AV removes them")
@@ -106,6 +106,7 @@ def cmd_reproduce(args):
 
 
 def main(argv=None):
+    command.prepare_process()
     ap, sub = command.parser("imitation", "Imitation learning of the non-local expert (DAgger)")
     t = sub.add_parser("train", help="train a local MLP policy by DAgger")
     t.add_argument("--config", help="JSON file of training settings (dotted keys or nested groups)")
@@ -132,6 +133,7 @@ def main(argv=None):
     r.add_argument("--quick", action="store_true", help="a tiny version of every step (smoke test)")
     r.add_argument("--out", help="output folder (default results/, or out/reproduce_quick with --quick)")
     r.set_defaults(fn=cmd_reproduce)
+    from imitation.dagger import CheckpointError  # torch, after prepare_process
     return command.run(ap, argv, (CheckpointError, DatasetError))
 
 

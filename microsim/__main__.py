@@ -1,9 +1,5 @@
 import sys
 
-from microsim.command import prepare_process
-
-prepare_process()
-
-from microsim.cli import main  # noqa: E402
+from microsim.cli import main  # its main sets the process up before anything starts threads
 
 sys.exit(main())

@@ -60,6 +60,7 @@ def cmd_gap_recovery(args):
 
 
 def main(argv=None):
+    command.prepare_process()
     ap, sub = command.parser("microsim", "Batched numba traffic microsimulator")
     r = sub.add_parser("run", help="simulate a preset scenario")
     r.add_argument("scenario", choices=scenarios.names())

@@ -6,22 +6,46 @@ from microsim.state import empty_state, make_work
 from microsim import rng
 
 
+def place(st, b, vehicles, slots, free=None):
+    """Put vehicles [(lane, x [m], v [m/s], is_av, a [m/s^2]), ...] into scenario b of an empty State,
+    the k-th into slot slots[k]; lane lists sorted front first (ties in placement order); the free
+    stack becomes `free` (bottom first), by default the slots left over, in the order given."""
+    for k, (lane, x, v, av, a) in enumerate(vehicles):
+        i = slots[k]
+        st.x[b, i], st.v[b, i], st.a[b, i], st.lane[b, i] = x, v, a, lane
+        st.active[b, i], st.is_av[b, i] = True, av
+    for lane in range(st.order.shape[1]):
+        in_lane = sorted((k for k, veh in enumerate(vehicles) if veh[0] == lane), key=lambda k: -vehicles[k][1])
+        st.order[b, lane, :len(in_lane)] = [slots[k] for k in in_lane]
+        st.count[b, lane] = len(in_lane)
+    rest = list(slots[len(vehicles):]) if free is None else list(free)
+    st.free[b, :len(rest)] = rest
+    st.n_free[b] = len(rest)
+
+
 def highway_state(cfg, vehicles, seed=0):
-    """Single-scenario State with `vehicles` = [(lane, x [m], v [m/s], is_av), ...]; lane lists sorted front first."""
+    """(State, Work, P) of one scenario with `vehicles` = [(lane, x [m], v [m/s], is_av), ...], each
+    taking the top of the free stack in turn, as an insertion would; no arrivals."""
     st = empty_state(1, cfg.road.lanes, cfg.capacity(), cfg.obs.history)
     st.rng[:] = rng.make_states([seed])
     st.next_arrival[:] = np.inf
-    for lane, x, v, av in vehicles:
-        st.n_free[0] -= 1
-        i = st.free[0, st.n_free[0]]
-        st.x[0, i], st.v[0, i], st.lane[0, i] = x, v, lane
-        st.active[0, i], st.is_av[0, i] = True, av
-    for lane in range(cfg.road.lanes):
-        slots = [i for i in range(st.x.shape[1]) if st.active[0, i] and st.lane[0, i] == lane]
-        slots.sort(key=lambda i: -st.x[0, i])
-        st.order[0, lane, :len(slots)] = slots
-        st.count[0, lane] = len(slots)
+    stack = [int(i) for i in st.free[0, :st.n_free[0]]]
+    n = len(vehicles)
+    place(st, 0, [(lane, x, v, av, 0.0) for lane, x, v, av in vehicles], stack[::-1], free=stack[:len(stack) - n])
     return st, make_work(1, st.x.shape[1]), pack(cfg)[None]
+
+
+def crafted_state(cfg, lanes, capacity=None, rng_seed=0, perm_seed=0):
+    """One scenario from explicit vehicles, lanes[l] = [(x, v, is_av), ...], in shuffled slots; arrivals
+    due at once when the config has an inflow."""
+    N = capacity or cfg.capacity()
+    st = empty_state(1, cfg.road.lanes, N)
+    st.rng[:] = rng.make_states([rng_seed])
+    perm = [int(s) for s in np.random.default_rng(perm_seed).permutation(N)]
+    vehicles = [(l, x, v, av, 0.0) for l, vehs in enumerate(lanes) for x, v, av in sorted(vehs, key=lambda t: -t[0])]
+    place(st, 0, vehicles, perm)
+    st.next_arrival[0] = np.inf if cfg.inflow.rate <= 0 else 0.0
+    return st
 
 
 def compute_accelerations(st, wk, P, lanes):

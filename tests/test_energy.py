@@ -193,19 +193,19 @@ def test_constant_speed_trajectory_mpg_by_hand():
     steps = int(T / 0.4)
     dist = sum(v * 0.4 for _ in range(steps))
     fuel = sum(fuel_rate(V2, v, 0.0) * 0.4 for _ in range(steps))
-    assert network_mpg(dist, fuel, "rav4") == pytest.approx(hand, rel=1e-12)
+    assert mpg(dist, fuel, "rav4") == pytest.approx(hand, rel=1e-12)
 
 
 def test_paper_code_setup_uses_diesel_factor():
     # same trajectory, factor 1.119: mpg scales by 1.268/1.119
     d, g = 15000.0, 527.657997122752
-    assert network_mpg(d, g, "paper-code") == pytest.approx(network_mpg(d, g, "rav4") * 1.268 / 1.119, rel=1e-12)
+    assert mpg(d, g, "paper-code") == pytest.approx(mpg(d, g, "rav4") * 1.268 / 1.119, rel=1e-12)
     assert energy.gallons(3600.0, "rav4") == pytest.approx(1.268, rel=1e-15)
     assert energy.gallons(3600.0, "paper-code") == pytest.approx(1.119, rel=1e-15)
 
 
 def test_mpg_without_fuel_is_nan():
-    assert math.isnan(network_mpg(1000.0, 0.0, "rav4"))
+    assert math.isnan(mpg(1000.0, 0.0, "rav4"))
     assert math.isnan(mpg(1000.0, 0.0))
 
 

@@ -25,6 +25,8 @@ from microsim.params import pack
 from microsim.simulate import Stepper
 from microsim.state import empty_state
 
+from builders import crafted_state, place
+
 RTOL, ATOL = 1e-12, 1e-11  # ATOL for quantities that cross 0 (speeds, accelerations) [SI]
 # under the hard cap a = (limit - v)/dt: a rounding difference within RTOL of v (~25 m/s) is
 # divided by dt, so accelerations are compared this much looser [m/s^2]
@@ -73,23 +75,14 @@ def _place(st, b, r, lane_positions, speeds_hi, av_share):
     """Put vehicles (positions per lane) into randomly chosen slots; the rest go on the free stack."""
     N = st.x.shape[1]
     perm = [int(s) for s in r.permutation(N)]
-    used = 0
+    vehicles = []
     for l, xs in enumerate(lane_positions):
-        xs = np.sort(np.asarray(xs))[::-1]  # front first
-        for k, xk in enumerate(xs):
-            i = perm[used]
-            used += 1
-            st.x[b, i], st.v[b, i], st.lane[b, i] = xk, r.uniform(0, speeds_hi), l
-            st.a[b, i] = r.uniform(-2, 2)
-            st.active[b, i] = True
-            st.is_av[b, i] = r.random() < av_share
-            st.order[b, l, k] = i
-        st.count[b, l] = len(xs)
-    rest = perm[used:]
-    st.free[b, :len(rest)] = rest
-    st.n_free[b] = len(rest)
+        for xk in np.sort(np.asarray(xs))[::-1]:  # front first; draws in this order
+            v, a = r.uniform(0, speeds_hi), r.uniform(-2, 2)
+            vehicles.append((l, xk, v, r.random() < av_share, a))
+    place(st, b, vehicles, perm)
     # junk in inactive slots must never matter
-    for i in rest:
+    for i in perm[len(vehicles):]:
         st.x[b, i], st.v[b, i], st.lane[b, i] = r.uniform(-50, 500), r.uniform(0, 30), r.integers(0, st.order.shape[1])
 
 
@@ -201,28 +194,6 @@ def test_dense_ring_matches_reference():
     st.v[:] = r.uniform(10, 30, st.v.shape)
     st, _ = run_and_compare(cfgs, st, 30)
     assert st.acc[:, ACC.SAFETY].sum() > 0
-
-
-def crafted_state(cfg, lanes, capacity=None, rng_seed=0, perm_seed=0):
-    """A state from explicit vehicles: lanes[l] = [(x, v, is_av), ...]; slots in a shuffled order."""
-    L = cfg.road.lanes
-    N = capacity or cfg.capacity()
-    st = empty_state(1, L, N)
-    st.rng[:] = mrng.make_states([rng_seed])
-    perm = [int(s) for s in np.random.default_rng(perm_seed).permutation(N)]
-    used = 0
-    for l, vehs in enumerate(lanes):
-        for k, (x, v, av) in enumerate(sorted(vehs, key=lambda t: -t[0])):
-            i = perm[used]
-            used += 1
-            st.x[0, i], st.v[0, i], st.lane[0, i], st.active[0, i], st.is_av[0, i] = x, v, l, True, av
-            st.order[0, l, k] = i
-        st.count[0, l] = len(vehs)
-    rest = perm[used:]
-    st.free[0, :len(rest)] = rest
-    st.n_free[0] = len(rest)
-    st.next_arrival[0] = np.inf if cfg.inflow.rate <= 0 else 0.0
-    return st
 
 
 def small_highway(lanes, **kw):
