@@ -14,7 +14,7 @@ from microsim.table import render
 
 
 def _controller(text):
-    if text in CONTROLLERS and text != "policy" or text.startswith("policy:") and len(text) > 7:
+    if text in CONTROLLERS and text not in ("policy", "external") or text.startswith("policy:") and len(text) > 7:
         return text
     raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose idm, fs, expert or policy:PATH)")
 

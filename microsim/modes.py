@@ -25,6 +25,7 @@ class Controller(_Mode):
     FS = 1       # Follower Stopper with a fixed U (av.u)
     EXPERT = 2   # Follower Stopper with U = the slow segment's speed (non-local)
     POLICY = 3   # a learned MLP policy file
+    EXTERNAL = 4  # the caller's accelerations, one per AV each step (microsim/external.py)
 
 
 class Headways(_Mode):

@@ -215,6 +215,9 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     """
     configs = list(configs) if isinstance(configs, (list, tuple)) else [configs]
     _check_batch(configs)
+    if any(c.av.controller == "external" for c in configs):
+        raise ConfigError("av.controller=external takes its accelerations from a caller each step "
+                          "(microsim.external with a Stepper, or microsim.envs); simulate() has none to give")
     set_threads(threads, len(configs))
     c0 = configs[0]
     if use_cache is None:

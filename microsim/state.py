@@ -22,6 +22,10 @@ Fields (B scenarios, L lanes, N vehicle slots per scenario):
     hist_n       (B, N)    int64    observations pushed into each slot's ring since it became an AV
     seg          (B, N, 3) float64  the vehicle's open fuel-economy segment (the paper's mpg): distance
                                     since its last record [m], fuel under set-ups rav4 and paper-code [g]
+    vid          (B, N)    int64    the vehicle's id, never reused within a run: its creation order on a
+                                    ring, the count of insertions before it on an open road [-]
+    placed       (B,)      bool     the end-of-warm-up AV placement has run (at the start of the first
+                                    window step, or earlier by an external caller: microsim.external)
 """
 from typing import NamedTuple
 
@@ -51,6 +55,8 @@ class State(NamedTuple):
     hist: np.ndarray
     hist_n: np.ndarray
     seg: np.ndarray
+    vid: np.ndarray
+    placed: np.ndarray
 
 
 RNG_PAD = 8  # uint64 words before (and after) each scenario's stream copy in Work.rng_pad: 128-byte rows
@@ -83,6 +89,7 @@ class Work(NamedTuple):
     eval_i: np.ndarray   # int32 its slot
     eval_av_at: np.ndarray  # int32 positions of the AVs among them
     eval_f: np.ndarray   # (B, 2, N) float64 its fuel rates under the two fuel set-ups [g/s]
+    ext_a: np.ndarray    # float64 input: the caller's acceleration for each AV slot, controller "external" [m/s^2]
 
 
 class Data(NamedTuple):
@@ -121,6 +128,7 @@ def empty_state(batch, lanes, capacity, history=0):
         next_arrival=np.zeros((B, L)), waiting=np.zeros((B, L), np.int64), av_credit=np.zeros((B, L)),
         acc=np.zeros((B, A.NACC)),
         hist=np.zeros((B, N, history, 3)), hist_n=np.zeros((B, N), np.int64), seg=np.zeros((B, N, 3)),
+        vid=np.zeros((B, N), np.int64), placed=np.zeros(B, np.bool_),
     )
 
 
@@ -132,7 +140,7 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1):
                 prop_nf=i(), prop_a=f(), prop_raw=f(), tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)),
                 mlp_a=np.zeros((B, mlp_width)), mlp_b=np.zeros((B, mlp_width)),
                 rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64), eval_v=f(), eval_a=f(), eval_raw=f(), eval_d=f(),
-                eval_i=i(), eval_av_at=i(), eval_f=np.zeros((B, 2, N)))
+                eval_i=i(), eval_av_at=i(), eval_f=np.zeros((B, 2, N)), ext_a=f())
 
 
 def make_state(configs):
@@ -167,6 +175,7 @@ def _place_ring(st, b, c):
                 pos += c.ring.perturbation * spacing
             st.x[b, s], st.v[b, s], st.lane[b, s] = pos, 0.0, lane
             st.active[b, s] = True
+            st.vid[b, s] = slot
             st.order[b, lane, k] = s
             slot += 1
         st.count[b, lane] = n

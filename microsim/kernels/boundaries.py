@@ -88,6 +88,7 @@ def inflow(p, b, st, n_lanes, t_next, eval_window, rs):
         st.x[b, i], st.v[b, i], st.a[b, i] = 0.0, v_in, 0.0
         st.lane[b, i] = l
         st.active[b, i] = True
+        st.vid[b, i] = int(st.acc[b, ACC.ENTERED])
         is_av = False
         if avs:
             st.av_credit[b, l] += p.pen

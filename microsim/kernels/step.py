@@ -68,7 +68,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     hist, hist_n, acc = st.hist[b], st.hist_n[b], st.acc[b]
     a_cmd, a_tot, a_raw, noise = wk.a_cmd[b], wk.a_tot[b], wk.a_raw[b], wk.noise[b]
     free_out, cap_out = wk.free[b], wk.cap[b]
-    obs_in, mlp_a, mlp_b = wk.obs_in[b], wk.mlp_a[b], wk.mlp_b[b]
+    obs_in, mlp_a, mlp_b, ext_a = wk.obs_in[b], wk.mlp_a[b], wk.mlp_b[b], wk.ext_a[b]
     ev_v, ev_a, ev_r, ev_d, ev_i, ev_av_at = wk.eval_v[b], wk.eval_a[b], wk.eval_raw[b], wk.eval_d[b], wk.eval_i[b], wk.eval_av_at[b]
     data_obs, data_act = data.obs[b], data.act[b]
     dt, length, b_e = p.dt, p.len, p.b_emerg
@@ -114,6 +114,9 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                         if kind == Controller.POLICY:
                             out = forward(pol.sizes, pol.weights[k_pol], pol.biases[k_pol], obs_in, mlp_a, mlp_b)
                             r = min(max(out, -p.fs_amax), p.fs_amax)  # the same lower-level bound as the expert's
+                            a = bounded_av_accel(p, xi, vi, r)
+                        elif kind == Controller.EXTERNAL:
+                            r = min(max(ext_a[i], -p.fs_amax), p.fs_amax)  # the caller's, through the policy's bounds
                             a = bounded_av_accel(p, xi, vi, r)
                         else:
                             r, a = av_accel(p, xi, vi, has, v_l, gap)
@@ -270,8 +273,9 @@ def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol
     w = int(p.warmup_steps)
     for _ in range(n_steps):
         s = st.step[b]
-        if s == w and av_mode(p):
+        if s == w and av_mode(p) and not st.placed[b]:
             place_avs(p, b, st, n_lanes, rs)
+            st.placed[b] = True
         if rec.every > 0 and s >= w and (s - w) % rec.every == 0:
             f = (s - w) // rec.every
             if f < rec.x.shape[1]:
