@@ -8,7 +8,7 @@ from pathlib import Path
 
 from controllers.validation import ConfigError
 from imitation import config as tconfig
-from imitation.dataset import DatasetError
+from imitation.dataset import CheckpointError, DatasetError
 from microsim import command
 from microsim.runs import build_config, run_one
 from microsim.config import parse_set_args
@@ -42,8 +42,8 @@ def _flatten(d, prefix=""):
 
 
 def cmd_train(args):
+    cfg = _train_config(args)  # validated before torch is imported
     from imitation.dagger import train
-    cfg = _train_config(args)
     out = args.out or f"out/train_seed{cfg.seed}"
     s = train(cfg, out, resume=args.resume)
     last = [e for e in s["log"] if e["kind"] == "policy"][-1:] or s["log"][-1:]
@@ -133,7 +133,6 @@ def main(argv=None):
     r.add_argument("--quick", action="store_true", help="a tiny version of every step (smoke test)")
     r.add_argument("--out", help="output folder (default results/, or out/reproduce_quick with --quick)")
     r.set_defaults(fn=cmd_reproduce)
-    from imitation.dagger import CheckpointError  # torch, after prepare_process
     return command.run(ap, argv, (CheckpointError, DatasetError))
 
 

@@ -29,7 +29,7 @@ from torch import nn
 from controllers.observations import input_dim
 from controllers.validation import ConfigError
 from imitation import config as tconfig
-from imitation.dataset import Dataset, read_chunk, write_chunk
+from imitation.dataset import CheckpointError, Dataset, read_chunk, write_chunk
 from imitation.model import MLP, export, make_model
 from microsim import scenarios, snapshot
 from microsim.config import to_dict
@@ -39,10 +39,6 @@ from microsim.state import copy_state, scenarios_of
 
 CHECKPOINT = "checkpoint.pt"
 POLICY = "policy.npz"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint is corrupt or belongs to another configuration."""
 
 
 def _threads(cfg):

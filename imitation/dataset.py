@@ -6,6 +6,10 @@ import numpy as np
 from microsim.io import write_npz
 
 
+class CheckpointError(ValueError):
+    """A training checkpoint is corrupt or belongs to another configuration."""
+
+
 class DatasetError(ValueError):
     """A data chunk on disk is missing or corrupt."""
 
