@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 TORCH  := torch==2.13.0
 OUT    ?= out
 
-.PHONY: demo test bench reproduce install install-test clean
+.PHONY: demo test fuzz bench reproduce install install-test clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,10 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed-test
 	$(PY) -m pytest
+
+# the scenario fuzzer (tests/fuzz.py): random whole configs against the physical invariants
+fuzz: $(VENV)/.installed-test
+	$(PY) -m tests.fuzz --cases 10000
 
 reproduce: $(VENV)/.installed
 	$(PY) -m imitation reproduce --out results

@@ -1,0 +1,564 @@
+"""Scenario fuzzer: hypothesis strategies over whole scenario configs, and a checker of physical invariants.
+
+A case is a preset plus dotted overrides, built through `microsim.scenarios.get` exactly as
+`--set` builds them, so an invalid combination raises ConfigError: a refusal, counted, never a
+failure. A valid case is run from its initial state in a few chunks of steps (warm-up and
+window), and after each chunk the checker asserts, on the raw arrays:
+
+- positions and speeds of active vehicles are finite, speeds never negative;
+- no vehicle overlaps its leader in the same lane (leaders found by sorting positions, not from
+  the kernel's lane lists, which are checked separately), across a ring's seam too; overlaps of
+  rounding depth are a known bug, tolerated and counted unless --strict (ROUNDING_OVERLAP_M);
+- vehicles are conserved: initial + ENTERED = EXITED + on the road; queues never negative and,
+  with deterministic headways, every arrival is on the road or waiting;
+- the COLLISIONS accumulator stays 0, counters never decrease;
+- every metric is finite, except the ones whose denominator measured nothing (see `check_metrics`).
+
+    python -m tests.fuzz --cases 10000 [--seed N] [--every-step] [--strict]   # exit 1 on any failure
+    python -m tests.fuzz --replay PRESET KEY=VALUE ... [--strict]   # one case, checked after every step
+
+`tests/test_fuzz.py` runs a few hundred cases under pytest, derandomized.
+"""
+import argparse
+import math
+import sys
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from hypothesis import strategies as st
+
+from controllers import policy as policy_file
+from controllers.observations import input_dim
+from controllers.validation import ConfigError
+from microsim import accumulators as ACC
+from microsim import scenarios
+from microsim.config import CONTROLLERS, ENERGY_SETUPS, HEADWAYS, LIMIT_MODELS, parse_set_args
+from microsim.metrics import scenario_metrics
+from microsim.params import pack
+from microsim.record import RecordBuffers
+from microsim.simulate import load_policies
+from microsim.state import make_state
+
+# ---- ranges of the strategies: small, so a case costs milliseconds after compile -------------
+
+DT_S = (0.1, 1.0)             # time step [s]
+WARMUP_S = (0.0, 30.0)        # humans-only warm-up [s]
+HORIZON_S = (5.0, 60.0)       # evaluation window [s]
+LANES = (1, 8)                # [-]
+NOISE = (0.0, 3.0)            # IDM noise sigma [m/s^2 s^-1/2]
+INFLOW_VPH = (0.0, 6000.0)    # demand [veh/h/lane]
+DEPART_SPEED = (0.0, 30.0)    # insertion speed [m/s]
+END_SPEED = (0.5, 30.0)       # slow-segment limit [m/s]
+ENTRY_M = (0.0, 200.0)        # entry zone [m]
+SECTION_M = (1.0, 400.0)      # studied section, slow segment included [m]
+RING_VEHICLES = (1, 30)       # vehicles per ring lane [-]
+RING_SPACING = (1.0, 8.0)     # ring spacing in vehicle lengths; exactly 1 is refused [-]
+VEHICLE_M = (2.0, 12.0)       # vehicle length when it is drawn [m]
+OBS_EVERY_STEPS = (1, 10)     # history interval in steps [-]
+OBS_EVERY_FREE_S = (0.1, 5.0) # a free history interval, drawn rarely: mostly refused [s]
+OBS_HISTORY = (0, 6)          # [-]
+LC_FREQ = (0.0, 10.0)         # lane reconsiderations [1/s]
+FS_U = (0.0, 30.0)            # desired speed of the fs controller [m/s]
+# the rest of the model, each left at the preset's value in about half the cases
+OPTIONAL = {
+    "idm.v0": (1.0, 40.0),                  # [m/s]
+    "idm.T": (0.1, 3.0),                    # [s]
+    "idm.a": (0.2, 4.0),                    # [m/s^2]
+    "idm.b": (0.5, 6.0),                    # [m/s^2]
+    "idm.delta": (1.0, 8.0),                # [-]
+    "idm.s0": (0.0, 5.0),                   # [m]
+    "vehicle.accel_min": (-10.0, -0.5),     # [m/s^2]
+    "vehicle.accel_max": (0.5, 6.0),        # [m/s^2]
+    "vehicle.emergency_decel": (0.5, 20.0), # [m/s^2]
+    "lane_change.politeness": (0.0, 1.0),   # [-]
+    "lane_change.threshold": (0.0, 1.0),    # [m/s^2]
+    "lane_change.safe_decel": (0.5, 10.0),  # [m/s^2]
+    "lane_change.keep_right_bias": (0.0, 1.0),  # [m/s^2]
+    "av.fs.c": (0.0, 0.01),                 # [1/(m s)]
+}
+MAX_CHECKS = 4                # checks inside the run, besides the start and the end [-]
+
+POLICY_HIDDEN = (4, 4)        # hidden widths of the fuzz policy [-]
+POLICY_WEIGHT_STD = 0.5       # std of its random weights: outputs of order 1 m/s^2 [-]
+
+
+class InvariantError(AssertionError):
+    """A physical invariant or a metric rule broken by a valid config: a failure."""
+
+
+def ensure(cond, where, what):
+    if not cond:
+        raise InvariantError(f"{where}: {what}")
+
+
+# ---- the case ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Case:
+    preset: str
+    overrides: tuple   # ((dotted key, value), ...), as `--set` takes them
+    checks: tuple = ()  # fractions of the run's steps after which the state is checked (the end always is)
+
+    def as_sets(self):
+        """The overrides as KEY=VALUE strings; floats in repr, so a replay is exact."""
+        return [f"{k}={_text(v)}" for k, v in self.overrides]
+
+    def replay(self):
+        return "python -m tests.fuzz --replay " + " ".join([self.preset] + self.as_sets())
+
+
+def _text(v):
+    return ("true" if v else "false") if isinstance(v, bool) else repr(v) if isinstance(v, float) else str(v)
+
+
+# ---- the policy file the "policy" controller runs ----------------------------------------------
+
+def policy_path(history, every_s):
+    """A tiny random MLP for this observation spec, written once with the project's own writer.
+
+    Its content depends only on (history, every_s), so concurrent fuzzers and replays share it."""
+    path = Path(tempfile.gettempdir()) / "microsim-fuzz-policies" / f"mlp_h{history}_e{every_s!r}.npz"
+    if not path.exists():
+        sizes = [input_dim(history), *POLICY_HIDDEN, 1]
+        rng = np.random.default_rng(history)
+        n_w = sum(sizes[k] * sizes[k + 1] for k in range(len(sizes) - 1))
+        weights = rng.normal(0.0, POLICY_WEIGHT_STD, n_w)
+        biases = rng.normal(0.0, POLICY_WEIGHT_STD, sum(sizes[1:]))
+        policy_file.save(path, sizes, weights, biases, history, every_s)
+    return str(path)
+
+
+# ---- strategies ---------------------------------------------------------------------------------
+
+def _floats(lo, hi):
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
+
+
+def _rarely(draw):
+    """True in about one case in eight (hypothesis favours the bound 0): for draws that are mostly refused."""
+    return draw(st.integers(0, 29)) == 0
+
+
+def _maybe(strategy):
+    """A value or None (the preset's default stays)."""
+    return st.none() | strategy
+
+
+@lru_cache(maxsize=1)
+def ring_presets():
+    return frozenset(n for n in scenarios.names() if scenarios.get(n).is_ring)
+
+
+@st.composite
+def cases(draw):
+    """A whole scenario: preset, geometry, time grid, traffic, controller, lane changes."""
+    preset = draw(st.sampled_from(scenarios.names()))
+    ring = preset in ring_presets()
+    ov = {}
+    dt = draw(_floats(*DT_S))
+    ov["sim.dt"] = dt
+    ov["sim.warmup"] = draw(_floats(*WARMUP_S))
+    ov["sim.horizon"] = draw(_floats(*HORIZON_S))
+    ov["sim.seed"] = draw(st.integers(0, 2**32))
+    ov["road.lanes"] = draw(st.integers(*LANES))
+    ov["idm.noise"] = draw(_floats(*NOISE))
+    ov["road.limit_model"] = draw(st.sampled_from(LIMIT_MODELS))
+    ov["road.approach"] = draw(st.booleans())
+    length = draw(_maybe(_floats(*VEHICLE_M)))
+    if length is not None:
+        ov["vehicle.length"] = length
+    if ring:
+        _ring(draw, ov, 5.0 if length is None else length)
+    else:
+        _highway(draw, ov)
+    _observations(draw, ov, dt)
+    _controller(draw, ov)
+    for key, (lo, hi) in OPTIONAL.items():
+        value = draw(_maybe(_floats(lo, hi)))
+        if value is not None:
+            ov[key] = value
+    ov["energy.setup"] = draw(st.sampled_from(ENERGY_SETUPS))
+    n_checks = draw(st.integers(0, MAX_CHECKS))
+    checks = tuple(sorted(draw(st.lists(_floats(0.0, 1.0), min_size=n_checks, max_size=n_checks))))
+    return Case(preset, tuple(ov.items()), checks)
+
+
+def _ring(draw, ov, length):
+    n = draw(st.integers(*RING_VEHICLES))
+    ov["ring.vehicles"] = n
+    ov["ring.length"] = n * length * draw(_floats(*RING_SPACING))
+    ov["ring.perturbation"] = draw(st.just(0.0) | _floats(-0.9, 0.9))  # refused where it would overlap
+
+
+def _highway(draw, ov):
+    section = draw(_floats(*SECTION_M))
+    ov["road.entry_length"] = draw(_floats(*ENTRY_M))
+    ov["road.section_length"] = section
+    ov["road.slow_length"] = section * draw(_floats(0.0, 0.99))
+    ov["road.end_speed"] = draw(_floats(*END_SPEED))
+    ov["inflow.rate"] = draw(_floats(*INFLOW_VPH))
+    ov["inflow.headways"] = draw(st.sampled_from(HEADWAYS))
+    depart = draw(_maybe(_floats(*DEPART_SPEED)))
+    if depart is not None:
+        ov["inflow.depart_speed"] = depart
+    ov["lane_change.enabled"] = draw(st.booleans())
+    freq = draw(_maybe(_floats(*LC_FREQ)))
+    if freq is not None:
+        ov["lane_change.frequency"] = freq
+
+
+def _observations(draw, ov, dt):
+    ov["obs.history"] = draw(st.integers(*OBS_HISTORY))
+    # a whole number of steps, or rarely a free value, which the config mostly refuses
+    if _rarely(draw):
+        ov["obs.every"] = draw(_floats(*OBS_EVERY_FREE_S))
+    else:
+        ov["obs.every"] = draw(st.integers(*OBS_EVERY_STEPS)) * dt
+
+
+def _controller(draw, ov):
+    kind = draw(st.sampled_from(CONTROLLERS))
+    ov["av.controller"] = kind
+    ov["av.penetration"] = draw(_floats(0.0, 1.0))
+    if kind == "fs":
+        ov["av.u"] = draw(_floats(*FS_U))
+    if kind == "policy":
+        # the file's spec is the case's own: a mismatch would only be a refusal (load_policies)
+        ov["av.policy"] = policy_path(ov["obs.history"], ov["obs.every"])
+
+
+# ---- running a case -----------------------------------------------------------------------------
+
+REFUSED, PASSED = "refused", "passed"
+
+
+def advance(P, state, n_steps, pol=None):
+    """Step `state` in place by n_steps of the batch kernel, as simulate() does."""
+    from microsim.simulate import _Runner  # replaced by the public stepper on merge
+    _Runner(P, state, RecordBuffers.none(*state.x.shape), pol).run(n_steps)
+
+
+def build(case):
+    """(cfg, P, KernelPolicies) of a case; ConfigError when the config or its policy is refused."""
+    cfg = scenarios.get(case.preset, dict(case.overrides))
+    pol, index = load_policies([cfg])
+    return cfg, pack(cfg, policy=index[0])[None], pol
+
+
+def check_points(case, total, every_step=False):
+    """Step counts after which the state is checked, increasing, ending at `total`."""
+    if every_step:
+        return list(range(1, total + 1))
+    return sorted({int(f * total) for f in case.checks if 0 < int(f * total) < total} | {total})
+
+
+def run_case(case, every_step=False, coverage=None, strict=False):
+    """REFUSED or PASSED; raises InvariantError (or whatever the simulator raised) on a failure.
+    A passed case adds what it exercised to `coverage` (a dict of counts), if given. `strict`
+    tolerates no overlap at all, not even the known rounding one (ROUNDING_OVERLAP_M)."""
+    tol = 0.0 if strict else ROUNDING_OVERLAP_M
+    try:
+        cfg, P, pol = build(case)
+    except ConfigError:
+        return REFUSED
+    state = make_state([cfg])
+    total = cfg.sim.warmup_steps + cfg.sim.horizon_steps
+    start = Start(cfg, state)
+    prev = check_state(cfg, state, start, "step 0", None, tol)
+    rounding = prev.rounding
+    done = 0
+    for stop in check_points(case, total, every_step):
+        advance(P, state, stop - done, pol)
+        done = stop
+        prev = check_state(cfg, state, start, f"step {done}", prev, tol)
+        rounding += prev.rounding
+    check_metrics(cfg, state, f"end (step {done})")
+    if coverage is not None:
+        _count_coverage(coverage, cfg, state, rounding)
+    return PASSED
+
+
+# what a passed case exercised, from its accumulators: the fuzzer prints how many cases saw each
+COVERAGE = {
+    "AV-steps": ACC.AV_STEPS, "lane changes": ACC.LANE_CHANGES, "exits": ACC.EXITED,
+    "safety bound": ACC.SAFETY, "hard stops": ACC.HARD_STOPS, "mpg segments": ACC.SEG_N_RAV4,
+}
+
+
+def _count_coverage(coverage, cfg, state, rounding):
+    acc = state.acc[0]
+    coverage["rounding overlaps"] = coverage.get("rounding overlaps", 0) + int(rounding > 0)
+    for name, col in COVERAGE.items():
+        coverage[name] = coverage.get(name, 0) + int(acc[col] > 0)
+    coverage["queues"] = coverage.get("queues", 0) + int(state.waiting[0].sum() > 0)
+    coverage["policy AV-steps"] = coverage.get("policy AV-steps", 0) + int(
+        cfg.av.controller == "policy" and acc[ACC.AV_STEPS] > 0)
+
+
+# ---- the checker --------------------------------------------------------------------------------
+
+class Start:
+    """What the checker needs from the initial state: its vehicles and the inflow clock."""
+
+    def __init__(self, cfg, state):
+        self.vehicles = int(state.active[0].sum())  # rings start full, open roads empty
+        self.next_arrival = state.next_arrival[0].copy()
+
+
+class Seen(NamedTuple):
+    """The previous check's accumulators and positions, and how many overlaps it tolerated."""
+    acc: np.ndarray
+    x: np.ndarray
+    rounding: int
+
+
+# KNOWN BUG (tests/test_fuzz.py::test_safety_bound_rounding_overlap, xfail): the safety bound's
+# step to the largest speed that keeps g' >= 0, x + (v + v_s)*dt/2 with v_s = 2G/dt - v, rounds
+# past the leader's bumper by an ulp or so (gaps of -4e-16 m seen). The checker tolerates
+# overlaps up to this depth, counts them, and fails on anything deeper; once the kernel is fixed
+# the xfail turns strict-XPASS and this goes to 0. Any counted COLLISION still fails.
+ROUNDING_OVERLAP_M = 1e-9  # [m], against positions below 1e4 m whose ulp is about 2e-12 m
+
+
+def check_state(cfg, state, start, where, prev, tol=ROUNDING_OVERLAP_M):
+    """Assert the invariants of scenario 0 of `state`; returns what the next check compares with.
+    Overlaps no deeper than `tol` [m] are counted, not failed."""
+    x, v, a, lane, active = state.x[0], state.v[0], state.a[0], state.lane[0], state.active[0]
+    ensure(np.isfinite(x[active]).all() and np.isfinite(v[active]).all(), where, "non-finite position or speed")
+    ensure(np.isfinite(a[active]).all(), where, "non-finite acceleration")
+    ensure((v[active] >= 0.0).all(), where, f"negative speed {v[active].min() if active.any() else 0}")
+    ensure(((lane[active] >= 0) & (lane[active] < cfg.road.lanes)).all(), where, "lane index out of range")
+    rounding = sum(_check_lane(cfg, state, l, where, tol) for l in range(cfg.road.lanes))
+    _check_slots(state, where)
+    _check_conservation(cfg, state, start, where)
+    acc = state.acc[0].copy()
+    ensure(np.isfinite(acc).all(), where, "non-finite accumulator")
+    ensure(acc[ACC.COLLISIONS] == 0, where, f"COLLISIONS = {acc[ACC.COLLISIONS]:g}")
+    if prev is not None:
+        # every column is a count or a sum of non-negative terms (distances too: nobody reverses)
+        shrunk = [ACC.NAMES[k] for k in range(ACC.NACC) if acc[k] < prev.acc[k]]
+        ensure(not shrunk, where, f"accumulators decreased: {shrunk}")
+    if cfg.is_ring:
+        # a ring's slots never change hands, and an unwrapped position never decreases
+        ensure(prev is None or (x[active] >= prev.x[active]).all(), where, "a ring position decreased")
+    else:
+        ensure((x[active] >= 0.0).all() and (x[active] <= cfg.road.length).all(), where,
+               "an active vehicle lies off the road (exits run at the end of every step)")
+    check_metrics(cfg, state, where)
+    return Seen(acc, x.copy(), rounding)
+
+
+def _check_lane(cfg, state, l, where, tol):
+    """No overlap with the leader, leaders found from the positions; the kernel's list agrees.
+    Returns how many overlaps no deeper than tol [m] it let pass."""
+    x, active, length = state.x[0], state.active[0], cfg.vehicle.length
+    idx = np.flatnonzero(active & (state.lane[0] == l))
+    front_first = idx[np.argsort(-x[idx], kind="stable")]
+    gaps = x[front_first[:-1]] - length - x[front_first[1:]]
+    if len(gaps):
+        k = int(np.argmin(gaps))
+        f, ld = front_first[k + 1], front_first[k]
+        ensure(gaps[k] >= -tol, where, f"lane {l}: slot {f} at x={float(x[f])!r} overlaps its leader {ld} at "
+                                       f"x={float(x[ld])!r} (gap {gaps[k]:.3g} m)")
+    if cfg.is_ring and len(idx):
+        seam = x[front_first[-1]] + cfg.ring.length - length - x[front_first[0]]
+        ensure(seam >= -tol, where, f"lane {l}: overlap across the ring seam (gap {seam:.3g} m)")
+        gaps = np.append(gaps, seam)
+    listed = state.order[0, l, :state.count[0, l]]
+    ensure(sorted(listed.tolist()) == sorted(idx.tolist()), where, f"lane {l}: the lane list is not the lane's vehicles")
+    ensure((np.diff(x[listed]) < 0.0).all(), where, f"lane {l}: the lane list is not sorted front first")
+    return int((gaps < 0.0).sum())
+
+
+def _check_slots(state, where):
+    free = state.free[0, :state.n_free[0]]
+    N = state.x.shape[1]
+    ensure(len(set(free.tolist())) == len(free) and not state.active[0][free].any(), where, "free stack corrupt")
+    ensure(len(free) + state.active[0].sum() == N, where, "slots lost")
+
+
+def _check_conservation(cfg, state, start, where):
+    acc, waiting, on_road = state.acc[0], state.waiting[0], int(state.active[0].sum())
+    ensure((waiting >= 0).all(), where, f"negative queue {waiting.tolist()}")
+    entered, exited = acc[ACC.ENTERED], acc[ACC.EXITED]
+    ensure(start.vehicles + entered == exited + on_road, where,
+           f"initial {start.vehicles} + entered {entered:g} != exited {exited:g} + on the road {on_road}")
+    if cfg.is_ring:
+        ensure(entered == 0 and exited == 0 and waiting.sum() == 0, where, "a ring gained or lost vehicles")
+        return
+    rate = cfg.inflow.rate
+    if rate <= 0.0:
+        ensure(entered == 0 and waiting.sum() == 0, where, "vehicles arrived with no inflow")
+        return
+    # every arrival up to the step's end time has been taken in (the kernel's own clock expression)
+    t = int(state.step[0]) * cfg.sim.dt
+    ensure((state.next_arrival[0] > t).all(), where, f"an arrival is overdue at t={t:g} s")
+    if cfg.inflow.headways == "deterministic":
+        # each lane's clock advanced by one headway per arrival; a tiny rate has an infinite
+        # headway and a clock that never moved
+        na, na0 = state.next_arrival[0], start.next_arrival
+        moved = na != na0
+        arrivals = np.rint((na[moved] - na0[moved]) / (3600.0 / rate)).sum()
+        ensure(arrivals == entered + waiting.sum(), where,
+               f"{arrivals:g} arrivals != entered {entered:g} + waiting {int(waiting.sum())}")
+
+
+# Which metrics may be NaN (they are never None): exactly those whose denominator measured nothing.
+# n = VEH_STEPS, the vehicle-steps inside the control range in the evaluation window.
+# - mean_speed, speed_std, accel_abs_mean, accel_abs_mean_realized, av_share: NaN iff n == 0.
+# - accel_abs_mean_paper: NaN iff no step evaluated a vehicle (EVAL_STEPS == 0), i.e. iff n == 0.
+# - mpg, mpg_by_setup[s], mpg_paper_code: NaN iff that set-up burnt 0 g there. That includes n == 0,
+#   but also n > 0 with every vehicle-step in a fuel cut: the rav4 fit floors at 0 g/s above
+#   5.98 m/s and goes negative braking at speed, so a short window of hard braking burns nothing.
+# - mpg_segments*: NaN iff no 50 m segment value was recorded under that set-up.
+# - approach_speed (open roads only): NaN iff no vehicle-step in the approach zone.
+# - outflow_vph_per_lane: open roads only, always finite.
+# Everything else is a finite count or sum, never negative.
+NAN_IFF_NOTHING = ("mean_speed", "speed_std", "accel_abs_mean", "accel_abs_mean_realized", "av_share")
+COUNTS = ("vehicle_steps_control_range", "vehicles_final", "vehicles_waiting", "collisions", "safety_interventions",
+          "safety_hard_stops", "lane_changes", "lane_change_conflicts", "vehicle_updates", "vehicles_entered",
+          "vehicles_exited", "mpg_segments_recorded")
+FUEL = {"rav4": ACC.FUEL_RAV4, "paper-code": ACC.FUEL_PAPER}
+SEGMENTS = {"rav4": ACC.SEG_N_RAV4, "paper-code": ACC.SEG_N_PAPER}
+
+
+def _nan_iff(m, key, empty, where):
+    val = m[key]
+    ensure(val is not None and isinstance(val, float), where, f"metric {key}={val!r} is not a float")
+    if empty:
+        ensure(math.isnan(val), where, f"metric {key}={val!r} with nothing measured (expected NaN)")
+    else:
+        ensure(math.isfinite(val) and val >= 0.0, where, f"metric {key}={val!r} (expected finite and >= 0)")
+
+
+def check_metrics(cfg, state, where):
+    """The metrics of the accumulator row as it stands, against the NaN rules above."""
+    acc = state.acc[0]
+    m = scenario_metrics(acc, cfg, state.active[0].sum(), state.waiting[0].sum())
+    n = acc[ACC.VEH_STEPS]
+    ensure((acc[ACC.EVAL_STEPS] > 0) == (n > 0), where, "EVAL_STEPS > 0 must mean vehicle-steps were evaluated")
+    for key in NAN_IFF_NOTHING:
+        _nan_iff(m, key, n == 0, where)
+    _nan_iff(m, "accel_abs_mean_paper", acc[ACC.EVAL_STEPS] == 0, where)
+    for setup, col in FUEL.items():
+        ensure(acc[col] >= 0.0, where, f"negative fuel under {setup}")
+        _nan_iff(m["mpg_by_setup"], setup, acc[col] == 0.0, where)
+        _nan_iff(m["mpg_segments_by_setup"], setup, acc[SEGMENTS[setup]] == 0, where)
+    _nan_iff(m, "mpg", acc[FUEL[cfg.energy.setup]] == 0.0, where)
+    ensure(n > 0 or (acc[ACC.FUEL_RAV4] == 0 and acc[ACC.FUEL_PAPER] == 0), where, "fuel with nothing measured")
+    ensure(math.isfinite(m["distance_m"]) and m["distance_m"] >= 0.0, where, f"distance_m={m['distance_m']!r}")
+    ensure(n > 0 or m["distance_m"] == 0.0, where, "distance with nothing measured")
+    for key in COUNTS:
+        ensure(isinstance(m[key], int) and m[key] >= 0, where, f"count {key}={m[key]!r}")
+    ensure(m["collisions"] == 0, where, "collisions metric != 0")
+    if cfg.is_ring:
+        ensure("outflow_vph_per_lane" not in m and "approach_speed" not in m, where, "open-road metric on a ring")
+    else:
+        ensure(math.isfinite(m["outflow_vph_per_lane"]) and m["outflow_vph_per_lane"] >= 0.0, where,
+               f"outflow_vph_per_lane={m['outflow_vph_per_lane']!r}")
+        _nan_iff(m, "approach_speed", acc[ACC.N_APPROACH] == 0, where)
+
+
+# ---- command line -------------------------------------------------------------------------------
+
+def explore(n_cases, seed, on_case):
+    """Run n_cases drawn cases through on_case(case), generation only: a failure is counted by
+    on_case, not raised, so the run goes on and the counts cover every case."""
+    from hypothesis import HealthCheck, Phase, given, settings
+    from hypothesis import seed as hyp_seed
+
+    @hyp_seed(seed)
+    @settings(max_examples=n_cases, deadline=None, database=None, phases=[Phase.generate],
+              suppress_health_check=list(HealthCheck))
+    @given(cases())
+    def one(case):
+        on_case(case)
+
+    one()
+
+
+def classify(case, every_step=False, coverage=None, strict=False):
+    """(outcome, error text): REFUSED, PASSED, or "failed" with the exception's message."""
+    try:
+        return run_case(case, every_step, coverage, strict), ""
+    except Exception as e:  # noqa: BLE001 -- anything but a ConfigError refusal is a failure
+        return "failed", "".join(traceback.format_exception_only(type(e), e)).strip()
+
+
+def fuzz(n_cases, seed, every_step=False, strict=False):
+    import numba
+    from tqdm import tqdm
+    from microsim.simulate import set_threads
+    threads = numba.get_num_threads()
+    set_threads(1)  # one scenario per batch: a second thread would only idle
+    counts = {REFUSED: 0, PASSED: 0, "failed": 0}
+    coverage = {}
+    first = []
+    bar = tqdm(total=n_cases, unit="case", dynamic_ncols=True)
+
+    def on_case(case):
+        outcome, err = classify(case, every_step, coverage, strict)
+        counts[outcome] += 1
+        if outcome == "failed" and not first:
+            first.append((case, err))
+        bar.update(1)
+        bar.set_postfix(refused=counts[REFUSED], failed=counts["failed"], refresh=False)
+
+    t0 = time.perf_counter()
+    try:
+        explore(n_cases, seed, on_case)
+    finally:
+        wall = time.perf_counter() - t0
+        bar.close()
+        numba.set_num_threads(threads)
+    return counts, coverage, first, wall
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m tests.fuzz", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", type=int, default=1000, help="cases to draw [-]")
+    ap.add_argument("--seed", type=int, default=0, help="hypothesis seed [-]")
+    ap.add_argument("--every-step", action="store_true", help="check after every step (slower)")
+    ap.add_argument("--strict", action="store_true", help="tolerate no overlap, not even the known rounding one")
+    ap.add_argument("--replay", nargs="+", metavar=("PRESET", "KEY=VALUE"),
+                    help="run one case, checked after every step, instead of fuzzing")
+    args = ap.parse_args(argv)
+    if args.replay:
+        return replay(args.replay[0], args.replay[1:], args.strict)
+    from microsim.table import render
+    counts, coverage, first, wall = fuzz(args.cases, args.seed, args.every_step, args.strict)
+    total = sum(counts.values())
+    print(render(["cases", "passed", "refusals", "failures", "wall_s"],
+                 [[total, counts[PASSED], counts[REFUSED], counts["failed"], wall]],
+                 title=f"scenario fuzzer, seed {args.seed}"))
+    print("\n" + render(["passed cases with", "cases"], sorted(coverage.items())))
+    if first:
+        case, err = first[0]
+        flags = " --strict" * args.strict
+        print(f"\nfirst failure: {err}\nreplay (checked after every step):\n  {case.replay()}{flags}")
+        return 1
+    return 0
+
+
+def replay(preset, sets, strict=False):
+    """One case from its printed overrides, checked after every step; the policy file is re-made."""
+    ov = parse_set_args(sets)
+    if ov.get("av.controller") == "policy":
+        try:
+            cfg = scenarios.get(preset, {k: v for k, v in ov.items() if k != "av.policy"} | {"av.controller": "idm"})
+            ov["av.policy"] = policy_path(cfg.obs.history, cfg.obs.every)  # the same file, made again if gone
+        except ConfigError:
+            pass  # refused below, as the run itself would be
+    outcome, err = classify(Case(preset, tuple(ov.items())), every_step=True, strict=strict)
+    print(outcome + (f": {err}" if err else ""))
+    return 1 if outcome == "failed" else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,226 @@
+"""The scenario fuzzer (tests/fuzz.py) under pytest: a few hundred derandomized cases, the
+checker's own teeth, what the strategies reach, and the bugs it found, kept as strict xfails."""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, event, given, settings
+
+import fuzz
+from microsim import accumulators as ACC
+from microsim import scenarios
+from microsim.state import make_state
+
+FUZZ_CASES = 500  # about 6 s on one core after compile
+
+
+@settings(max_examples=FUZZ_CASES, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(fuzz.cases())
+def test_every_valid_scenario_keeps_the_invariants(case):
+    """Refusals (ConfigError) pass; every valid case keeps every invariant, or the test fails with
+    the case, whose `replay()` line reruns it checked after every step."""
+    outcome = fuzz.run_case(case)
+    event(outcome)  # shown by --hypothesis-show-statistics
+
+
+# ---- the checker has teeth -----------------------------------------------------------------------
+
+def _ring():
+    cfg = scenarios.get("ring", {"ring.vehicles": 6, "ring.length": 60.0, "road.lanes": 2})
+    return cfg, make_state([cfg])
+
+
+def _highway():
+    cfg = scenarios.get("highway-1lane", {"road.entry_length": 20.0, "road.section_length": 200.0})
+    return cfg, make_state([cfg])
+
+
+def _overlap(cfg, st):
+    lead, follow = st.order[0, 0, 0], st.order[0, 0, 1]
+    st.x[0, follow] = st.x[0, lead] - 0.5 * cfg.vehicle.length
+
+
+def _seam(cfg, st):
+    st.x[0, st.order[0, 1, 0]] += 0.5 * cfg.ring.length  # the lane's front runs into its rear, a lap on
+
+
+def _negative_speed(cfg, st):
+    st.v[0, 3] = -1e-12
+
+
+def _nan(cfg, st):
+    st.x[0, 2] = np.nan
+
+
+def _collision(cfg, st):
+    st.acc[0, ACC.COLLISIONS] = 1.0
+
+
+def _lost_vehicle(cfg, st):
+    st.active[0, st.order[0, 0, 0]] = False
+
+
+def _fuel_from_nothing(cfg, st):
+    st.acc[0, ACC.FUEL_RAV4] = 1.0
+
+
+def _entered_unseen(cfg, st):
+    st.acc[0, ACC.ENTERED] = 1.0  # counted as entered, but on the road nowhere
+
+
+def _negative_queue(cfg, st):
+    st.waiting[0, 0] = -1
+
+
+@pytest.mark.parametrize("build,corrupt,message", [
+    (_ring, _overlap, "overlaps its leader"),
+    (_ring, _seam, "not sorted|ring seam|overlaps"),
+    (_ring, _negative_speed, "negative speed"),
+    (_ring, _nan, "non-finite"),
+    (_ring, _collision, "COLLISIONS"),
+    (_ring, _lost_vehicle, "lane list|entered"),
+    (_ring, _fuel_from_nothing, "mpg|fuel"),
+    (_highway, _entered_unseen, "entered"),
+    (_highway, _negative_queue, "negative queue"),
+])
+def test_the_checker_catches_a_corrupted_state(build, corrupt, message):
+    cfg, st = build()
+    start = fuzz.Start(cfg, st)
+    fuzz.check_state(cfg, st, start, "clean", None)
+    corrupt(cfg, st)
+    with pytest.raises(fuzz.InvariantError, match=message):
+        fuzz.check_state(cfg, st, start, "corrupted", None)
+
+
+def test_the_checker_tolerates_only_a_rounding_deep_overlap_unless_strict():
+    cfg, st = _ring()
+    start = fuzz.Start(cfg, st)
+    lead, follow = st.order[0, 0, 0], st.order[0, 0, 1]
+    bumper = st.x[0, lead] - cfg.vehicle.length
+    st.x[0, follow] = np.nextafter(bumper, np.inf)  # one ulp into the leader
+    assert fuzz.check_state(cfg, st, start, "rounding", None).rounding == 1
+    with pytest.raises(fuzz.InvariantError, match="overlaps"):
+        fuzz.check_state(cfg, st, start, "strict", None, tol=0.0)
+    st.x[0, follow] = bumper + 1e-6
+    with pytest.raises(fuzz.InvariantError, match="overlaps"):
+        fuzz.check_state(cfg, st, start, "deeper", None)
+
+
+def test_metrics_are_nan_exactly_where_nothing_was_measured():
+    """An untouched accumulator row: every ratio metric is NaN, sums are 0, and the checker agrees."""
+    cfg, st = _highway()
+    fuzz.check_metrics(cfg, st, "empty")
+    from microsim.metrics import scenario_metrics
+    m = scenario_metrics(st.acc[0], cfg, 0, 0)
+    assert all(math.isnan(m[k]) for k in fuzz.NAN_IFF_NOTHING + ("mpg", "approach_speed", "mpg_segments"))
+    assert m["distance_m"] == 0.0 and m["outflow_vph_per_lane"] == 0.0
+
+
+def test_a_refused_config_is_a_refusal_not_a_failure():
+    case = fuzz.Case("ring", (("ring.vehicles", 30), ("ring.length", 100.0)))  # spacing below the length
+    assert fuzz.run_case(case) == fuzz.REFUSED
+    assert fuzz.classify(case) == (fuzz.REFUSED, "")
+
+
+def test_unknown_keys_and_presets_are_refusals():
+    assert fuzz.classify(fuzz.Case("ring", (("no_such_group.key", 1),))) == (fuzz.REFUSED, "")
+    assert fuzz.classify(fuzz.Case("no-such-preset", ())) == (fuzz.REFUSED, "")
+
+
+def test_any_other_exception_is_a_failure(monkeypatch):
+    def broken(*args):
+        raise IndexError("kernel fell over")
+    monkeypatch.setattr(fuzz, "advance", broken)
+    assert fuzz.classify(fuzz.Case("ring", (("sim.horizon", 5.0),))) == ("failed", "IndexError: kernel fell over")
+
+
+def test_a_case_prints_as_a_replay_line_that_round_trips():
+    case = fuzz.Case("ring", (("idm.noise", 0.30000000000000004), ("road.approach", True), ("road.lanes", 2)))
+    assert case.replay() == "python -m tests.fuzz --replay ring idm.noise=0.30000000000000004 road.approach=true road.lanes=2"
+    from microsim.config import parse_set_args
+    assert scenarios.get("ring", parse_set_args(case.as_sets())) == scenarios.get("ring", dict(case.overrides))
+
+
+# ---- what the strategies reach -------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def drawn():
+    """Cases as the command line's first draws them (seed 0), without running them."""
+    out = []
+    fuzz.explore(600, 0, out.append)
+    return out
+
+
+def _value(case, key, default=None):
+    return dict(case.overrides).get(key, default)
+
+
+def _refused(case):
+    try:
+        fuzz.build(case)
+    except fuzz.ConfigError:
+        return True
+    return False
+
+
+def test_the_strategies_reach_every_preset_with_every_controller(drawn):
+    seen = {(c.preset, _value(c, "av.controller")) for c in drawn if _value(c, "av.penetration") > 0.0}
+    assert seen == {(p, k) for p in scenarios.names() for k in fuzz.CONTROLLERS}
+
+
+@pytest.mark.parametrize("what,condition", [
+    ("poisson inflow with lane changes on several lanes",
+     lambda c: _value(c, "inflow.headways") == "poisson" and _value(c, "lane_change.enabled") is True
+     and _value(c, "road.lanes") > 1),
+    ("the desired limit model with the approach rule",
+     lambda c: _value(c, "road.limit_model") == "desired" and _value(c, "road.approach") is True),
+    ("8 lanes", lambda c: _value(c, "road.lanes") == 8),
+    ("inflow above 5000 veh/h/lane", lambda c: _value(c, "inflow.rate", 0.0) > 5000.0),
+    ("noise above 2.5", lambda c: _value(c, "idm.noise") > 2.5),
+    ("full penetration", lambda c: _value(c, "av.penetration") == 1.0),
+    ("the longest runs: dt near 0.1 s, near-full warm-up and horizon",
+     lambda c: _value(c, "sim.dt") < 0.2 and _value(c, "sim.warmup") > 20.0 and _value(c, "sim.horizon") > 40.0),
+])
+def test_the_strategies_reach(drawn, what, condition):
+    assert any(condition(c) for c in drawn), what
+
+
+def test_most_drawn_cases_are_valid(drawn):
+    refused = sum(_refused(c) for c in drawn)
+    assert 0 < refused < 0.35 * len(drawn)
+
+
+def test_the_command_line_prints_the_counts(capsys):
+    assert fuzz.main(["--cases", "20", "--seed", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "refusals" in out and "failures" in out and "wall_s" in out
+
+
+# ---- bugs the fuzzer found: replays that must keep failing until the kernel is fixed ---------------
+
+# The safety bound (microsim/kernels/integrate.py::safe_step), when the largest admissible speed
+# is the one that ends the step exactly at the leader's bumper, v_s = 2G/dt - v, moves the
+# follower by (v + v_s)*dt/2, which rounds past G: here the vehicle inserted at x = 0 at 10 m/s
+# behind a slow leader is bounded in its first step and ends 4.4e-16 m inside its leader (step 8).
+# docs/model.md section 2 promises g' >= 0, and tests/test_invariants.py asserts gaps >= 0 exactly.
+# No collision was counted in any fuzz run: the leader of such a step is moving, so the overlap is
+# gone the next step, but a leader that stops within it would turn the ulp into a COLLISION.
+ROUNDING_OVERLAP = fuzz.Case("highway-1lane", (
+    ("sim.dt", 0.6), ("obs.every", 0.6), ("sim.warmup", 0.0), ("sim.horizon", 5.0), ("idm.noise", 0.0),
+    ("inflow.rate", 5000.0), ("inflow.depart_speed", 10.0), ("idm.b", 5.0), ("vehicle.emergency_decel", 5.0),
+    ("idm.v0", 16.1), ("idm.T", 0.5)))
+
+
+@pytest.mark.xfail(strict=True, raises=fuzz.InvariantError,
+                   reason="KNOWN BUG: safe_step's x + (v + v_s)*dt/2 with v_s = 2G/dt - v rounds 1 ulp past "
+                          "the leader's bumper (gap -4.4e-16 m at step 8)")
+def test_the_safety_bound_never_ends_a_step_inside_the_leader():
+    fuzz.run_case(ROUNDING_OVERLAP, every_step=True, strict=True)
+
+
+def test_the_rounding_overlap_is_within_the_checkers_tolerance():
+    """The same replay passes the default checker: the overlap is an ulp, far below ROUNDING_OVERLAP_M."""
+    coverage = {}
+    assert fuzz.run_case(ROUNDING_OVERLAP, every_step=True, coverage=coverage) == fuzz.PASSED
+    assert coverage["rounding overlaps"] == 1
