@@ -14,6 +14,9 @@ window), and after each chunk the checker asserts, on the raw arrays:
 - the COLLISIONS accumulator stays 0, counters never decrease;
 - every metric is finite, except the ones whose denominator measured nothing (see `check_metrics`).
 
+A failing case that meets the trigger of a known bug (`known_bug`, each pinned by a strict xfail
+in tests/test_fuzz.py) is counted as "known bug", not as a failure, so known bugs do not hide new ones.
+
     python -m tests.fuzz --cases 10000 [--seed N] [--every-step] [--strict]   # exit 1 on any failure
     python -m tests.fuzz --replay PRESET KEY=VALUE ... [--strict]   # one case, checked after every step
 
@@ -39,6 +42,7 @@ from controllers.validation import ConfigError
 from microsim import accumulators as ACC
 from microsim import scenarios
 from microsim.config import CONTROLLERS, ENERGY_SETUPS, HEADWAYS, LIMIT_MODELS, parse_set_args
+from microsim.kernels.step import SEGMENT_MPG_MAX
 from microsim.metrics import scenario_metrics
 from microsim.params import pack
 from microsim.record import RecordBuffers
@@ -235,7 +239,7 @@ def _controller(draw, ov):
 
 # ---- running a case -----------------------------------------------------------------------------
 
-REFUSED, PASSED = "refused", "passed"
+REFUSED, PASSED, KNOWN, FAILED = "refused", "passed", "known bug", "failed"
 
 
 def advance(P, state, n_steps, pol=None):
@@ -258,16 +262,32 @@ def check_points(case, total, every_step=False):
     return sorted({int(f * total) for f in case.checks if 0 < int(f * total) < total} | {total})
 
 
-def run_case(case, every_step=False, coverage=None, strict=False):
-    """REFUSED or PASSED; raises InvariantError (or whatever the simulator raised) on a failure.
+def run_case(case, every_step=False, coverage=None, strict=False, excuse_known=True):
+    """REFUSED, PASSED or KNOWN; raises InvariantError (or whatever the simulator raised) on a failure.
+
     A passed case adds what it exercised to `coverage` (a dict of counts), if given. `strict`
-    tolerates no overlap at all, not even the known rounding one (ROUNDING_OVERLAP_M)."""
+    tolerates no overlap at all, not even the known rounding one (ROUNDING_OVERLAP_M). A case that
+    fails and meets the trigger of a known bug (`known_bug`) is KNOWN, unless not `excuse_known`."""
     tol = 0.0 if strict else ROUNDING_OVERLAP_M
     try:
         cfg, P, pol = build(case)
     except ConfigError:
         return REFUSED
     state = make_state([cfg])
+    known = known_bug(cfg, state) if excuse_known else None
+    try:
+        rounding = _run_checked(case, cfg, P, pol, state, every_step, tol)
+    except InvariantError:
+        if known:
+            return KNOWN
+        raise
+    if coverage is not None:
+        _count_coverage(coverage, cfg, state, rounding)
+    return PASSED
+
+
+def _run_checked(case, cfg, P, pol, state, every_step, tol):
+    """Run the case's steps in chunks, checking after each; returns the overlaps tolerated."""
     total = cfg.sim.warmup_steps + cfg.sim.horizon_steps
     start = Start(cfg, state)
     prev = check_state(cfg, state, start, "step 0", None, tol)
@@ -279,9 +299,26 @@ def run_case(case, every_step=False, coverage=None, strict=False):
         prev = check_state(cfg, state, start, f"step {done}", prev, tol)
         rounding += prev.rounding
     check_metrics(cfg, state, f"end (step {done})")
-    if coverage is not None:
-        _count_coverage(coverage, cfg, state, rounding)
-    return PASSED
+    return rounding
+
+
+def known_bug(cfg, state):
+    """The known bug whose trigger this case meets, or None.
+
+    KNOWN BUG (tests/test_fuzz.py::test_an_accepted_ring_starts_without_overlap, xfail): the config
+    accepts a ring whose spacing exceeds the vehicle length by an ulp or so, but make_state places
+    vehicle k at (n - 1 - k) * spacing, and the rounding leaves a bumper gap below 0 (-1.4e-14 m
+    seen); the kernel then counts a COLLISION in every step. Trigger: a negative initial gap."""
+    if not cfg.is_ring:
+        return None
+    x, length = state.x[0], cfg.vehicle.length
+    for l in range(cfg.road.lanes):
+        idx = np.flatnonzero(state.active[0] & (state.lane[0] == l))
+        xs = np.sort(x[idx])[::-1]
+        gaps = np.append(xs[:-1] - length - xs[1:], xs[-1] + cfg.ring.length - length - xs[0])
+        if (gaps < 0.0).any():
+            return "ring placed with an overlap"
+    return None
 
 
 # what a passed case exercised, from its accumulators: the fuzzer prints how many cases saw each
@@ -371,7 +408,8 @@ def _check_lane(cfg, state, l, where, tol):
         ensure(seam >= -tol, where, f"lane {l}: overlap across the ring seam (gap {seam:.3g} m)")
         gaps = np.append(gaps, seam)
     listed = state.order[0, l, :state.count[0, l]]
-    ensure(sorted(listed.tolist()) == sorted(idx.tolist()), where, f"lane {l}: the lane list is not the lane's vehicles")
+    ensure(sorted(listed.tolist()) == sorted(idx.tolist()), where,
+           f"lane {l}: the lane list is not the lane's vehicles")
     ensure((np.diff(x[listed]) < 0.0).all(), where, f"lane {l}: the lane list is not sorted front first")
     return int((gaps < 0.0).sum())
 
@@ -415,8 +453,9 @@ def _check_conservation(cfg, state, start, where):
 # - accel_abs_mean_paper: NaN iff no step evaluated a vehicle (EVAL_STEPS == 0), i.e. iff n == 0.
 # - mpg, mpg_by_setup[s], mpg_paper_code: NaN iff that set-up burnt 0 g there. That includes n == 0,
 #   but also n > 0 with every vehicle-step in a fuel cut: the rav4 fit floors at 0 g/s above
-#   5.98 m/s and goes negative braking at speed, so a short window of hard braking burns nothing.
-# - mpg_segments*: NaN iff no 50 m segment value was recorded under that set-up.
+#   5.98 m/s and the midsize sedan's (paper-code humans) everywhere, and both go negative braking
+#   at speed, so a short window of hard braking can burn nothing.
+# - mpg_segments*: NaN iff no 50 m segment value was recorded under that set-up; else in (0, 100).
 # - approach_speed (open roads only): NaN iff no vehicle-step in the approach zone.
 # - outflow_vph_per_lane: open roads only, always finite.
 # Everything else is a finite count or sum, never negative.
@@ -450,6 +489,8 @@ def check_metrics(cfg, state, where):
         ensure(acc[col] >= 0.0, where, f"negative fuel under {setup}")
         _nan_iff(m["mpg_by_setup"], setup, acc[col] == 0.0, where)
         _nan_iff(m["mpg_segments_by_setup"], setup, acc[SEGMENTS[setup]] == 0, where)
+        seg = m["mpg_segments_by_setup"][setup]
+        ensure(math.isnan(seg) or 0.0 < seg < SEGMENT_MPG_MAX, where, f"mpg_segments {setup}={seg!r}")
     _nan_iff(m, "mpg", acc[FUEL[cfg.energy.setup]] == 0.0, where)
     ensure(n > 0 or (acc[ACC.FUEL_RAV4] == 0 and acc[ACC.FUEL_PAPER] == 0), where, "fuel with nothing measured")
     ensure(math.isfinite(m["distance_m"]) and m["distance_m"] >= 0.0, where, f"distance_m={m['distance_m']!r}")
@@ -483,12 +524,12 @@ def explore(n_cases, seed, on_case):
     one()
 
 
-def classify(case, every_step=False, coverage=None, strict=False):
-    """(outcome, error text): REFUSED, PASSED, or "failed" with the exception's message."""
+def classify(case, every_step=False, coverage=None, strict=False, excuse_known=True):
+    """(outcome, error text): REFUSED, PASSED, KNOWN, or FAILED with the exception's message."""
     try:
-        return run_case(case, every_step, coverage, strict), ""
+        return run_case(case, every_step, coverage, strict, excuse_known), ""
     except Exception as e:  # noqa: BLE001 -- anything but a ConfigError refusal is a failure
-        return "failed", "".join(traceback.format_exception_only(type(e), e)).strip()
+        return FAILED, "".join(traceback.format_exception_only(type(e), e)).strip()
 
 
 def fuzz(n_cases, seed, every_step=False, strict=False):
@@ -497,18 +538,18 @@ def fuzz(n_cases, seed, every_step=False, strict=False):
     from microsim.simulate import set_threads
     threads = numba.get_num_threads()
     set_threads(1)  # one scenario per batch: a second thread would only idle
-    counts = {REFUSED: 0, PASSED: 0, "failed": 0}
+    counts = {REFUSED: 0, PASSED: 0, KNOWN: 0, FAILED: 0}
     coverage = {}
-    first = []
+    failures = []
     bar = tqdm(total=n_cases, unit="case", dynamic_ncols=True)
 
     def on_case(case):
-        outcome, err = classify(case, every_step, coverage, strict)
+        outcome, err = classify(case, every_step, coverage, strict, excuse_known=not strict)
         counts[outcome] += 1
-        if outcome == "failed" and not first:
-            first.append((case, err))
+        if outcome == FAILED:
+            failures.append((case, err))
         bar.update(1)
-        bar.set_postfix(refused=counts[REFUSED], failed=counts["failed"], refresh=False)
+        bar.set_postfix(refused=counts[REFUSED], known=counts[KNOWN], failed=counts[FAILED], refresh=False)
 
     t0 = time.perf_counter()
     try:
@@ -517,7 +558,7 @@ def fuzz(n_cases, seed, every_step=False, strict=False):
         wall = time.perf_counter() - t0
         bar.close()
         numba.set_num_threads(threads)
-    return counts, coverage, first, wall
+    return counts, coverage, failures, wall
 
 
 def main(argv=None):
@@ -525,23 +566,28 @@ def main(argv=None):
     ap.add_argument("--cases", type=int, default=1000, help="cases to draw [-]")
     ap.add_argument("--seed", type=int, default=0, help="hypothesis seed [-]")
     ap.add_argument("--every-step", action="store_true", help="check after every step (slower)")
-    ap.add_argument("--strict", action="store_true", help="tolerate no overlap, not even the known rounding one")
+    ap.add_argument("--strict", action="store_true",
+                    help="tolerate no overlap, not even the known rounding one, and excuse no known bug")
+    ap.add_argument("--failures", metavar="FILE", help="write every failure's message and replay line here")
     ap.add_argument("--replay", nargs="+", metavar=("PRESET", "KEY=VALUE"),
                     help="run one case, checked after every step, instead of fuzzing")
     args = ap.parse_args(argv)
     if args.replay:
         return replay(args.replay[0], args.replay[1:], args.strict)
     from microsim.table import render
-    counts, coverage, first, wall = fuzz(args.cases, args.seed, args.every_step, args.strict)
+    counts, coverage, failures, wall = fuzz(args.cases, args.seed, args.every_step, args.strict)
     total = sum(counts.values())
-    print(render(["cases", "passed", "refusals", "failures", "wall_s"],
-                 [[total, counts[PASSED], counts[REFUSED], counts["failed"], wall]],
+    print(render(["cases", "passed", "refusals", "known bugs", "failures", "wall_s"],
+                 [[total, counts[PASSED], counts[REFUSED], counts[KNOWN], counts[FAILED], wall]],
                  title=f"scenario fuzzer, seed {args.seed}"))
     print("\n" + render(["passed cases with", "cases"], sorted(coverage.items())))
-    if first:
-        case, err = first[0]
+    if failures:
+        case, err = failures[0]
         flags = " --strict" * args.strict
         print(f"\nfirst failure: {err}\nreplay (checked after every step):\n  {case.replay()}{flags}")
+        if args.failures:
+            Path(args.failures).write_text("".join(f"# {e}\n{c.replay()}{flags}\n" for c, e in failures))
+            print(f"all {len(failures)} failures, with their replays: {args.failures}")
         return 1
     return 0
 
@@ -555,9 +601,12 @@ def replay(preset, sets, strict=False):
             ov["av.policy"] = policy_path(cfg.obs.history, cfg.obs.every)  # the same file, made again if gone
         except ConfigError:
             pass  # refused below, as the run itself would be
-    outcome, err = classify(Case(preset, tuple(ov.items())), every_step=True, strict=strict)
-    print(outcome + (f": {err}" if err else ""))
-    return 1 if outcome == "failed" else 0
+    coverage = {}
+    outcome, err = classify(Case(preset, tuple(ov.items())), True, coverage, strict, excuse_known=not strict)
+    tolerated = coverage.get("rounding overlaps", 0)
+    note = " (with overlaps of rounding depth: the known safety-bound bug; --strict fails them)" if tolerated else ""
+    print(outcome + (f": {err}" if err else note))
+    return 1 if outcome == FAILED else 0
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, event, given, note, settings
 
 import fuzz
 from microsim import accumulators as ACC
@@ -18,8 +18,9 @@ FUZZ_CASES = 500  # about 6 s on one core after compile
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(fuzz.cases())
 def test_every_valid_scenario_keeps_the_invariants(case):
-    """Refusals (ConfigError) pass; every valid case keeps every invariant, or the test fails with
-    the case, whose `replay()` line reruns it checked after every step."""
+    """Refusals (ConfigError) and known bugs pass; every other case keeps every invariant, or the
+    test fails, shrinks the case and prints its replay line (checked after every step)."""
+    note(case.replay())
     outcome = fuzz.run_case(case)
     event(outcome)  # shown by --hypothesis-show-statistics
 
@@ -132,12 +133,13 @@ def test_any_other_exception_is_a_failure(monkeypatch):
     def broken(*args):
         raise IndexError("kernel fell over")
     monkeypatch.setattr(fuzz, "advance", broken)
-    assert fuzz.classify(fuzz.Case("ring", (("sim.horizon", 5.0),))) == ("failed", "IndexError: kernel fell over")
+    assert fuzz.classify(fuzz.Case("ring", (("sim.horizon", 5.0),))) == (fuzz.FAILED, "IndexError: kernel fell over")
 
 
 def test_a_case_prints_as_a_replay_line_that_round_trips():
     case = fuzz.Case("ring", (("idm.noise", 0.30000000000000004), ("road.approach", True), ("road.lanes", 2)))
-    assert case.replay() == "python -m tests.fuzz --replay ring idm.noise=0.30000000000000004 road.approach=true road.lanes=2"
+    assert case.replay() == ("python -m tests.fuzz --replay ring idm.noise=0.30000000000000004 road.approach=true "
+                             "road.lanes=2")
     from microsim.config import parse_set_args
     assert scenarios.get("ring", parse_set_args(case.as_sets())) == scenarios.get("ring", dict(case.overrides))
 
@@ -217,6 +219,29 @@ ROUNDING_OVERLAP = fuzz.Case("highway-1lane", (
                           "the leader's bumper (gap -4.4e-16 m at step 8)")
 def test_the_safety_bound_never_ends_a_step_inside_the_leader():
     fuzz.run_case(ROUNDING_OVERLAP, every_step=True, strict=True)
+
+
+# make_state places ring vehicle k at (n - 1 - k) * spacing; the config accepts any spacing above
+# vehicle.length, and at one ulp above it the rounding leaves the gap across the seam at -1.4e-14 m,
+# so the kernel counts a collision in the very first step (and one in every step after it, the
+# ring standing still). The same through the public CLI on main:
+#   microsim run ring --set ring.vehicles=25 --set ring.length=125.00000000000001 --set sim.warmup=0
+#                     --set sim.horizon=2 --set idm.noise=0 --no-plot        -> collisions 5
+RING_PLACED_OVERLAPPING = fuzz.Case("ring", (
+    ("ring.vehicles", 25), ("ring.length", 125.00000000000001), ("sim.warmup", 0.0), ("sim.horizon", 2.0),
+    ("idm.noise", 0.0)))
+
+
+@pytest.mark.xfail(strict=True, raises=fuzz.InvariantError,
+                   reason="KNOWN BUG: a ring whose spacing is vehicle.length plus an ulp passes the config check, "
+                          "but make_state's placement overlaps by 1.4e-14 m at the seam; COLLISIONS = 1 at step 1")
+def test_an_accepted_ring_starts_without_overlap():
+    fuzz.run_case(RING_PLACED_OVERLAPPING, every_step=True, excuse_known=False)
+
+
+def test_the_fuzzer_counts_the_ring_placement_as_a_known_bug():
+    assert fuzz.classify(RING_PLACED_OVERLAPPING, every_step=True) == (fuzz.KNOWN, "")
+    assert fuzz.classify(RING_PLACED_OVERLAPPING, strict=True, excuse_known=False)[0] == fuzz.FAILED
 
 
 def test_the_rounding_overlap_is_within_the_checkers_tolerance():
