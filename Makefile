@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 TORCH  := torch==2.13.0
 OUT    ?= out
 
-.PHONY: demo test test-fast bench reproduce install install-test clean
+.PHONY: demo test test-fast fuzz bench reproduce install install-test clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,10 @@ test: $(VENV)/.installed-test
 # the edit loop: everything but the tests marked slow (DAgger, the reproduction, the benchmarks)
 test-fast: $(VENV)/.installed-test
 	$(PY) -m pytest -m "not slow"
+
+# the scenario fuzzer (tests/fuzz.py): random whole configs against the physical invariants
+fuzz: $(VENV)/.installed-test
+	$(PY) -m tests.fuzz --cases 10000
 
 reproduce: $(VENV)/.installed
 	$(PY) -m imitation reproduce --out results
