@@ -7,7 +7,7 @@ from dataclasses import dataclass, field, replace
 
 from controllers.validation import ConfigError, check_choice, check_range
 from microsim import scenarios
-from microsim.config import ScenarioConfig, apply_overrides, to_dict
+from microsim.config import ScenarioConfig, apply_overrides
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,4 @@
 """The aggregated DAgger dataset: in memory for sampling, appended to disk one chunk per epoch."""
-from pathlib import Path
-
 import numpy as np
 
 from microsim.io import write_npz
