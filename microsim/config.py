@@ -12,6 +12,9 @@ CONTROLLERS = Controller.names()
 HEADWAYS = Headways.names()
 ENERGY_SETUPS = ("rav4", "paper-code")
 LIMIT_MODELS = LimitModel.names()
+# a ring's initial bumper gaps must survive the rounding of its placement, (n - 1 - k) * spacing,
+# which can cost more than an ulp (a spacing an ulp above the length started overlapped) [m]
+RING_CLEARANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -190,11 +193,12 @@ class ScenarioConfig:
                               f"sim.dt={self.sim.dt:g} s steps", "obs.every")
         if self.road.kind == "ring":
             spacing = self.ring.length / self.ring.vehicles
-            if spacing <= self.vehicle.length:
+            if spacing - self.vehicle.length < RING_CLEARANCE:
                 raise ConfigError(
-                    f"ring.length={self.ring.length:g} is too short for ring.vehicles={self.ring.vehicles}: "
-                    f"spacing must exceed vehicle.length={self.vehicle.length:g} m", "ring.length")
-            limit = 1.0 - self.vehicle.length / spacing
+                    f"ring.length={self.ring.length!r} is too short for ring.vehicles={self.ring.vehicles}: "
+                    f"spacing must exceed vehicle.length={self.vehicle.length:g} m by {RING_CLEARANCE:g} m",
+                    "ring.length")
+            limit = 1.0 - (self.vehicle.length + RING_CLEARANCE) / spacing
             if abs(self.ring.perturbation) >= limit:
                 raise ConfigError(f"ring.perturbation={self.ring.perturbation:g} would overlap a neighbour at this "
                                   f"density; allowed (-{limit:.3g}, {limit:.3g})", "ring.perturbation")

@@ -14,8 +14,8 @@ window), and after each chunk the checker asserts, on the raw arrays:
 - the COLLISIONS accumulator stays 0, counters never decrease;
 - every metric is finite, except the ones whose denominator measured nothing (see `check_metrics`).
 
-A failing case that meets the trigger of a known bug (`known_bug`, each pinned by a strict xfail
-in tests/test_fuzz.py) is counted as "known bug", not as a failure, so known bugs do not hide new ones.
+The one known bug (the safety bound's rounding overlap) is pinned by a strict xfail in
+tests/test_fuzz.py; the ring placement overlap it also found is fixed (config.RING_CLEARANCE).
 
     python -m tests.fuzz --cases 10000 [--seed N] [--every-step] [--strict]   # exit 1 on any failure
     python -m tests.fuzz --replay PRESET KEY=VALUE ... [--strict]   # one case, checked after every step
@@ -239,7 +239,7 @@ def _controller(draw, ov):
 
 # ---- running a case -----------------------------------------------------------------------------
 
-REFUSED, PASSED, KNOWN, FAILED = "refused", "passed", "known bug", "failed"
+REFUSED, PASSED, FAILED = "refused", "passed", "failed"
 
 
 EXTERNAL_ACTION = 6.0  # the external controller's random actions lie in +-this, beyond every bound [m/s^2]
@@ -273,25 +273,18 @@ def check_points(case, total, every_step=False):
     return sorted({int(f * total) for f in case.checks if 0 < int(f * total) < total} | {total})
 
 
-def run_case(case, every_step=False, coverage=None, strict=False, excuse_known=True):
-    """REFUSED, PASSED or KNOWN; raises InvariantError (or whatever the simulator raised) on a failure.
+def run_case(case, every_step=False, coverage=None, strict=False):
+    """REFUSED or PASSED; raises InvariantError (or whatever the simulator raised) on a failure.
 
     A passed case adds what it exercised to `coverage` (a dict of counts), if given. `strict`
-    tolerates no overlap at all, not even the known rounding one (ROUNDING_OVERLAP_M). A case that
-    fails and meets the trigger of a known bug (`known_bug`) is KNOWN, unless not `excuse_known`."""
+    tolerates no overlap at all, not even the known rounding one (ROUNDING_OVERLAP_M)."""
     tol = 0.0 if strict else ROUNDING_OVERLAP_M
     try:
         cfg, P, pol = build(case)
     except ConfigError:
         return REFUSED
     state = make_state([cfg])
-    known = known_bug(cfg, state) if excuse_known else None
-    try:
-        rounding = _run_checked(case, cfg, P, pol, state, every_step, tol)
-    except InvariantError:
-        if known:
-            return KNOWN
-        raise
+    rounding = _run_checked(case, cfg, P, pol, state, every_step, tol)
     if coverage is not None:
         _count_coverage(coverage, cfg, state, rounding)
     return PASSED
@@ -311,25 +304,6 @@ def _run_checked(case, cfg, P, pol, state, every_step, tol):
         rounding += prev.rounding
     check_metrics(cfg, state, f"end (step {done})")
     return rounding
-
-
-def known_bug(cfg, state):
-    """The known bug whose trigger this case meets, or None.
-
-    KNOWN BUG (tests/test_fuzz.py::test_an_accepted_ring_starts_without_overlap, xfail): the config
-    accepts a ring whose spacing exceeds the vehicle length by an ulp or so, but make_state places
-    vehicle k at (n - 1 - k) * spacing, and the rounding leaves a bumper gap below 0 (-1.4e-14 m
-    seen); the kernel then counts a COLLISION in every step. Trigger: a negative initial gap."""
-    if not cfg.is_ring:
-        return None
-    x, length = state.x[0], cfg.vehicle.length
-    for l in range(cfg.road.lanes):
-        idx = np.flatnonzero(state.active[0] & (state.lane[0] == l))
-        xs = np.sort(x[idx])[::-1]
-        gaps = np.append(xs[:-1] - length - xs[1:], xs[-1] + cfg.ring.length - length - xs[0])
-        if (gaps < 0.0).any():
-            return "ring placed with an overlap"
-    return None
 
 
 # what a passed case exercised, from its accumulators: the fuzzer prints how many cases saw each
@@ -535,10 +509,10 @@ def explore(n_cases, seed, on_case):
     one()
 
 
-def classify(case, every_step=False, coverage=None, strict=False, excuse_known=True):
-    """(outcome, error text): REFUSED, PASSED, KNOWN, or FAILED with the exception's message."""
+def classify(case, every_step=False, coverage=None, strict=False):
+    """(outcome, error text): REFUSED, PASSED, or FAILED with the exception's message."""
     try:
-        return run_case(case, every_step, coverage, strict, excuse_known), ""
+        return run_case(case, every_step, coverage, strict), ""
     except Exception as e:  # noqa: BLE001 -- anything but a ConfigError refusal is a failure
         return FAILED, "".join(traceback.format_exception_only(type(e), e)).strip()
 
@@ -549,18 +523,18 @@ def fuzz(n_cases, seed, every_step=False, strict=False):
     from microsim.simulate import set_threads
     threads = numba.get_num_threads()
     set_threads(1)  # one scenario per batch: a second thread would only idle
-    counts = {REFUSED: 0, PASSED: 0, KNOWN: 0, FAILED: 0}
+    counts = {REFUSED: 0, PASSED: 0, FAILED: 0}
     coverage = {}
     failures = []
     bar = tqdm(total=n_cases, unit="case", dynamic_ncols=True)
 
     def on_case(case):
-        outcome, err = classify(case, every_step, coverage, strict, excuse_known=not strict)
+        outcome, err = classify(case, every_step, coverage, strict)
         counts[outcome] += 1
         if outcome == FAILED:
             failures.append((case, err))
         bar.update(1)
-        bar.set_postfix(refused=counts[REFUSED], known=counts[KNOWN], failed=counts[FAILED], refresh=False)
+        bar.set_postfix(refused=counts[REFUSED], failed=counts[FAILED], refresh=False)
 
     t0 = time.perf_counter()
     try:
@@ -578,7 +552,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0, help="hypothesis seed [-]")
     ap.add_argument("--every-step", action="store_true", help="check after every step (slower)")
     ap.add_argument("--strict", action="store_true",
-                    help="tolerate no overlap, not even the known rounding one, and excuse no known bug")
+                    help="tolerate no overlap, not even the known rounding one")
     ap.add_argument("--failures", metavar="FILE", help="write every failure's message and replay line here")
     ap.add_argument("--replay", nargs="+", metavar=("PRESET", "KEY=VALUE"),
                     help="run one case, checked after every step, instead of fuzzing")
@@ -588,8 +562,8 @@ def main(argv=None):
     from microsim.table import render
     counts, coverage, failures, wall = fuzz(args.cases, args.seed, args.every_step, args.strict)
     total = sum(counts.values())
-    print(render(["cases", "passed", "refusals", "known bugs", "failures", "wall_s"],
-                 [[total, counts[PASSED], counts[REFUSED], counts[KNOWN], counts[FAILED], wall]],
+    print(render(["cases", "passed", "refusals", "failures", "wall_s"],
+                 [[total, counts[PASSED], counts[REFUSED], counts[FAILED], wall]],
                  title=f"scenario fuzzer, seed {args.seed}"))
     print("\n" + render(["passed cases with", "cases"], sorted(coverage.items())))
     if failures:
@@ -613,7 +587,7 @@ def replay(preset, sets, strict=False):
         except ConfigError:
             pass  # refused below, as the run itself would be
     coverage = {}
-    outcome, err = classify(Case(preset, tuple(ov.items())), True, coverage, strict, excuse_known=not strict)
+    outcome, err = classify(Case(preset, tuple(ov.items())), True, coverage, strict)
     tolerated = coverage.get("rounding overlaps", 0)
     note = " (with overlaps of rounding depth: the known safety-bound bug; --strict fails them)" if tolerated else ""
     print(outcome + (f": {err}" if err else note))

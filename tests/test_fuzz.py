@@ -18,7 +18,7 @@ FUZZ_CASES = 500  # about 6 s on one core after compile
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(fuzz.cases())
 def test_every_valid_scenario_keeps_the_invariants(case):
-    """Refusals (ConfigError) and known bugs pass; every other case keeps every invariant, or the
+    """Refusals (ConfigError) pass; every other case keeps every invariant, or the
     test fails, shrinks the case and prints its replay line (checked after every step)."""
     note(case.replay())
     outcome = fuzz.run_case(case)
@@ -221,27 +221,19 @@ def test_the_safety_bound_never_ends_a_step_inside_the_leader():
     fuzz.run_case(ROUNDING_OVERLAP, every_step=True, strict=True)
 
 
-# make_state places ring vehicle k at (n - 1 - k) * spacing; the config accepts any spacing above
-# vehicle.length, and at one ulp above it the rounding leaves the gap across the seam at -1.4e-14 m,
-# so the kernel counts a collision in the very first step (and one in every step after it, the
-# ring standing still). The same through the public CLI on main:
-#   microsim run ring --set ring.vehicles=25 --set ring.length=125.00000000000001 --set sim.warmup=0
-#                     --set sim.horizon=2 --set idm.noise=0 --no-plot        -> collisions 5
+# found by the fuzzer: make_state places ring vehicle k at (n - 1 - k) * spacing, and a spacing one
+# ulp above vehicle.length left the gap across the seam at -1.4e-14 m (a collision counted at every
+# step). The config now asks for config.RING_CLEARANCE of room, so the case is a refusal.
 RING_PLACED_OVERLAPPING = fuzz.Case("ring", (
     ("ring.vehicles", 25), ("ring.length", 125.00000000000001), ("sim.warmup", 0.0), ("sim.horizon", 2.0),
     ("idm.noise", 0.0)))
 
 
-@pytest.mark.xfail(strict=True, raises=fuzz.InvariantError,
-                   reason="KNOWN BUG: a ring whose spacing is vehicle.length plus an ulp passes the config check, "
-                          "but make_state's placement overlaps by 1.4e-14 m at the seam; COLLISIONS = 1 at step 1")
-def test_an_accepted_ring_starts_without_overlap():
-    fuzz.run_case(RING_PLACED_OVERLAPPING, every_step=True, excuse_known=False)
-
-
-def test_the_fuzzer_counts_the_ring_placement_as_a_known_bug():
-    assert fuzz.classify(RING_PLACED_OVERLAPPING, every_step=True) == (fuzz.KNOWN, "")
-    assert fuzz.classify(RING_PLACED_OVERLAPPING, strict=True, excuse_known=False)[0] == fuzz.FAILED
+def test_a_ring_too_tight_to_place_without_overlap_is_refused():
+    assert fuzz.classify(RING_PLACED_OVERLAPPING, every_step=True, strict=True) == (fuzz.REFUSED, "")
+    roomy = fuzz.Case("ring", (("ring.vehicles", 25), ("ring.length", 125.0 + 2e-6 * 25), ("sim.warmup", 0.0),
+                               ("sim.horizon", 2.0), ("idm.noise", 0.0)))
+    assert fuzz.classify(roomy, every_step=True, strict=True) == (fuzz.PASSED, "")
 
 
 def test_the_rounding_overlap_is_within_the_checkers_tolerance():
