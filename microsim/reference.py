@@ -273,12 +273,13 @@ def safe_update(x, v, acc, dt, leader_new, length, b_e):
     disc = (b_e * dt) ** 2 + 4.0 * q
     root = (-(b_e * dt) + math.sqrt(disc)) / 2.0 if disc > 0.0 else 0.0
     vs = min(root, 2.0 * G / dt - v, v1)
+    bumper = x_l - length  # no bounded step ends inside the leader, not even by rounding
     if vs > 0.0:
-        return x + (v + vs) * dt / 2.0, vs, 1
+        return min(x + (v + vs) * dt / 2.0, bumper), vs, 1
     if G >= v * dt / 2.0:
-        return x + v * dt / 2.0, 0.0, 1
+        return min(x + v * dt / 2.0, bumper), 0.0, 1
     if G >= 0.0:
-        return x + G, 0.0, (1 if v * v <= 2.0 * b_e * G + 1e-9 * v * v else 2)  # integrate.HARD_STOP_RTOL
+        return min(x + G, bumper), 0.0, (1 if v * v <= 2.0 * b_e * G + 1e-9 * v * v else 2)  # integrate.HARD_STOP_RTOL
     return x, 0.0, 3
 
 

@@ -7,18 +7,18 @@ window), and after each chunk the checker asserts, on the raw arrays:
 
 - positions and speeds of active vehicles are finite, speeds never negative;
 - no vehicle overlaps its leader in the same lane (leaders found by sorting positions, not from
-  the kernel's lane lists, which are checked separately), across a ring's seam too; overlaps of
-  rounding depth are a known bug, tolerated and counted unless --strict (ROUNDING_OVERLAP_M);
+  the kernel's lane lists, which are checked separately), across a ring's seam too, not even of
+  rounding depth;
 - vehicles are conserved: initial + ENTERED = EXITED + on the road; queues never negative and,
   with deterministic headways, every arrival is on the road or waiting;
 - the COLLISIONS accumulator stays 0, counters never decrease;
 - every metric is finite, except the ones whose denominator measured nothing (see `check_metrics`).
 
-The one known bug (the safety bound's rounding overlap) is pinned by a strict xfail in
-tests/test_fuzz.py; the ring placement overlap it also found is fixed (config.RING_CLEARANCE).
+The two bugs it found, a ring placed overlapped and a bounded step ending an ulp inside its
+leader, are fixed (config.RING_CLEARANCE, integrate.safe_step) and kept as tests in test_fuzz.py.
 
-    python -m tests.fuzz --cases 10000 [--seed N] [--every-step] [--strict]   # exit 1 on any failure
-    python -m tests.fuzz --replay PRESET KEY=VALUE ... [--strict]   # one case, checked after every step
+    python -m tests.fuzz --cases 10000 [--seed N] [--every-step]   # exit 1 on any failure
+    python -m tests.fuzz --replay PRESET KEY=VALUE ...   # one case, checked after every step
 
 `tests/test_fuzz.py` runs a few hundred cases under pytest, derandomized.
 """
@@ -273,37 +273,31 @@ def check_points(case, total, every_step=False):
     return sorted({int(f * total) for f in case.checks if 0 < int(f * total) < total} | {total})
 
 
-def run_case(case, every_step=False, coverage=None, strict=False):
+def run_case(case, every_step=False, coverage=None):
     """REFUSED or PASSED; raises InvariantError (or whatever the simulator raised) on a failure.
-
-    A passed case adds what it exercised to `coverage` (a dict of counts), if given. `strict`
-    tolerates no overlap at all, not even the known rounding one (ROUNDING_OVERLAP_M)."""
-    tol = 0.0 if strict else ROUNDING_OVERLAP_M
+    A passed case adds what it exercised to `coverage` (a dict of counts), if given."""
     try:
         cfg, P, pol = build(case)
     except ConfigError:
         return REFUSED
     state = make_state([cfg])
-    rounding = _run_checked(case, cfg, P, pol, state, every_step, tol)
+    _run_checked(case, cfg, P, pol, state, every_step)
     if coverage is not None:
-        _count_coverage(coverage, cfg, state, rounding)
+        _count_coverage(coverage, cfg, state)
     return PASSED
 
 
-def _run_checked(case, cfg, P, pol, state, every_step, tol):
-    """Run the case's steps in chunks, checking after each; returns the overlaps tolerated."""
+def _run_checked(case, cfg, P, pol, state, every_step):
+    """Run the case's steps in chunks, checking after each."""
     total = cfg.sim.warmup_steps + cfg.sim.horizon_steps
     start = Start(cfg, state)
-    prev = check_state(cfg, state, start, "step 0", None, tol)
-    rounding = prev.rounding
+    prev = check_state(cfg, state, start, "step 0", None)
     done = 0
     for stop in check_points(case, total, every_step):
         advance(P, state, stop - done, pol)
         done = stop
-        prev = check_state(cfg, state, start, f"step {done}", prev, tol)
-        rounding += prev.rounding
+        prev = check_state(cfg, state, start, f"step {done}", prev)
     check_metrics(cfg, state, f"end (step {done})")
-    return rounding
 
 
 # what a passed case exercised, from its accumulators: the fuzzer prints how many cases saw each
@@ -313,9 +307,8 @@ COVERAGE = {
 }
 
 
-def _count_coverage(coverage, cfg, state, rounding):
+def _count_coverage(coverage, cfg, state):
     acc = state.acc[0]
-    coverage["rounding overlaps"] = coverage.get("rounding overlaps", 0) + int(rounding > 0)
     for name, col in COVERAGE.items():
         coverage[name] = coverage.get(name, 0) + int(acc[col] > 0)
     coverage["queues"] = coverage.get("queues", 0) + int(state.waiting[0].sum() > 0)
@@ -334,29 +327,20 @@ class Start:
 
 
 class Seen(NamedTuple):
-    """The previous check's accumulators and positions, and how many overlaps it tolerated."""
+    """The previous check's accumulators and positions."""
     acc: np.ndarray
     x: np.ndarray
-    rounding: int
 
 
-# KNOWN BUG (tests/test_fuzz.py::test_safety_bound_rounding_overlap, xfail): the safety bound's
-# step to the largest speed that keeps g' >= 0, x + (v + v_s)*dt/2 with v_s = 2G/dt - v, rounds
-# past the leader's bumper by an ulp or so (gaps of -4e-16 m seen). The checker tolerates
-# overlaps up to this depth, counts them, and fails on anything deeper; once the kernel is fixed
-# the xfail turns strict-XPASS and this goes to 0. Any counted COLLISION still fails.
-ROUNDING_OVERLAP_M = 1e-9  # [m], against positions below 1e4 m whose ulp is about 2e-12 m
-
-
-def check_state(cfg, state, start, where, prev, tol=ROUNDING_OVERLAP_M):
-    """Assert the invariants of scenario 0 of `state`; returns what the next check compares with.
-    Overlaps no deeper than `tol` [m] are counted, not failed."""
+def check_state(cfg, state, start, where, prev):
+    """Assert the invariants of scenario 0 of `state`; returns what the next check compares with."""
     x, v, a, lane, active = state.x[0], state.v[0], state.a[0], state.lane[0], state.active[0]
     ensure(np.isfinite(x[active]).all() and np.isfinite(v[active]).all(), where, "non-finite position or speed")
     ensure(np.isfinite(a[active]).all(), where, "non-finite acceleration")
     ensure((v[active] >= 0.0).all(), where, f"negative speed {v[active].min() if active.any() else 0}")
     ensure(((lane[active] >= 0) & (lane[active] < cfg.road.lanes)).all(), where, "lane index out of range")
-    rounding = sum(_check_lane(cfg, state, l, where, tol) for l in range(cfg.road.lanes))
+    for l in range(cfg.road.lanes):
+        _check_lane(cfg, state, l, where)
     _check_slots(state, where)
     _check_conservation(cfg, state, start, where)
     acc = state.acc[0].copy()
@@ -373,12 +357,11 @@ def check_state(cfg, state, start, where, prev, tol=ROUNDING_OVERLAP_M):
         ensure((x[active] >= 0.0).all() and (x[active] <= cfg.road.length).all(), where,
                "an active vehicle lies off the road (exits run at the end of every step)")
     check_metrics(cfg, state, where)
-    return Seen(acc, x.copy(), rounding)
+    return Seen(acc, x.copy())
 
 
-def _check_lane(cfg, state, l, where, tol):
-    """No overlap with the leader, leaders found from the positions; the kernel's list agrees.
-    Returns how many overlaps no deeper than tol [m] it let pass."""
+def _check_lane(cfg, state, l, where):
+    """No overlap with the leader, leaders found from the positions; the kernel's list agrees."""
     x, active, length = state.x[0], state.active[0], cfg.vehicle.length
     idx = np.flatnonzero(active & (state.lane[0] == l))
     front_first = idx[np.argsort(-x[idx], kind="stable")]
@@ -386,17 +369,15 @@ def _check_lane(cfg, state, l, where, tol):
     if len(gaps):
         k = int(np.argmin(gaps))
         f, ld = front_first[k + 1], front_first[k]
-        ensure(gaps[k] >= -tol, where, f"lane {l}: slot {f} at x={float(x[f])!r} overlaps its leader {ld} at "
+        ensure(gaps[k] >= 0.0, where, f"lane {l}: slot {f} at x={float(x[f])!r} overlaps its leader {ld} at "
                                        f"x={float(x[ld])!r} (gap {gaps[k]:.3g} m)")
     if cfg.is_ring and len(idx):
         seam = x[front_first[-1]] + cfg.ring.length - length - x[front_first[0]]
-        ensure(seam >= -tol, where, f"lane {l}: overlap across the ring seam (gap {seam:.3g} m)")
-        gaps = np.append(gaps, seam)
+        ensure(seam >= 0.0, where, f"lane {l}: overlap across the ring seam (gap {seam:.3g} m)")
     listed = state.order[0, l, :state.count[0, l]]
     ensure(sorted(listed.tolist()) == sorted(idx.tolist()), where,
            f"lane {l}: the lane list is not the lane's vehicles")
     ensure((np.diff(x[listed]) < 0.0).all(), where, f"lane {l}: the lane list is not sorted front first")
-    return int((gaps < 0.0).sum())
 
 
 def _check_slots(state, where):
@@ -509,15 +490,15 @@ def explore(n_cases, seed, on_case):
     one()
 
 
-def classify(case, every_step=False, coverage=None, strict=False):
+def classify(case, every_step=False, coverage=None):
     """(outcome, error text): REFUSED, PASSED, or FAILED with the exception's message."""
     try:
-        return run_case(case, every_step, coverage, strict), ""
+        return run_case(case, every_step, coverage), ""
     except Exception as e:  # noqa: BLE001 -- anything but a ConfigError refusal is a failure
         return FAILED, "".join(traceback.format_exception_only(type(e), e)).strip()
 
 
-def fuzz(n_cases, seed, every_step=False, strict=False):
+def fuzz(n_cases, seed, every_step=False):
     import numba
     from tqdm import tqdm
     from microsim.simulate import set_threads
@@ -529,7 +510,7 @@ def fuzz(n_cases, seed, every_step=False, strict=False):
     bar = tqdm(total=n_cases, unit="case", dynamic_ncols=True)
 
     def on_case(case):
-        outcome, err = classify(case, every_step, coverage, strict)
+        outcome, err = classify(case, every_step, coverage)
         counts[outcome] += 1
         if outcome == FAILED:
             failures.append((case, err))
@@ -551,16 +532,14 @@ def main(argv=None):
     ap.add_argument("--cases", type=int, default=1000, help="cases to draw [-]")
     ap.add_argument("--seed", type=int, default=0, help="hypothesis seed [-]")
     ap.add_argument("--every-step", action="store_true", help="check after every step (slower)")
-    ap.add_argument("--strict", action="store_true",
-                    help="tolerate no overlap, not even the known rounding one")
     ap.add_argument("--failures", metavar="FILE", help="write every failure's message and replay line here")
     ap.add_argument("--replay", nargs="+", metavar=("PRESET", "KEY=VALUE"),
                     help="run one case, checked after every step, instead of fuzzing")
     args = ap.parse_args(argv)
     if args.replay:
-        return replay(args.replay[0], args.replay[1:], args.strict)
+        return replay(args.replay[0], args.replay[1:])
     from microsim.table import render
-    counts, coverage, failures, wall = fuzz(args.cases, args.seed, args.every_step, args.strict)
+    counts, coverage, failures, wall = fuzz(args.cases, args.seed, args.every_step)
     total = sum(counts.values())
     print(render(["cases", "passed", "refusals", "failures", "wall_s"],
                  [[total, counts[PASSED], counts[REFUSED], counts[FAILED], wall]],
@@ -568,16 +547,15 @@ def main(argv=None):
     print("\n" + render(["passed cases with", "cases"], sorted(coverage.items())))
     if failures:
         case, err = failures[0]
-        flags = " --strict" * args.strict
-        print(f"\nfirst failure: {err}\nreplay (checked after every step):\n  {case.replay()}{flags}")
+        print(f"\nfirst failure: {err}\nreplay (checked after every step):\n  {case.replay()}")
         if args.failures:
-            Path(args.failures).write_text("".join(f"# {e}\n{c.replay()}{flags}\n" for c, e in failures))
+            Path(args.failures).write_text("".join(f"# {e}\n{c.replay()}\n" for c, e in failures))
             print(f"all {len(failures)} failures, with their replays: {args.failures}")
         return 1
     return 0
 
 
-def replay(preset, sets, strict=False):
+def replay(preset, sets):
     """One case from its printed overrides, checked after every step; the policy file is re-made."""
     ov = parse_set_args(sets)
     if ov.get("av.controller") == "policy":
@@ -586,11 +564,8 @@ def replay(preset, sets, strict=False):
             ov["av.policy"] = policy_path(cfg.obs.history, cfg.obs.every)  # the same file, made again if gone
         except ConfigError:
             pass  # refused below, as the run itself would be
-    coverage = {}
-    outcome, err = classify(Case(preset, tuple(ov.items())), True, coverage, strict)
-    tolerated = coverage.get("rounding overlaps", 0)
-    note = " (with overlaps of rounding depth: the known safety-bound bug; --strict fails them)" if tolerated else ""
-    print(outcome + (f": {err}" if err else note))
+    outcome, err = classify(Case(preset, tuple(ov.items())), True, {})
+    print(outcome + (f": {err}" if err else ""))
     return 1 if outcome == FAILED else 0
 
 

@@ -1,5 +1,5 @@
 """The scenario fuzzer (tests/fuzz.py) under pytest: a few hundred derandomized cases, the
-checker's own teeth, what the strategies reach, and the bugs it found, kept as strict xfails."""
+checker's own teeth, what the strategies reach, and the bugs it found, kept as regression tests."""
 import math
 
 import numpy as np
@@ -94,15 +94,14 @@ def test_the_checker_catches_a_corrupted_state(build, corrupt, message):
         fuzz.check_state(cfg, st, start, "corrupted", None)
 
 
-def test_the_checker_tolerates_only_a_rounding_deep_overlap_unless_strict():
+def test_the_checker_fails_an_overlap_of_one_ulp():
     cfg, st = _ring()
     start = fuzz.Start(cfg, st)
     lead, follow = st.order[0, 0, 0], st.order[0, 0, 1]
     bumper = st.x[0, lead] - cfg.vehicle.length
     st.x[0, follow] = np.nextafter(bumper, np.inf)  # one ulp into the leader
-    assert fuzz.check_state(cfg, st, start, "rounding", None).rounding == 1
     with pytest.raises(fuzz.InvariantError, match="overlaps"):
-        fuzz.check_state(cfg, st, start, "strict", None, tol=0.0)
+        fuzz.check_state(cfg, st, start, "one ulp", None)
     st.x[0, follow] = bumper + 1e-6
     with pytest.raises(fuzz.InvariantError, match="overlaps"):
         fuzz.check_state(cfg, st, start, "deeper", None)
@@ -199,26 +198,24 @@ def test_the_command_line_prints_the_counts(capsys):
     assert "refusals" in out and "failures" in out and "wall_s" in out
 
 
-# ---- bugs the fuzzer found: replays that must keep failing until the kernel is fixed ---------------
+# ---- bugs the fuzzer found, fixed, kept as replays --------------------------------------------------
 
 # The safety bound (microsim/kernels/integrate.py::safe_step), when the largest admissible speed
 # is the one that ends the step exactly at the leader's bumper, v_s = 2G/dt - v, moves the
 # follower by (v + v_s)*dt/2, which rounds past G: here the vehicle inserted at x = 0 at 10 m/s
 # behind a slow leader is bounded in its first step and ends 4.4e-16 m inside its leader (step 8).
 # docs/model.md section 2 promises g' >= 0, and tests/test_invariants.py asserts gaps >= 0 exactly.
-# No collision was counted in any fuzz run: the leader of such a step is moving, so the overlap is
-# gone the next step, but a leader that stops within it would turn the ulp into a COLLISION.
+# Fixed: a bounded step's position is clamped to the leader's bumper (which changes nothing else).
 ROUNDING_OVERLAP = fuzz.Case("highway-1lane", (
     ("sim.dt", 0.6), ("obs.every", 0.6), ("sim.warmup", 0.0), ("sim.horizon", 5.0), ("idm.noise", 0.0),
     ("inflow.rate", 5000.0), ("inflow.depart_speed", 10.0), ("idm.b", 5.0), ("vehicle.emergency_decel", 5.0),
     ("idm.v0", 16.1), ("idm.T", 0.5)))
 
 
-@pytest.mark.xfail(strict=True, raises=fuzz.InvariantError,
-                   reason="KNOWN BUG: safe_step's x + (v + v_s)*dt/2 with v_s = 2G/dt - v rounds 1 ulp past "
-                          "the leader's bumper (gap -4.4e-16 m at step 8)")
 def test_the_safety_bound_never_ends_a_step_inside_the_leader():
-    fuzz.run_case(ROUNDING_OVERLAP, every_step=True, strict=True)
+    coverage = {}
+    assert fuzz.run_case(ROUNDING_OVERLAP, every_step=True, coverage=coverage) == fuzz.PASSED
+    assert coverage["safety bound"] == 1  # the replay still reaches the bound
 
 
 # found by the fuzzer: make_state places ring vehicle k at (n - 1 - k) * spacing, and a spacing one
@@ -230,14 +227,7 @@ RING_PLACED_OVERLAPPING = fuzz.Case("ring", (
 
 
 def test_a_ring_too_tight_to_place_without_overlap_is_refused():
-    assert fuzz.classify(RING_PLACED_OVERLAPPING, every_step=True, strict=True) == (fuzz.REFUSED, "")
+    assert fuzz.classify(RING_PLACED_OVERLAPPING, every_step=True) == (fuzz.REFUSED, "")
     roomy = fuzz.Case("ring", (("ring.vehicles", 25), ("ring.length", 125.0 + 2e-6 * 25), ("sim.warmup", 0.0),
                                ("sim.horizon", 2.0), ("idm.noise", 0.0)))
-    assert fuzz.classify(roomy, every_step=True, strict=True) == (fuzz.PASSED, "")
-
-
-def test_the_rounding_overlap_is_within_the_checkers_tolerance():
-    """The same replay passes the default checker: the overlap is an ulp, far below ROUNDING_OVERLAP_M."""
-    coverage = {}
-    assert fuzz.run_case(ROUNDING_OVERLAP, every_step=True, coverage=coverage) == fuzz.PASSED
-    assert coverage["rounding overlaps"] == 1
+    assert fuzz.classify(roomy, every_step=True) == (fuzz.PASSED, "")

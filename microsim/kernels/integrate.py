@@ -51,12 +51,15 @@ def safe_step(x, v, acc, dt, has_leader, x_lead_new, v_lead_new, length, b_emerg
     disc = bd * bd + 4.0 * (v_lead_new * v_lead_new + 2.0 * b_emerg * G - bd * v)
     v_s = 0.5 * (-bd + math.sqrt(disc)) if disc > 0.0 else 0.0
     v_s = min(v_s, 2.0 * G / dt - v, v_new)
+    # the bounded positions below are at most the leader's bumper in exact arithmetic; the min keeps
+    # them there after rounding, which could otherwise end a step an ulp inside it (g' < 0)
+    bumper = x_lead_new - length
     if v_s > 0.0:
-        return x + 0.5 * (v + v_s) * dt, v_s, 1
+        return min(x + 0.5 * (v + v_s) * dt, bumper), v_s, 1
     if G >= 0.5 * v * dt:
-        return x + 0.5 * v * dt, 0.0, 1
+        return min(x + 0.5 * v * dt, bumper), 0.0, 1
     # stopping at deceleration v/dt overruns: stop at the leader's bumper, which takes v^2/(2G)
     if G >= 0.0:
         # a relative tolerance keeps a stop at exactly bE from being classified by rounding
-        return x + G, 0.0, 1 if v * v <= 2.0 * b_emerg * G + HARD_STOP_RTOL * v * v else 2
+        return min(x + G, bumper), 0.0, 1 if v * v <= 2.0 * b_emerg * G + HARD_STOP_RTOL * v * v else 2
     return x, 0.0, 3
