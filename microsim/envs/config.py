@@ -1,0 +1,88 @@
+"""The environments' own settings, `env.*` keys beside the scenario's (`env.max_avs=64`,
+`env.reward.energy=-10`), frozen and validated like every config of the project."""
+from dataclasses import dataclass, field
+
+from controllers.validation import ConfigError, check_range
+from microsim import scenarios
+from microsim.config import apply_overrides
+
+PREFIX = "env."  # the dotted keys of an EnvConfig start with it; every other key is the scenario's
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Reward = the sum of weight x component over these components (microsim.envs.rewards, where
+    each is defined); a weight's unit is the inverse of its component's."""
+    energy: float = -10.0          # per g/m of fuel per distance in the control range [m/g]
+    accel: float = -1.0            # per m/s^2 of mean |acceleration| in the control range [s^2/m]
+    speed: float = 0.0             # per m/s of mean speed in the control range [s/m]
+    throughput: float = 0.0        # per veh/s leaving the road (rings: passing a point) [s/veh]
+
+    def __post_init__(self):
+        for name in ("energy", "accel", "speed", "throughput"):
+            check_range(name, getattr(self, name), -1e6, 1e6)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    # AV slots per scenario in the vector env's observation; 0 = a bound from the scenario
+    # (microsim.envs.episodes.default_max_avs). More controlled AVs than slots is a ConfigError.
+    max_avs: int = 0               # [-]
+    action_every: float = 0.0      # simulated time an action is held; 0 = one step of sim.dt [s]
+    reward: RewardWeights = field(default_factory=RewardWeights)
+
+    def __post_init__(self):
+        check_range("max_avs", self.max_avs, 0, 100_000)
+        check_range("action_every", self.action_every, 0.0, 1e5)
+
+
+@dataclass(frozen=True)
+class _Keys:
+    """The root the dotted `env.*` keys are read from, so errors name the key as the user wrote it."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+
+
+def split_overrides(overrides):
+    """({scenario key: value}, {env.* key: value}) from one dict of dotted overrides."""
+    scenario, env = {}, {}
+    for k, v in dict(overrides or {}).items():
+        (env if k.startswith(PREFIX) else scenario)[k] = v
+    return scenario, env
+
+
+def env_config(overrides, base=None):
+    """`base` (default EnvConfig()) with `env.*` overrides applied; unknown keys, reward components
+    and bad values are ConfigErrors naming the key (`env.reward.fuel` is not a component)."""
+    return apply_overrides(_Keys(base or EnvConfig()), dict(overrides)).env
+
+
+def action_steps(cfg, scenario):
+    """Simulation steps one action is held, from env.action_every and the scenario's time grid."""
+    dt, every = scenario.sim.dt, cfg.action_every
+    if every == 0.0:
+        return 1
+    k = every / dt
+    if abs(k - round(k)) > 1e-9 or round(k) < 1:
+        raise ConfigError(f"env.action_every={every:g} must be a whole number (at least 1) of sim.dt={dt:g} s steps",
+                          "env.action_every")
+    k = int(round(k))
+    if scenario.sim.horizon_steps % k:
+        raise ConfigError(f"env.action_every={every:g} must divide sim.horizon={scenario.sim.horizon:g} into whole "
+                          f"env steps (the horizon is {scenario.sim.horizon_steps} steps of {dt:g} s)",
+                          "env.action_every")
+    return k
+
+
+def resolve(scenario, num_envs, overrides=None, configs=None, base=None):
+    """(scenario configs, EnvConfig) of an environment: `num_envs` copies of the preset `scenario`,
+    or the given `configs`, with the dotted `overrides` (scenario keys and env.* keys) applied."""
+    scenario_ov, env_ov = split_overrides(overrides)
+    cfg = env_config(env_ov, base)
+    if configs is None:
+        check_range("num_envs", num_envs, 1, 100_000)
+        configs = [scenarios.get(scenario, scenario_ov)] * int(num_envs)
+    else:
+        configs = [apply_overrides(c, scenario_ov) for c in configs]
+        if not configs:
+            raise ConfigError("configs=[] holds no scenario; allowed: at least one", "configs")
+    return configs, cfg

@@ -1,0 +1,97 @@
+"""Reward components of one env step, from the differences of the online accumulators
+(microsim.accumulators) between its start and its end, so they measure exactly what the
+metrics measure, over the vehicles inside the control range (a ring is one all round):
+
+    energy      fuel (set-up energy.setup) / distance                         [g/m]
+    accel       mean |commanded acceleration| (noise-free, after the bounds)  [m/s^2]
+    speed       mean speed                                                    [m/s]
+    throughput  vehicles leaving the road per second; on a ring, the rate at
+                which vehicles pass a point (distance / circumference / time) [veh/s]
+
+The distance under `energy` counts as at least MIN_SPEED times the vehicle-time in range: a
+stopped vehicle burns fuel going nowhere, and the floor keeps the ratio finite. With no vehicle
+in range a component is 0. The reward is the sum of weight x component (EnvConfig.reward).
+"""
+from typing import NamedTuple
+
+import numpy as np
+
+from microsim import accumulators as ACC
+from microsim.energy import MODELS, SETUPS, fuel_rate
+from microsim.metrics import FUEL_COLUMNS
+
+MIN_SPEED = 1.0  # distance floor of the energy component, per second in range [m/s]
+
+
+class Component(NamedTuple):
+    name: str      # its weight's key: env.reward.<name>
+    info: str      # its key in the step's info, named with its unit
+    meaning: str
+
+
+COMPONENTS = (
+    Component("energy", "energy_g_per_m", "fuel per distance of the vehicles in the control range [g/m]"),
+    Component("accel", "accel_abs_m_per_s2", "mean |commanded acceleration| in the control range [m/s^2]"),
+    Component("speed", "speed_m_per_s", "mean speed in the control range [m/s]"),
+    Component("throughput", "throughput_veh_per_s", "vehicles leaving the road (rings: passing a point) [veh/s]"),
+)
+INFO_KEYS = tuple(c.info for c in COMPONENTS)
+
+
+def _ratio(num, den):
+    return np.divide(num, den, out=np.zeros_like(num), where=den > 0)
+
+
+def scenario_components(before, after, configs, seconds):
+    """{info key: (B,) float64} of each scenario over an env step of `seconds` [s], from its
+    accumulator rows before and after it (B, NACC)."""
+    d = after - before
+    n = d[:, ACC.VEH_STEPS]
+    dt = np.array([c.sim.dt for c in configs])
+    fuel = d[np.arange(len(configs)), [FUEL_COLUMNS[c.energy.setup] for c in configs]]
+    ring = np.array([c.is_ring for c in configs])
+    circumference = np.array([c.ring.length if c.is_ring else np.inf for c in configs])
+    passing = d[:, ACC.DIST] / circumference
+    return {
+        "energy_g_per_m": _ratio(fuel, np.maximum(d[:, ACC.DIST], MIN_SPEED * n * dt)),
+        "accel_abs_m_per_s2": _ratio(d[:, ACC.SUM_ABS_A], n),
+        "speed_m_per_s": _ratio(d[:, ACC.SUM_V], n),
+        "throughput_veh_per_s": np.where(ring, passing, d[:, ACC.EXITS]) / seconds,
+    }
+
+
+def weighted(components, weights):
+    """The reward: sum over components of weight x value (arrays of any shape)."""
+    return sum(getattr(weights, c.name) * components[c.info] for c in COMPONENTS)
+
+
+class AgentSums:
+    """One AV's own sums over the steps it spent in the control range during an env step, for
+    the per-agent rewards of the PettingZoo env: the same quantities the accumulators sum, with
+    the fuel of the AV model of the scenario's energy set-up."""
+
+    def __init__(self, setup, dt):
+        self.model, self.dt = MODELS[SETUPS[setup][1]], dt
+        self.reset(0)
+
+    def reset(self, n):
+        self.steps, self.dist, self.fuel = np.zeros(n), np.zeros(n), np.zeros(n)
+        self.abs_a, self.v = np.zeros(n), np.zeros(n)
+
+    def add(self, inside, v_before, x_before, v_after, x_after, a):
+        """One simulation step of the agents; `inside` (n,) marks those in range before it."""
+        w = inside.astype(np.float64)
+        self.steps += w
+        self.dist += w * (x_after - x_before)
+        self.fuel += w * fuel_rate(self.model, v_before, a) * self.dt
+        self.abs_a += w * np.abs(a)
+        self.v += w * v_before
+
+    def components(self, throughput):
+        """{info key: (n,)} per agent; throughput is the scenario's [veh/s], shared by its agents."""
+        return {
+            "energy_g_per_m": _ratio(self.fuel, np.maximum(self.dist, MIN_SPEED * self.steps * self.dt)),
+            "accel_abs_m_per_s2": _ratio(self.abs_a, self.steps),
+            "speed_m_per_s": _ratio(self.v, self.steps),
+            "throughput_veh_per_s": np.full(self.steps.shape, float(throughput)),
+        }
