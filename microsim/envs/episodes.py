@@ -76,7 +76,7 @@ class EpisodeBatch:
         N = self.state.x.shape[1]
         self.held = np.full((self.B, self.M), -1, np.int64)
         self.by_state_slot = np.full((self.B, N), -1, np.int64)
-        self.view = None
+        self.view, self.slots = None, None
         self.row_of = np.zeros((self.B, self.M), np.int64)
 
     # ---- episodes ---------------------------------------------------------------------------
@@ -103,8 +103,9 @@ class EpisodeBatch:
         obs = np.empty((self.B, self.M, self.D), np.float32)
         mask = np.empty((self.B, self.M), np.bool_)
         vid = np.empty((self.B, self.M), np.int64)
+        self.slots = np.empty((self.B, self.M), np.int64)  # each row's state slot, -1 = free
         arrange(self.held, self.by_state_slot, view.obs, view.vid, view.slot, view.n, self.high, obs, mask, vid,
-                self.row_of)
+                self.slots, self.row_of)
         self.view = view
         return obs, mask, vid
 
@@ -116,10 +117,17 @@ class EpisodeBatch:
         self.stepper.work.ext_a.fill(0.0)  # see start(): only the observed AVs hold an action
         external.act(self.stepper, self.view, in_view)
 
-    def advance(self):
-        """Run one env step (k simulation steps); the reward components of every row over it."""
+    def advance(self, watch=None):
+        """Run one env step (k simulation steps); the reward components of every row over it.
+        A `watch` (rewards.AgentSums) sees the state before and after each simulation step."""
         before = self.state.acc.copy()
-        self.stepper.step(self.k)
+        if watch is None:
+            self.stepper.step(self.k)
+        else:
+            for _ in range(self.k):
+                watch.before(self.state)
+                self.stepper.step(1)
+                watch.after(self.state)
         return scenario_components(before, self.state.acc, self.configs, self.seconds)
 
     def truncated(self):

@@ -66,26 +66,37 @@ def weighted(components, weights):
 
 
 class AgentSums:
-    """One AV's own sums over the steps it spent in the control range during an env step, for
-    the per-agent rewards of the PettingZoo env: the same quantities the accumulators sum, with
-    the fuel of the AV model of the scenario's energy set-up."""
+    """Each agent's own sums over the simulation steps of an env step that it starts inside the
+    control range (the PettingZoo env's per-agent rewards): the quantities the accumulators sum,
+    with the fuel of the AV model of the energy set-up, for scenario 0 of a state."""
 
-    def __init__(self, setup, dt):
-        self.model, self.dt = MODELS[SETUPS[setup][1]], dt
-        self.reset(0)
+    def __init__(self, cfg):
+        self.model, self.dt = MODELS[SETUPS[cfg.energy.setup][1]], cfg.sim.dt
+        self.ring = cfg.is_ring
+        self.lo, self.hi = cfg.control_range()
+        self.track(np.zeros(0, np.int64), np.zeros(0, np.int64))
 
-    def reset(self, n):
-        self.steps, self.dist, self.fuel = np.zeros(n), np.zeros(n), np.zeros(n)
-        self.abs_a, self.v = np.zeros(n), np.zeros(n)
+    def track(self, slots, vids):
+        """Start the sums of the agents in state slots `slots` with vehicle ids `vids`."""
+        self.slots, self.vids = slots, vids
+        n = len(slots)
+        self.steps, self.dist, self.fuel, self.abs_a, self.v = (np.zeros(n) for _ in range(5))
 
-    def add(self, inside, v_before, x_before, v_after, x_after, a):
-        """One simulation step of the agents; `inside` (n,) marks those in range before it."""
-        w = inside.astype(np.float64)
+    def before(self, st):
+        s = self.slots
+        x = st.x[0, s]
+        inside = self.ring | ((x >= self.lo) & (x < self.hi))
+        self.w = (st.active[0, s] & st.is_av[0, s] & (st.vid[0, s] == self.vids) & inside).astype(np.float64)
+        self.x0, self.v0 = x, st.v[0, s]
+
+    def after(self, st):
+        s, w = self.slots, self.w
+        a = st.a[0, s]
         self.steps += w
-        self.dist += w * (x_after - x_before)
-        self.fuel += w * fuel_rate(self.model, v_before, a) * self.dt
+        self.dist += w * (st.x[0, s] - self.x0)
+        self.fuel += w * fuel_rate(self.model, self.v0, a) * self.dt
         self.abs_a += w * np.abs(a)
-        self.v += w * v_before
+        self.v += w * self.v0
 
     def components(self, throughput):
         """{info key: (n,)} per agent; throughput is the scenario's [veh/s], shared by its agents."""

@@ -6,12 +6,13 @@ from microsim.jit_cache import kernel
 
 
 @kernel
-def arrange(held, by_state_slot, obs, vid, slot, n, high, obs_out, mask_out, vid_out, row_of):
+def arrange(held, by_state_slot, obs, vid, slot, n, high, obs_out, mask_out, vid_out, slot_out, row_of):
     """Place the AVs of a view (microsim.external.AVView fields obs, vid, slot, n; in view order)
     into their rows. held (B, M): the vehicle id in each row after the last call, -1 = free, updated;
     by_state_slot (B, N): the row last given to the vehicle in each state slot (checked against
-    held, since slots are reused). Writes obs_out (B, M, D) float32 clipped to [0, high], mask_out,
-    vid_out (-1 in free rows) and row_of (B, M): each view entry's row."""
+    held, since slots are reused). Writes obs_out (B, M, D) float32 clipped to [0, high] (only a
+    gap's rounding can leave it), mask_out, vid_out and slot_out (the state slot; -1 in free rows)
+    and row_of (B, M): each view entry's row."""
     B, M = held.shape
     seen = np.zeros(M, np.bool_)
     for b in range(B):
@@ -38,12 +39,14 @@ def arrange(held, by_state_slot, obs, vid, slot, n, high, obs_out, mask_out, vid
         for j in range(M):
             mask_out[b, j] = False
             vid_out[b, j] = -1
+            slot_out[b, j] = -1
             for d in range(obs_out.shape[2]):
                 obs_out[b, j, d] = 0.0
         for q in range(m):
             j = row_of[b, q]
             mask_out[b, j] = True
             vid_out[b, j] = vid[b, q]
+            slot_out[b, j] = slot[b, q]
             for d in range(obs_out.shape[2]):
                 obs_out[b, j, d] = min(max(obs[b, q, d], 0.0), high[d])
         for q in range(m, M):

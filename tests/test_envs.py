@@ -1,0 +1,205 @@
+"""microsim.envs against the real clients: gymnasium's checkers, SyncVectorEnv, PettingZoo's API and
+seed tests, Stable-Baselines3's PPO. Horizons and warm-ups are short so that episodes end and AVs
+enter and leave within a few hundred steps."""
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+
+from gymnasium.utils.env_checker import check_env, data_equivalence  # noqa: E402
+from gymnasium.vector import AutoresetMode, SyncVectorEnv  # noqa: E402
+
+from controllers.validation import ConfigError  # noqa: E402
+from microsim import scenarios  # noqa: E402
+from microsim.envs import MixedAutonomyEnv, MixedAutonomyVectorEnv, registration  # noqa: E402
+from microsim.envs.episodes import default_max_avs  # noqa: E402
+
+RING = {"sim.warmup": 60.0, "sim.horizon": 4.0, "env.action_every": 0.8}  # 5 env steps an episode
+HIGHWAY = {"sim.warmup": 240.0, "sim.horizon": 40.0, "av.penetration": 0.2}  # a full road, AVs in and out
+
+
+def _run(code):
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+
+
+def test_import_microsim_imports_no_rl_library():
+    loaded = _run("import sys, microsim, microsim.simulate, microsim.external, microsim.runs, microsim.cli\n"
+                  "print(*[m for m in ('gymnasium', 'pettingzoo', 'stable_baselines3') if m in sys.modules])")
+    assert loaded == []
+    loaded = _run("import sys, microsim.envs\n"
+                  "print(*[m for m in ('gymnasium', 'pettingzoo', 'stable_baselines3') if m in sys.modules])")
+    assert loaded == ["gymnasium"]  # PettingZoo and SB3 only when their env is asked for
+
+
+def test_check_env_on_the_single_view():
+    env = gym.make("ring-v0", overrides=RING, render_mode="rgb_array").unwrapped
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning of gymnasium's either
+        check_env(env)
+    env.close()
+
+
+def _ring_configs():
+    # penetration 0 leaves nothing to control: that sub-env terminates after every step
+    return [scenarios.get("ring", {"av.penetration": p, **{k: v for k, v in RING.items() if not k.startswith("env.")}})
+            for p in (0.05, 0.15, 0.0)]
+
+
+def _pair(mode, configs, env_overrides):
+    vec = MixedAutonomyVectorEnv(configs=configs, overrides=env_overrides, autoreset_mode=mode, render_mode="rgb_array")
+    sync = SyncVectorEnv([lambda c=c: MixedAutonomyEnv(config=c, overrides=env_overrides, render_mode="rgb_array")
+                          for c in configs], autoreset_mode=mode)
+    return vec, sync
+
+
+def _same(a, b, what):
+    assert data_equivalence(a, b, exact=True), f"{what} differ:\n{a}\n{b}"
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.SAME_STEP, AutoresetMode.DISABLED])
+def test_vector_env_steps_as_a_sync_vector_env_of_single_views(mode):
+    """The check of gymnasium.utils.env_match.check_environments_match written out for num_envs > 1
+    (it compares terminations with `==` in an `assert`, which needs one sub-env), bit for bit, with
+    the DISABLED mode's partial resets and the renders."""
+    env_ov = {"env.max_avs": 4, "env.action_every": 0.8}
+    vec, sync = _pair(mode, _ring_configs(), env_ov)
+    assert vec.metadata["autoreset_mode"] == vec.autoreset_mode == mode
+    assert vec.action_space == sync.action_space and vec.observation_space == sync.observation_space
+    assert vec.single_observation_space == sync.single_observation_space
+    for what, a, b in zip(("obs", "info"), vec.reset(seed=7), sync.reset(seed=7)):
+        _same(a, b, "reset " + what)
+    vec.action_space.seed(7)
+    ends = 0
+    for step in range(13):
+        action = vec.action_space.sample()
+        ra, rb = vec.step(action), sync.step(action)
+        for what, a, b in zip(("obs", "reward", "terminated", "truncated", "info"), ra, rb):
+            _same(a, b, f"step {step} {what}")
+        _same(vec.render(), sync.render(), f"step {step} render")
+        done = ra[2] | ra[3]
+        ends += int(done.sum())
+        if mode == AutoresetMode.DISABLED and done.any():
+            for what, a, b in zip(("obs", "info"), vec.reset(seed=step, options={"reset_mask": done.copy()}),
+                                  sync.reset(seed=step, options={"reset_mask": done.copy()})):
+                _same(a, b, f"partial reset {step} {what}")
+    assert ends >= 13 + 2 * 2, "the penetration-0 ring terminates every step, the others truncate twice"
+    vec.close()
+    vec.close()  # idempotent
+    sync.close()
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.SAME_STEP, AutoresetMode.DISABLED])
+def test_check_environments_match_on_one_sub_env(mode):
+    env_match = pytest.importorskip("gymnasium.utils.env_match")
+    vec, sync = _pair(mode, _ring_configs()[1:2], {"env.action_every": 0.8})
+    # renders are tuples of frames here, which its `np.all(a == b)` cannot compare; the test above does
+    env_match.check_environments_match(vec, sync, num_steps=12, seed=3, skip_render=True, info_comparison="equivalence")
+
+
+def test_make_vec_gives_the_native_batch_and_registration_is_idempotent():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert registration.register_all() == ["ring-v0", "i210-v0", "highway-1lane-v0"]
+    for i in ("ring-v0", "i210-v0", "highway-1lane-v0"):
+        assert gym.spec(i).vector_entry_point == registration.VECTOR
+    env = gym.make_vec("ring-v0", num_envs=4, vectorization_mode="vector_entry_point", overrides=RING)
+    assert isinstance(env, MixedAutonomyVectorEnv) and env.num_envs == 4
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (4, default_max_avs(scenarios.get("ring")), 18) and info["mask"].shape == obs.shape[:2]
+    assert env.autoreset_mode == AutoresetMode.SAME_STEP
+
+
+def test_seed_i_of_an_int_seed_is_seed_plus_i():
+    vec = MixedAutonomyVectorEnv("ring", num_envs=3, overrides={**RING, "av.penetration": 0.2})
+    single = MixedAutonomyEnv("ring", overrides={**RING, "av.penetration": 0.2})
+    obs, _ = vec.reset(seed=10)
+    for i in range(3):
+        _same(obs[i], single.reset(seed=10 + i)[0], f"sub-env {i}")
+    assert not np.array_equal(obs[0], obs[1]), "each episode places its AVs from its own stream"
+
+
+def test_episodes_truncate_at_the_horizon_and_rewards_are_their_components():
+    """Ring, one simulation step per env step: speed is the mean speed before the step, throughput
+    the distance travelled over the circumference and the step, reward the weighted sum."""
+    ov = {"sim.warmup": 60.0, "sim.horizon": 2.0, "av.penetration": 0.1, "env.reward.speed": 0.5,
+          "env.reward.throughput": 2.0}
+    env = MixedAutonomyEnv("ring", overrides=ov)
+    env.reset(seed=0)
+    w = env.env_config.reward
+    for step in range(5):
+        st = env.batch.state
+        v, x = st.v[0].copy(), st.x[0].copy()
+        _, reward, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, np.float32))
+        assert truncated == (step == 4) and not terminated
+        assert info["speed_m_per_s"] == pytest.approx(v.mean(), rel=1e-12)
+        assert info["throughput_veh_per_s"] == pytest.approx((st.x[0] - x).sum() / 260.0 / 0.4, rel=1e-9)
+        assert 0.0 < info["energy_g_per_m"] < 1.0 and 0.0 <= info["accel_abs_m_per_s2"] < 5.0
+        assert reward == pytest.approx(w.energy * info["energy_g_per_m"] + w.accel * info["accel_abs_m_per_s2"]
+                                       + 0.5 * info["speed_m_per_s"] + 2.0 * info["throughput_veh_per_s"])
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(env.action_space.shape, np.float32))
+
+
+def test_open_road_rows_keep_their_av_ids_never_reused_and_the_mask_matches():
+    env = MixedAutonomyVectorEnv("highway-1lane", num_envs=2, overrides={**HIGHWAY, "env.action_every": 0.8})
+    obs, info = env.reset(seed=1)
+    row_of, seen, left = {}, set(), set()
+    for _ in range(50):
+        for b in range(2):
+            m = info["mask"][b]
+            assert (obs[b][~m] == 0).all() and (info["vid"][b][~m] == -1).all() and (obs[b][m, 0] > 0).any()
+            for r in np.flatnonzero(m):
+                vid = (b, int(info["vid"][b, r]))
+                assert vid not in left, "an AV that left came back"
+                assert row_of.setdefault(vid, r) == r, "an AV changed rows while controlled"
+            now = {(b, int(v)) for v in info["vid"][b][m]}
+            left |= {k for k in row_of if k[0] == b and k not in now and k in seen}
+            seen |= now
+        obs, _, _, _, info = env.step(np.full(env.action_space.shape, 0.2, np.float32))
+    assert len(left) >= 3 and len(seen - left) >= 3, "AVs should both leave and stay"
+
+
+def test_termination_when_nothing_is_left_to_control():
+    """No inflow: the road empties and no AV can come; the episode terminates, SAME_STEP resets it."""
+    env = MixedAutonomyVectorEnv("highway-1lane", num_envs=1, overrides={"sim.warmup": 10.0, "sim.horizon": 40.0,
+                                                                          "inflow.rate": 0.0})
+    obs, info = env.reset(seed=0)
+    assert info["n_avs"][0] == 0
+    _, _, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, np.float32))
+    assert terminated[0] and not truncated[0] and info["_final_obs"][0] and info["final_obs"][0].shape == obs.shape[1:]
+
+
+def test_render_draws_a_time_space_strip():
+    env = MixedAutonomyEnv("ring", overrides={**RING, "av.penetration": 0.2}, render_mode="rgb_array")
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(env.action_space.sample())
+    frame = env.render()
+    assert frame.shape == (128, 256, 3) and frame.dtype == np.uint8
+    last = frame[:, -1]
+    assert (last == 0).all(axis=1).any(), "AVs are black"
+    assert 10 <= (last != 200).any(axis=1).sum() <= 22, "each of the 22 vehicles in a 2 m bin of the ring"
+    assert (frame[:, :-4] == 200).all(), "columns before the episode are empty road"
+
+
+@pytest.mark.parametrize("overrides, match", [
+    ({"env.foo": 1}, r"unknown key 'env.foo'"),
+    ({"env.reward.fuel": -1.0}, r"unknown key 'env.reward.fuel'; known keys under env.reward: accel, energy"),
+    ({"env.max_avs": -3}, r"env.max_avs=-3 is out of range"),
+    ({"env.action_every": 0.5}, r"env.action_every=0.5 must be a whole number"),
+    ({"env.action_every": 1.6, "sim.horizon": 2.0}, r"env.action_every=1.6 must divide sim.horizon=2"),
+    ({"idm.nope": 1}, r"unknown key 'idm.nope'"),
+])
+def test_bad_env_config_is_a_clear_error_naming_the_key(overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        MixedAutonomyVectorEnv("ring", overrides={**RING, **overrides})
+
+
+def test_max_avs_below_the_avs_present_is_a_clear_error():
+    env = MixedAutonomyVectorEnv("ring", overrides={**RING, "av.penetration": 0.5, "env.max_avs": 3})
+    with pytest.raises(ConfigError, match=r"^env.max_avs=3 is below the 11 controlled AVs"):
+        env.reset(seed=0)
