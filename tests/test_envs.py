@@ -203,3 +203,91 @@ def test_max_avs_below_the_avs_present_is_a_clear_error():
     env = MixedAutonomyVectorEnv("ring", overrides={**RING, "av.penetration": 0.5, "env.max_avs": 3})
     with pytest.raises(ConfigError, match=r"^env.max_avs=3 is below the 11 controlled AVs"):
         env.reset(seed=0)
+
+
+# ---- PettingZoo ---------------------------------------------------------------------------
+
+I210 = {"sim.warmup": 240.0, "sim.horizon": 32.0, "av.penetration": 0.1}  # 80 steps of 0.4 s; AVs in and out
+
+
+def _parallel(**kw):
+    from microsim.envs import parallel_env
+    return parallel_env("i210", overrides={**I210, **kw.pop("overrides", {})}, **kw)
+
+
+class _Tally:
+    """A ParallelEnv's agents as an API test runs it (entered after the reset, left before the end)."""
+
+    def __init__(self, env):
+        self.env, self.entered, self.left = env, set(), set()
+        self._reset, self._step = env.reset, env.step
+        env.reset, env.step = self.reset, self.step
+
+    def reset(self, *args, **kwargs):
+        obs, infos = self._reset(*args, **kwargs)
+        self.start = set(self.env.agents)
+        return obs, infos
+
+    def step(self, actions):
+        out = self._step(actions)
+        self.entered |= set(self.env.agents) - set(actions)
+        self.left |= {a for a, t in out[2].items() if t}
+        return out
+
+
+def test_pettingzoo_parallel_api_with_agents_entering_and_leaving():
+    from pettingzoo.test import parallel_api_test
+    env = _parallel()
+    tally = _Tally(env)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # the one warning the API test gives: possible_agents bounds the ids that *can* appear (see
+        # microsim/envs/parallel.py), so most of them never do in a given episode
+        warnings.filterwarnings("ignore", "No agents present but not all possible_agents are terminated")
+        parallel_api_test(env, num_cycles=200)
+    assert len(tally.entered) >= 3 and len(tally.left) >= 3, (len(tally.entered), len(tally.left))
+    assert tally.entered | tally.left | tally.start <= set(env.possible_agents)
+    assert env.observation_space("av_1") is env.observation_space(env.possible_agents[-1])
+
+
+def test_pettingzoo_parallel_seed_test():
+    from pettingzoo.test import parallel_seed_test
+    parallel_seed_test(_parallel, num_cycles=60)
+
+
+def test_pettingzoo_agents_earn_their_own_reward_and_leave_once():
+    env = _parallel(overrides={"env.action_every": 0.8})
+    obs, _ = env.reset(seed=4)
+    gone, rewards = set(), []
+    while env.agents:
+        actions = {a: np.array([-0.5 if i % 2 else 0.5], np.float32) for i, a in enumerate(env.agents)}
+        obs, rew, term, trunc, infos = env.step(actions)
+        assert not gone & set(rew), "a departed agent was reported again"
+        gone |= {a for a, t in term.items() if t}
+        for a in actions:
+            if not term[a]:
+                assert infos[a]["vid"] == int(a[3:]) and infos[a]["energy_g_per_m"] >= 0.0  # 0 when coasting
+                rewards.append(rew[a])
+        assert set(obs) == set(rew) == set(term) == set(trunc) == set(infos)
+    assert len(gone) >= 3 and np.isfinite(rewards).all() and np.std(rewards) > 0.0
+    assert all(trunc.values()) or not trunc  # the horizon ends it
+
+
+def test_possible_agents_bound_every_id_and_on_a_ring_are_its_vehicles():
+    from microsim.envs import parallel_env
+    ring = parallel_env("ring", overrides={**RING, "av.penetration": 0.2})
+    assert ring.possible_agents == [f"av_{i}" for i in range(22)]
+    obs, _ = ring.reset(seed=0)
+    assert 4 <= len(ring.agents) <= 5 and set(ring.agents) <= set(ring.possible_agents)
+
+    _, _, _, _, infos = ring.step({a: np.zeros(1, np.float32) for a in ring.agents})
+    for a in ring.agents:  # one simulation step: its own speed is the one it observed
+        assert infos[a]["speed_m_per_s"] == pytest.approx(10.0 * obs[a][0], rel=1e-6)
+
+
+def test_pettingzoo_runs_on_until_an_av_is_controlled():
+    """A 20 s warm-up leaves every vehicle in the entry zone: the reset runs on until an AV is in range."""
+    env = _parallel(overrides={"sim.warmup": 20.0, "sim.horizon": 60.0, "av.penetration": 0.2})
+    assert env.batch.warm.x[0, env.batch.warm.active[0]].max() < 600.0  # the entry zone's end
+    env.reset(seed=0)
+    assert env.agents and env.batch.elapsed_steps()[0] > 0

@@ -10,8 +10,9 @@ AVs enter the control range from upstream (placed at the end of warm-up or arriv
 inflow) and leave it at its downstream end: an agent appears in `agents` after the step it
 entered (with reward 0, it has not acted yet), and is reported once with terminated=True (and a
 zero observation: it is no longer observed) in the step it left, then never again. At sim.horizon
-every agent is truncated. If no agent is left while more can still come, the step runs on
-(without actions to take) until one enters or the horizon ends the episode.
+every agent is truncated. If no agent is left while more can still come, the step (or the reset, on a road
+whose AVs have not reached the control range yet) runs on without actions to take until one
+enters or the horizon ends the episode.
 
 possible_agents bounds every id an episode can show, from the end-of-warm-up state the episodes
 start from: on a ring, its vehicles (any may become an AV at placement); on an open road, the
@@ -117,7 +118,7 @@ class MixedAutonomyParallelEnv(ParallelEnv):
             self.rng, _ = seeding.np_random(seed)
         self.batch.start([0], [draw_stream_seed(self.rng)])
         self.vids = {}
-        obs = self._observed()
+        obs = self._run_until_agents(self._observed())
         if self.strip is not None:
             self.strip.clear([0])
             self.strip.push(self.batch.state, [0])
@@ -136,11 +137,7 @@ class MixedAutonomyParallelEnv(ParallelEnv):
         slots = self.batch.slots[0, list(acting.values())]
         self.sums.track(slots, np.array([self.vids[a] for a in acting], np.int64))
         scenario = self.batch.advance(self.sums)
-        obs = self._observed()
-        while not self.agents and not self._over():
-            self.batch.act(np.zeros((1, self.batch.M)))
-            self.batch.advance()
-            obs = self._observed()
+        obs = self._run_until_agents(self._observed())
         truncated = bool(self.batch.truncated()[0])
         own = self.sums.components(scenario["throughput_veh_per_s"][0])
         reward = weighted(own, self.env_config.reward)
@@ -154,13 +151,24 @@ class MixedAutonomyParallelEnv(ParallelEnv):
             terms[a], truncs[a] = left, truncated and not left
             infos[a] = {"vid": self.vids[a], **{k: float(v[q]) for k, v in own.items()}}
         for a in self.agents:
-            if a not in acting:  # entered during this step
-                rewards[a], terms[a], truncs[a], infos[a] = 0.0, False, truncated, {"vid": self.vids[a]}
+            if a not in acting:  # entered during this step: an agent from now on, unless the episode ends
+                if truncated:
+                    del obs[a]
+                else:
+                    rewards[a], terms[a], truncs[a], infos[a] = 0.0, False, False, {"vid": self.vids[a]}
         if truncated:
             self.agents = []
         if self.strip is not None:
             self.strip.push(self.batch.state, [0])
         return obs, rewards, terms, truncs, infos
+
+    def _run_until_agents(self, obs):
+        """Run on while no AV is controlled but one still can be, within the horizon."""
+        while not self.agents and not self._over():
+            self.batch.act(np.zeros((1, self.batch.M)))
+            self.batch.advance()
+            obs = self._observed()
+        return obs
 
     def _over(self):
         return bool(self.batch.truncated()[0] or self.batch.terminated()[0])
