@@ -291,3 +291,34 @@ def test_pettingzoo_runs_on_until_an_av_is_controlled():
     assert env.batch.warm.x[0, env.batch.warm.active[0]].max() < 600.0  # the entry zone's end
     env.reset(seed=0)
     assert env.agents and env.batch.elapsed_steps()[0] > 0
+
+
+# ---- Stable-Baselines3 --------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_sb3_ppo_runs_on_the_ring_through_the_adapter():
+    sb3 = pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from microsim.envs import to_sb3_vec_env
+
+    class Ends(BaseCallback):
+        """Every episode end PPO saw, with the final observation the adapter gave it."""
+        def _on_step(self):
+            for done, info in zip(self.locals["dones"], self.locals["infos"]):
+                if done:
+                    self.ends.append((info.get("terminal_observation"), info["TimeLimit.truncated"]))
+            return True
+
+    venv = to_sb3_vec_env(MixedAutonomyVectorEnv("ring", num_envs=4, overrides={**RING, "av.penetration": 0.1}))
+    venv.seed(0)
+    model = sb3.PPO("MlpPolicy", venv, n_steps=16, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    ends = Ends()
+    ends.ends = []
+    model.learn(total_timesteps=2 * 16 * 4, callback=ends)
+    rewards = model.rollout_buffer.rewards
+    assert rewards.shape == (16, 4) and np.isfinite(rewards).all() and (rewards != 0).all()
+    assert len(ends.ends) == 4 * (2 * 16 // 5), "every 5th step of each of the 4 envs ends its episode"
+    for final, truncated in ends.ends:
+        assert truncated and final.shape == venv.observation_space.shape and (final != 0).any()
+    venv.close()

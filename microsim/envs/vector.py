@@ -80,7 +80,7 @@ class MixedAutonomyVectorEnv(VectorEnv):
         self.ended[rows] = False
 
     def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
+        super().reset(seed=seed if isinstance(seed, (int, np.integer)) else None)  # the vector env's own np_random
         B = self.num_envs
         if seed is None:
             seeds = [None] * B
