@@ -94,3 +94,19 @@ def test_train_speed_quick(tmp_path):
     for g in d["groups"]:
         assert _positive(g["torch_s_per_group_step"]) and _positive(g["rollout_s_per_epoch"])
         assert g["pairs_trained_on"] > 0
+
+
+def test_env_speed_quick(tmp_path):
+    pytest.importorskip("gymnasium")
+    from benchmarks import env_speed
+    out = tmp_path / "bench"
+    d = env_speed.main(["--quick", "--out", str(out), "--threads", "1"])
+    assert (out / "env_speed.txt").read_text().strip()
+    assert json.loads((out / "env_speed.json").read_text())["benchmark"] == "env_speed"
+    _machine_ok(d["machine"])
+    assert {(r["scenario"], r["num_envs"]) for r in d["rows"]} == {
+        (s, n) for s in env_speed.QUICK["presets"] for n in env_speed.QUICK["num_envs"]}
+    for r in d["rows"]:
+        for k in ("env_steps_per_s", "env_vups", "raw_vups", "env_over_raw", "vehicles_mean"):
+            assert _positive(r[k]), (k, r)
+    assert isinstance(d["target_met"], bool)

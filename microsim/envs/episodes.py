@@ -16,7 +16,7 @@ from controllers.observations import SPEED_SCALE, input_dim
 from controllers.validation import ConfigError
 from microsim import external
 from microsim.envs.config import action_steps
-from microsim.envs.rewards import scenario_components
+from microsim.envs.rewards import ScenarioComponents
 from microsim.envs.slots import arrange, gather_actions
 from microsim.rng import make_states
 from microsim.simulate import Stepper, set_threads, warm_states
@@ -70,6 +70,7 @@ class EpisodeBatch:
                                       threads=threads)
         self.state = copy_state(self.warm)
         self.stepper = Stepper.of(configs, self.state)
+        self.components = ScenarioComponents(configs, self.seconds)
         # a row can run out of AVs for good only if no AV can enter it any more
         self.closed = np.array([c.av.penetration <= 0.0 or (not c.is_ring and c.inflow.rate <= 0.0) for c in configs])
         self.ctrl_end = np.array([c.control_range()[1] if not c.is_ring else np.inf for c in configs])
@@ -128,7 +129,7 @@ class EpisodeBatch:
                 watch.before(self.state)
                 self.stepper.step(1)
                 watch.after(self.state)
-        return scenario_components(before, self.state.acc, self.configs, self.seconds)
+        return self.components(before, self.state.acc)
 
     def truncated(self):
         return self.state.step - self.warmup_steps >= self.horizon_steps

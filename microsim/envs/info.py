@@ -25,9 +25,13 @@ def batched(values, present):
     out = {}
     if not present.any():
         return out
+    every = present.all()
     for k, v in values.items():
-        a = np.zeros_like(v)
-        a[present] = v[present]
+        if every:
+            a = v  # the step's own fresh array
+        else:
+            a = np.zeros_like(v)
+            a[present] = v[present]
         out[k], out["_" + k] = a, present.copy()
     return out
 

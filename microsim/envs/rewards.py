@@ -42,22 +42,28 @@ def _ratio(num, den):
     return np.divide(num, den, out=np.zeros_like(num), where=den > 0)
 
 
-def scenario_components(before, after, configs, seconds):
-    """{info key: (B,) float64} of each scenario over an env step of `seconds` [s], from its
-    accumulator rows before and after it (B, NACC)."""
-    d = after - before
-    n = d[:, ACC.VEH_STEPS]
-    dt = np.array([c.sim.dt for c in configs])
-    fuel = d[np.arange(len(configs)), [FUEL_COLUMNS[c.energy.setup] for c in configs]]
-    ring = np.array([c.is_ring for c in configs])
-    circumference = np.array([c.ring.length if c.is_ring else np.inf for c in configs])
-    passing = d[:, ACC.DIST] / circumference
-    return {
-        "energy_g_per_m": _ratio(fuel, np.maximum(d[:, ACC.DIST], MIN_SPEED * n * dt)),
-        "accel_abs_m_per_s2": _ratio(d[:, ACC.SUM_ABS_A], n),
-        "speed_m_per_s": _ratio(d[:, ACC.SUM_V], n),
-        "throughput_veh_per_s": np.where(ring, passing, d[:, ACC.EXITS]) / seconds,
-    }
+class ScenarioComponents:
+    """The components of every scenario of a batch over an env step of `seconds` [s]."""
+
+    def __init__(self, configs, seconds):
+        self.rows = np.arange(len(configs))
+        self.fuel = np.array([FUEL_COLUMNS[c.energy.setup] for c in configs])
+        self.dt = np.array([c.sim.dt for c in configs])                     # [s]
+        self.ring = np.array([c.is_ring for c in configs])
+        self.circumference = np.array([c.ring.length if c.is_ring else np.inf for c in configs])  # [m]
+        self.seconds = seconds
+
+    def __call__(self, before, after):
+        """{info key: (B,) float64} from the accumulator rows (B, NACC) before and after the step."""
+        d = after - before
+        n = d[:, ACC.VEH_STEPS]
+        leaving = np.where(self.ring, d[:, ACC.DIST] / self.circumference, d[:, ACC.EXITS])
+        return {
+            "energy_g_per_m": _ratio(d[self.rows, self.fuel], np.maximum(d[:, ACC.DIST], MIN_SPEED * n * self.dt)),
+            "accel_abs_m_per_s2": _ratio(d[:, ACC.SUM_ABS_A], n),
+            "speed_m_per_s": _ratio(d[:, ACC.SUM_V], n),
+            "throughput_veh_per_s": leaving / self.seconds,
+        }
 
 
 def weighted(components, weights):

@@ -1,0 +1,154 @@
+"""The RL environments' speed beside the raw kernel: MixedAutonomyVectorEnv on the same work as a Stepper.
+
+    python -m benchmarks.env_speed [--out DIR] [--quick] [--threads N ...] [--repeats N]
+
+For the ring and i210 presets at num_envs 1, 8 and 27 (copies of the preset, one end-of-warm-up
+state, each sub-env its own stream): the vector env is reset, stepped PILOT env steps untimed,
+then `steps` env steps with a fixed action (zero acceleration: the env alone, no policy) are
+timed, observations, rows, actions, rewards and infos included. The raw kernel steps a copy of
+the same state (controller external, the same zero actions) the same number of simulation steps
+in one Stepper call: no observation, no Python per step. Both report env steps per second and
+vehicle-updates per second (the increase of the VEH_UPDATES accumulator over the wall seconds),
+best of --repeats. The target: the vector env on i210 with 27 scenarios keeps at least half of
+the raw kernel's vehicle-updates per second. highway-env's highway-fast-v0 is timed beside them
+when highway-env is installed.
+
+Writes DIR/env_speed.json and env_speed.txt (default DIR: out/bench).
+"""
+import importlib.util
+import time
+
+import numpy as np
+
+from benchmarks.cli import parser
+from benchmarks.machine import machine_info, thread_counts
+from benchmarks.report import finish, fmt_rate, log
+from benchmarks.timing import best_of
+from microsim.accumulators import VEH_UPDATES
+from microsim.envs import MixedAutonomyVectorEnv
+from microsim.simulate import Stepper, set_threads
+from microsim.state import copy_state
+from microsim.table import render
+
+PILOT = 20          # untimed env steps before each timed run [-]
+TARGET = 0.5        # env vups / raw vups the i210 x 27 row must reach [-]
+FULL = dict(presets={"ring": {}, "i210": {}}, steps={"ring": 1000, "i210": 300}, num_envs=(1, 8, 27), repeats=3,
+            use_cache=True, highway_env_steps=200)
+QUICK = dict(presets={"ring": {"sim.warmup": 20.0, "sim.horizon": 40.0},
+                      "i210": {"sim.warmup": 60.0, "sim.horizon": 40.0}},
+             steps={"ring": 30, "i210": 30}, num_envs=(1, 8, 27), repeats=1, use_cache=False, highway_env_steps=5)
+
+
+def _updates(state):
+    return float(state.acc[:, VEH_UPDATES].sum())
+
+
+def time_env(env, steps, threads, action):
+    """(wall [s], vehicle-updates) of `steps` env steps after a reset and an untimed pilot."""
+    set_threads(threads, env.num_envs)
+    env.reset(seed=0)
+    for _ in range(PILOT):
+        env.step(action)
+    u0 = _updates(env.batch.state)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        env.step(action)
+    return time.perf_counter() - t0, _updates(env.batch.state) - u0
+
+
+def time_raw(env, sim_steps, threads):
+    """(wall [s], vehicle-updates) of the kernel alone from the env's start, `sim_steps` in one call."""
+    set_threads(threads, env.num_envs)
+    env.reset(seed=0)  # the same start, its AVs placed, zero actions held
+    raw = Stepper.of(env.batch.configs, copy_state(env.batch.state))
+    raw.step(PILOT * env.batch.k)
+    u0 = _updates(raw.state)
+    wall = raw.step(sim_steps)
+    return wall, _updates(raw.state) - u0
+
+
+def measure(preset, overrides, num_envs, threads, steps, repeats, use_cache):
+    env = MixedAutonomyVectorEnv(preset, num_envs, overrides, threads=threads, use_cache=use_cache)
+    action = np.zeros(env.action_space.shape, np.float32)
+    k = env.batch.k
+    (e_wall, e_upd), _ = best_of(repeats, lambda: time_env(env, steps, threads, action), wall=lambda r: r[0])
+    (r_wall, r_upd), _ = best_of(repeats, lambda: time_raw(env, steps * k, threads), wall=lambda r: r[0])
+    row = {"scenario": preset, "num_envs": num_envs, "threads": set_threads(threads, num_envs),
+           "max_avs": env.batch.M, "env_steps": steps, "sim_steps_per_env_step": k,
+           "vehicles_mean": e_upd / (steps * k * num_envs),
+           "env_wall_s": e_wall, "env_steps_per_s": steps / e_wall, "env_vups": e_upd / e_wall,
+           "raw_wall_s": r_wall, "raw_steps_per_s": steps / r_wall, "raw_vups": r_upd / r_wall}
+    row["env_over_raw"] = row["env_vups"] / row["raw_vups"]
+    env.close()
+    return row
+
+
+def highway_env_row(steps):
+    """highway-env's highway-fast-v0, one env, random actions: env steps/s and vehicle-updates/s
+    (vehicles on its road times its simulation steps per env step), or None if not installed."""
+    if importlib.util.find_spec("highway_env") is None:
+        return None
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers its ids)
+    env = gym.make("highway-fast-v0")
+    env.reset(seed=0)
+    base = env.unwrapped
+    per_step = base.config["simulation_frequency"] // base.config["policy_frequency"]
+    updates, t0 = 0, time.perf_counter()
+    for _ in range(steps):
+        updates += len(base.road.vehicles) * per_step
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if term or trunc:
+            env.reset()
+    wall = time.perf_counter() - t0
+    env.close()
+    return {"scenario": "highway-env highway-fast-v0", "num_envs": 1, "env_steps": steps, "env_wall_s": wall,
+            "env_steps_per_s": steps / wall, "env_vups": updates / wall}
+
+
+def table(rows, extra):
+    body = [[r["scenario"], r["num_envs"], r["threads"], f"{r['vehicles_mean'] * r['num_envs']:.0f}", r["env_steps"],
+             f"{r['env_steps_per_s']:.0f}", fmt_rate(r["env_vups"]), fmt_rate(r["raw_vups"]), f"{r['env_over_raw']:.2f}"]
+            for r in rows]
+    body += [[r["scenario"], 1, "-", "-", r["env_steps"], f"{r['env_steps_per_s']:.0f}", f"{r['env_vups'] / 1e6:.4f}",
+              "-", "-"] for r in extra]
+    return render(["scenario", "num_envs", "threads", "vehicles", "env steps", "env steps/s", "env Mvups",
+                   "raw Mvups", "env/raw"], body,
+                  title="MixedAutonomyVectorEnv against the raw kernel on the same work (zero actions), best of repeats")
+
+
+def main(argv=None):
+    ap = parser(__doc__.splitlines()[0], repeats_help="timed runs per measurement (default 3, quick 1)")
+    ap.set_defaults(threads=[2])
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    plan = QUICK if args.quick else FULL
+    repeats = args.repeats or plan["repeats"]
+    threads = thread_counts(args.threads)
+    data = {"benchmark": "env_speed", "quick": args.quick, "machine": machine_info(threads),
+            "units": {"env_vups": "vehicle-updates per second", "env_steps_per_s": "env steps per second",
+                      "wall_s": "s"},
+            "settings": {"repeats": repeats, "pilot_env_steps": PILOT, "threads": threads, "action": "zero",
+                         "presets": plan["presets"], "target_env_over_raw_i210_27": TARGET}}
+    rows = []
+    for preset, overrides in plan["presets"].items():
+        for n in plan["num_envs"]:
+            for t in threads:
+                r = measure(preset, overrides, n, t, plan["steps"][preset], repeats, plan["use_cache"])
+                rows.append(r)
+                log(f"{preset} x {n:<2} t={t}: {r['env_steps_per_s']:.0f} env steps/s, {fmt_rate(r['env_vups'])} "
+                    f"Mvups (raw {fmt_rate(r['raw_vups'])}, {r['env_over_raw']:.2f})")
+    hw = highway_env_row(plan["highway_env_steps"])
+    data["rows"], data["highway_env"] = rows, hw
+    target = [r for r in rows if r["scenario"] == "i210" and r["num_envs"] == 27]
+    data["target_met"] = bool(target) and all(r["env_over_raw"] >= TARGET for r in target)
+    notes = [f"target (i210 x 27 keeps >= {TARGET:.0%} of the raw kernel's vups): "
+             f"{'met' if data['target_met'] else 'NOT met'}",
+             "highway-env: " + ("timed above" if hw else "not installed, not timed")]
+    data["machine"] = machine_info(threads, load=data["machine"]["load_average_1_5_15min"])
+    finish(args.out, "env_speed", data, [table(rows, [hw] if hw else [])], t_start, notes=notes)
+    return data
+
+
+if __name__ == "__main__":
+    main()
