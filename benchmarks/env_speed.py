@@ -3,9 +3,10 @@
     python -m benchmarks.env_speed [--out DIR] [--quick] [--threads N ...] [--repeats N]
 
 For the ring and i210 presets at num_envs 1, 8 and 27 (copies of the preset, one end-of-warm-up
-state, each sub-env its own stream): the vector env is reset, stepped PILOT env steps untimed,
-then `steps` env steps with a fixed action (zero acceleration: the env alone, no policy) are
-timed, observations, rows, actions, rewards and infos included. The raw kernel steps a copy of
+state, each sub-env its own stream), with one simulation step per env step and with each action
+held 2 s (env.action_every): the vector env is reset, stepped PILOT env steps untimed, then the
+env steps that make `sim_steps` simulation steps, with a fixed action (zero acceleration: the env
+alone, no policy), are timed, observations, rows, actions, rewards and infos included. The raw kernel steps a copy of
 the same state (controller external, the same zero actions) the same number of simulation steps
 in one Stepper call: no observation, no Python per step. Both report env steps per second and
 vehicle-updates per second (the increase of the VEH_UPDATES accumulator over the wall seconds),
@@ -32,11 +33,13 @@ from microsim.table import render
 
 PILOT = 20          # untimed env steps before each timed run [-]
 TARGET = 0.5        # env vups / raw vups the i210 x 27 row must reach [-]
-FULL = dict(presets={"ring": {}, "i210": {}}, steps={"ring": 1000, "i210": 300}, num_envs=(1, 8, 27), repeats=3,
-            use_cache=True, highway_env_steps=200)
-QUICK = dict(presets={"ring": {"sim.warmup": 20.0, "sim.horizon": 40.0},
-                      "i210": {"sim.warmup": 60.0, "sim.horizon": 40.0}},
-             steps={"ring": 30, "i210": 30}, num_envs=(1, 8, 27), repeats=1, use_cache=False, highway_env_steps=5)
+ACTION_EVERY = (0.0, 2.0)  # env.action_every: one simulation step per env step, and an action held 2 s [s]
+# sim_steps: simulation steps timed per measurement (env steps = sim_steps / steps per env step)
+FULL = dict(presets={"ring": {}, "i210": {}}, sim_steps={"ring": 1000, "i210": 600}, num_envs=(1, 8, 27),
+            repeats=3, use_cache=True, highway_env_steps=200)
+QUICK = dict(presets={"ring": {"sim.warmup": 20.0, "sim.horizon": 60.0},
+                      "i210": {"sim.warmup": 60.0, "sim.horizon": 60.0}},
+             sim_steps={"ring": 30, "i210": 30}, num_envs=(1, 8, 27), repeats=1, use_cache=False, highway_env_steps=5)
 
 
 def _updates(state):
@@ -67,13 +70,16 @@ def time_raw(env, sim_steps, threads):
     return wall, _updates(raw.state) - u0
 
 
-def measure(preset, overrides, num_envs, threads, steps, repeats, use_cache):
+def measure(preset, overrides, num_envs, threads, sim_steps, repeats, use_cache):
     env = MixedAutonomyVectorEnv(preset, num_envs, overrides, threads=threads, use_cache=use_cache)
     action = np.zeros(env.action_space.shape, np.float32)
     k = env.batch.k
+    steps = max(1, sim_steps // k)
+    assert (PILOT + steps) * k <= env.batch.horizon_steps, "the timed steps stay within one episode"
     (e_wall, e_upd), _ = best_of(repeats, lambda: time_env(env, steps, threads, action), wall=lambda r: r[0])
     (r_wall, r_upd), _ = best_of(repeats, lambda: time_raw(env, steps * k, threads), wall=lambda r: r[0])
     row = {"scenario": preset, "num_envs": num_envs, "threads": set_threads(threads, num_envs),
+           "action_every_s": k * env.batch.configs[0].sim.dt,
            "max_avs": env.batch.M, "env_steps": steps, "sim_steps_per_env_step": k,
            "vehicles_mean": e_upd / (steps * k * num_envs),
            "env_wall_s": e_wall, "env_steps_per_s": steps / e_wall, "env_vups": e_upd / e_wall,
@@ -107,13 +113,13 @@ def highway_env_row(steps):
 
 
 def table(rows, extra):
-    body = [[r["scenario"], r["num_envs"], r["threads"], f"{r['vehicles_mean'] * r['num_envs']:.0f}", r["env_steps"],
-             f"{r['env_steps_per_s']:.0f}", fmt_rate(r["env_vups"]), fmt_rate(r["raw_vups"]), f"{r['env_over_raw']:.2f}"]
-            for r in rows]
-    body += [[r["scenario"], 1, "-", "-", r["env_steps"], f"{r['env_steps_per_s']:.0f}", f"{r['env_vups'] / 1e6:.4f}",
-              "-", "-"] for r in extra]
-    return render(["scenario", "num_envs", "threads", "vehicles", "env steps", "env steps/s", "env Mvups",
-                   "raw Mvups", "env/raw"], body,
+    body = [[r["scenario"], r["num_envs"], r["threads"], f"{r['action_every_s']:g}",
+             f"{r['vehicles_mean'] * r['num_envs']:.0f}", r["env_steps"], f"{r['env_steps_per_s']:.0f}",
+             fmt_rate(r["env_vups"]), fmt_rate(r["raw_vups"]), f"{r['env_over_raw']:.2f}"] for r in rows]
+    body += [[r["scenario"], 1, "-", "-", "-", r["env_steps"], f"{r['env_steps_per_s']:.0f}",
+              f"{r['env_vups'] / 1e6:.4f}", "-", "-"] for r in extra]
+    return render(["scenario", "num_envs", "threads", "action s", "vehicles", "env steps", "env steps/s",
+                   "env Mvups", "raw Mvups", "env/raw"], body,
                   title="MixedAutonomyVectorEnv against the raw kernel on the same work (zero actions), best of repeats")
 
 
@@ -129,20 +135,24 @@ def main(argv=None):
             "units": {"env_vups": "vehicle-updates per second", "env_steps_per_s": "env steps per second",
                       "wall_s": "s"},
             "settings": {"repeats": repeats, "pilot_env_steps": PILOT, "threads": threads, "action": "zero",
-                         "presets": plan["presets"], "target_env_over_raw_i210_27": TARGET}}
+                         "presets": plan["presets"], "action_every_s": ACTION_EVERY, "sim_steps": plan["sim_steps"],
+                         "target_env_over_raw_i210_27": TARGET}}
     rows = []
     for preset, overrides in plan["presets"].items():
-        for n in plan["num_envs"]:
-            for t in threads:
-                r = measure(preset, overrides, n, t, plan["steps"][preset], repeats, plan["use_cache"])
-                rows.append(r)
-                log(f"{preset} x {n:<2} t={t}: {r['env_steps_per_s']:.0f} env steps/s, {fmt_rate(r['env_vups'])} "
-                    f"Mvups (raw {fmt_rate(r['raw_vups'])}, {r['env_over_raw']:.2f})")
+        for every in ACTION_EVERY:
+            for n in plan["num_envs"]:
+                for t in threads:
+                    r = measure(preset, {**overrides, "env.action_every": every}, n, t, plan["sim_steps"][preset],
+                                repeats, plan["use_cache"])
+                    rows.append(r)
+                    log(f"{preset} x {n:<2} every {r['action_every_s']:g} s t={t}: {r['env_steps_per_s']:.0f} env "
+                        f"steps/s, {fmt_rate(r['env_vups'])} Mvups (raw {fmt_rate(r['raw_vups'])}, "
+                        f"{r['env_over_raw']:.2f})")
     hw = highway_env_row(plan["highway_env_steps"])
     data["rows"], data["highway_env"] = rows, hw
-    target = [r for r in rows if r["scenario"] == "i210" and r["num_envs"] == 27]
+    target = [r for r in rows if r["scenario"] == "i210" and r["num_envs"] == 27 and r["sim_steps_per_env_step"] == 1]
     data["target_met"] = bool(target) and all(r["env_over_raw"] >= TARGET for r in target)
-    notes = [f"target (i210 x 27 keeps >= {TARGET:.0%} of the raw kernel's vups): "
+    notes = [f"target (i210 x 27, one simulation step per env step, keeps >= {TARGET:.0%} of the raw kernel's vups): "
              f"{'met' if data['target_met'] else 'NOT met'}",
              "highway-env: " + ("timed above" if hw else "not installed, not timed")]
     data["machine"] = machine_info(threads, load=data["machine"]["load_average_1_5_15min"])

@@ -64,7 +64,6 @@ class EpisodeBatch:
         self.M = max_avs or env_cfg.max_avs or max(default_max_avs(c) for c in configs)
         self.D = input_dim(c0.obs.history)
         self.high = observation_high(c0.obs.history)
-        self.threads = threads
         set_threads(threads, self.B)
         self.warm, _, _ = warm_states(configs, use_cache=(not c0.is_ring) if use_cache is None else use_cache,
                                       threads=threads)
@@ -90,9 +89,6 @@ class EpisodeBatch:
         for f in self.state._fields:
             getattr(self.state, f)[rows] = getattr(self.warm, f)[rows]
         self.state.rng[rows] = make_states([int(s) for s in stream_seeds])
-        # an AV that enters the control range between two observations holds 0 until its first
-        # action, never a value its state slot kept from an earlier vehicle or episode
-        self.stepper.work.ext_a[rows] = 0.0
         self.held[rows] = -1
 
     def observe(self):
@@ -112,10 +108,15 @@ class EpisodeBatch:
 
     def act(self, actions):
         """Accelerations (B, M) [m/s^2] by row for the AVs of the last observation."""
-        actions = np.asarray(actions, np.float64).reshape(self.B, self.M)
+        actions = np.asarray(actions, np.float64)
+        if actions.shape != (self.B, self.M):
+            raise ValueError(f"actions have shape {actions.shape}; the env takes {(self.B, self.M)} "
+                             "(sub-environments, env.max_avs rows)")
         in_view = np.zeros((self.B, self.M))
         gather_actions(actions, self.row_of, self.view.n, in_view)
-        self.stepper.work.ext_a.fill(0.0)  # see start(): only the observed AVs hold an action
+        # an AV that enters the control range between two observations holds 0 until its first
+        # action, never a value its state slot kept from an earlier vehicle, step or episode
+        self.stepper.work.ext_a.fill(0.0)
         external.act(self.stepper, self.view, in_view)
 
     def advance(self, watch=None):
