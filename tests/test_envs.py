@@ -4,6 +4,7 @@ enter and leave within a few hundred steps."""
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,12 +19,14 @@ from microsim import scenarios  # noqa: E402
 from microsim.envs import MixedAutonomyEnv, MixedAutonomyVectorEnv, registration  # noqa: E402
 from microsim.envs.episodes import default_max_avs  # noqa: E402
 
+ROOT = Path(__file__).resolve().parent.parent
 RING = {"sim.warmup": 60.0, "sim.horizon": 4.0, "env.action_every": 0.8}  # 5 env steps an episode
 HIGHWAY = {"sim.warmup": 240.0, "sim.horizon": 40.0, "av.penetration": 0.2}  # a full road, AVs in and out
 
 
 def _run(code):
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                          cwd=ROOT).stdout.split()
 
 
 def test_import_microsim_imports_no_rl_library():
@@ -43,10 +46,19 @@ def test_check_env_on_the_single_view():
     env.close()
 
 
+def _scenario_keys(overrides):
+    return {k: v for k, v in overrides.items() if not k.startswith("env.")}
+
+
 def _ring_configs():
     # penetration 0 leaves nothing to control: that sub-env terminates after every step
-    return [scenarios.get("ring", {"av.penetration": p, **{k: v for k, v in RING.items() if not k.startswith("env.")}})
-            for p in (0.05, 0.15, 0.0)]
+    return [scenarios.get("ring", {"av.penetration": p, **_scenario_keys(RING)}) for p in (0.05, 0.15, 0.0)]
+
+
+def _highway_configs():
+    # two demands on one road: AVs enter and leave the rows, and one episode ends within the test
+    return [scenarios.get("highway-1lane", {**_scenario_keys(HIGHWAY), "sim.horizon": 20.0, "inflow.rate": q})
+            for q in (1800.0, 2300.0)]
 
 
 def _pair(mode, configs, env_overrides):
@@ -60,21 +72,23 @@ def _same(a, b, what):
     assert data_equivalence(a, b, exact=True), f"{what} differ:\n{a}\n{b}"
 
 
+@pytest.mark.parametrize("road", ["ring", "highway"])
 @pytest.mark.parametrize("mode", [AutoresetMode.SAME_STEP, AutoresetMode.DISABLED])
-def test_vector_env_steps_as_a_sync_vector_env_of_single_views(mode):
+def test_vector_env_steps_as_a_sync_vector_env_of_single_views(mode, road):
     """The check of gymnasium.utils.env_match.check_environments_match written out for num_envs > 1
     (it compares terminations with `==` in an `assert`, which needs one sub-env), bit for bit, with
     the DISABLED mode's partial resets and the renders."""
-    env_ov = {"env.max_avs": 4, "env.action_every": 0.8}
-    vec, sync = _pair(mode, _ring_configs(), env_ov)
+    configs, env_ov = ((_ring_configs(), {"env.max_avs": 4, "env.action_every": 0.8}) if road == "ring" else
+                       (_highway_configs(), {"env.max_avs": 40, "env.action_every": 0.8}))
+    vec, sync = _pair(mode, configs, env_ov)
     assert vec.metadata["autoreset_mode"] == vec.autoreset_mode == mode
     assert vec.action_space == sync.action_space and vec.observation_space == sync.observation_space
     assert vec.single_observation_space == sync.single_observation_space
     for what, a, b in zip(("obs", "info"), vec.reset(seed=7), sync.reset(seed=7)):
         _same(a, b, "reset " + what)
     vec.action_space.seed(7)
-    ends = 0
-    for step in range(13):
+    ends, steps = 0, 13 if road == "ring" else 30
+    for step in range(steps):
         action = vec.action_space.sample()
         ra, rb = vec.step(action), sync.step(action)
         for what, a, b in zip(("obs", "reward", "terminated", "truncated", "info"), ra, rb):
@@ -86,7 +100,8 @@ def test_vector_env_steps_as_a_sync_vector_env_of_single_views(mode):
             for what, a, b in zip(("obs", "info"), vec.reset(seed=step, options={"reset_mask": done.copy()}),
                                   sync.reset(seed=step, options={"reset_mask": done.copy()})):
                 _same(a, b, f"partial reset {step} {what}")
-    assert ends >= 13 + 2 * 2, "the penetration-0 ring terminates every step, the others truncate twice"
+    # rings: the penetration-0 ring terminates every step, the others truncate twice; highways: once each
+    assert ends == (13 + 2 * 2 if road == "ring" else 2)
     vec.close()
     vec.close()  # idempotent
     sync.close()
