@@ -8,7 +8,9 @@ held 2 s (env.action_every): the vector env is reset, stepped PILOT env steps un
 env steps that make `sim_steps` simulation steps, with a fixed action (zero acceleration: the env
 alone, no policy), are timed, observations, rows, actions, rewards and infos included. The raw kernel steps a copy of
 the same state (controller external, the same zero actions) the same number of simulation steps
-in one Stepper call: no observation, no Python per step. Both report env steps per second and
+in one Stepper call ("raw": no observation, no Python per step), and again in one call per env
+step ("raw/call": the env's call pattern without the env, which shows what stepping a batch a
+few steps at a time costs the kernel itself, cache refills and call included). Each reports
 vehicle-updates per second (the increase of the VEH_UPDATES accumulator over the wall seconds),
 best of --repeats. The target: the vector env on i210 with 27 scenarios keeps at least half of
 the raw kernel's vehicle-updates per second. highway-env's highway-fast-v0 is timed beside them
@@ -59,15 +61,22 @@ def time_env(env, steps, threads, action):
     return time.perf_counter() - t0, _updates(env.batch.state) - u0
 
 
-def time_raw(env, sim_steps, threads):
-    """(wall [s], vehicle-updates) of the kernel alone from the env's start, `sim_steps` in one call."""
+def time_raw(env, steps, threads, per_call):
+    """(wall [s], vehicle-updates) of the kernel alone from the env's start: `steps` env steps' worth
+    of simulation steps in one call, or (per_call) one call per env step as the env makes them."""
     set_threads(threads, env.num_envs)
     env.reset(seed=0)  # the same start, its AVs placed, zero actions held
     raw = Stepper.of(env.batch.configs, copy_state(env.batch.state))
-    raw.step(PILOT * env.batch.k)
+    k = env.batch.k
+    raw.step(PILOT * k)
     u0 = _updates(raw.state)
-    wall = raw.step(sim_steps)
-    return wall, _updates(raw.state) - u0
+    t0 = time.perf_counter()
+    if per_call:
+        for _ in range(steps):
+            raw.step(k)
+    else:
+        raw.step(steps * k)
+    return time.perf_counter() - t0, _updates(raw.state) - u0
 
 
 def measure(preset, overrides, num_envs, threads, sim_steps, repeats, use_cache):
@@ -77,14 +86,17 @@ def measure(preset, overrides, num_envs, threads, sim_steps, repeats, use_cache)
     steps = max(1, sim_steps // k)
     assert (PILOT + steps) * k <= env.batch.horizon_steps, "the timed steps stay within one episode"
     (e_wall, e_upd), _ = best_of(repeats, lambda: time_env(env, steps, threads, action), wall=lambda r: r[0])
-    (r_wall, r_upd), _ = best_of(repeats, lambda: time_raw(env, steps * k, threads), wall=lambda r: r[0])
+    (r_wall, r_upd), _ = best_of(repeats, lambda: time_raw(env, steps, threads, False), wall=lambda r: r[0])
+    (c_wall, c_upd), _ = best_of(repeats, lambda: time_raw(env, steps, threads, True), wall=lambda r: r[0])
     row = {"scenario": preset, "num_envs": num_envs, "threads": set_threads(threads, num_envs),
            "action_every_s": k * env.batch.configs[0].sim.dt,
            "max_avs": env.batch.M, "env_steps": steps, "sim_steps_per_env_step": k,
            "vehicles_mean": e_upd / (steps * k * num_envs),
            "env_wall_s": e_wall, "env_steps_per_s": steps / e_wall, "env_vups": e_upd / e_wall,
-           "raw_wall_s": r_wall, "raw_steps_per_s": steps / r_wall, "raw_vups": r_upd / r_wall}
+           "raw_wall_s": r_wall, "raw_steps_per_s": steps / r_wall, "raw_vups": r_upd / r_wall,
+           "raw_per_call_wall_s": c_wall, "raw_per_call_vups": c_upd / c_wall}
     row["env_over_raw"] = row["env_vups"] / row["raw_vups"]
+    row["env_over_raw_per_call"] = row["env_vups"] / row["raw_per_call_vups"]
     env.close()
     return row
 
@@ -115,11 +127,12 @@ def highway_env_row(steps):
 def table(rows, extra):
     body = [[r["scenario"], r["num_envs"], r["threads"], f"{r['action_every_s']:g}",
              f"{r['vehicles_mean'] * r['num_envs']:.0f}", r["env_steps"], f"{r['env_steps_per_s']:.0f}",
-             fmt_rate(r["env_vups"]), fmt_rate(r["raw_vups"]), f"{r['env_over_raw']:.2f}"] for r in rows]
+             fmt_rate(r["env_vups"]), fmt_rate(r["raw_vups"]), fmt_rate(r["raw_per_call_vups"]),
+             f"{r['env_over_raw']:.2f}", f"{r['env_over_raw_per_call']:.2f}"] for r in rows]
     body += [[r["scenario"], 1, "-", "-", "-", r["env_steps"], f"{r['env_steps_per_s']:.0f}",
-              f"{r['env_vups'] / 1e6:.4f}", "-", "-"] for r in extra]
+              f"{r['env_vups'] / 1e6:.4f}", "-", "-", "-", "-"] for r in extra]
     return render(["scenario", "num_envs", "threads", "action s", "vehicles", "env steps", "env steps/s",
-                   "env Mvups", "raw Mvups", "env/raw"], body,
+                   "env Mvups", "raw Mvups", "raw/call Mvups", "env/raw", "env/raw/call"], body,
                   title="MixedAutonomyVectorEnv against the raw kernel on the same work (zero actions), best of repeats")
 
 

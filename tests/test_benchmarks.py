@@ -107,6 +107,6 @@ def test_env_speed_quick(tmp_path):
     assert {(r["scenario"], r["num_envs"]) for r in d["rows"]} == {
         (s, n) for s in env_speed.QUICK["presets"] for n in env_speed.QUICK["num_envs"]}
     for r in d["rows"]:
-        for k in ("env_steps_per_s", "env_vups", "raw_vups", "env_over_raw", "vehicles_mean"):
+        for k in ("env_steps_per_s", "env_vups", "raw_vups", "raw_per_call_vups", "env_over_raw", "vehicles_mean"):
             assert _positive(r[k]), (k, r)
     assert isinstance(d["target_met"], bool)
