@@ -26,7 +26,6 @@ import numpy as np
 from benchmarks.cli import parser
 from benchmarks.machine import machine_info, thread_counts
 from benchmarks.report import finish, fmt_rate, log
-from benchmarks.timing import best_of
 from microsim.accumulators import VEH_UPDATES
 from microsim.envs import MixedAutonomyVectorEnv
 from microsim.simulate import Stepper, set_threads
@@ -38,7 +37,7 @@ TARGET = 0.5        # env vups / raw vups the i210 x 27 row must reach [-]
 ACTION_EVERY = (0.0, 2.0)  # env.action_every: one simulation step per env step, and an action held 2 s [s]
 # sim_steps: simulation steps timed per measurement (env steps = sim_steps / steps per env step)
 FULL = dict(presets={"ring": {}, "i210": {}}, sim_steps={"ring": 1000, "i210": 600}, num_envs=(1, 8, 27),
-            repeats=3, use_cache=True, highway_env_steps=200)
+            repeats=5, use_cache=True, highway_env_steps=200)
 QUICK = dict(presets={"ring": {"sim.warmup": 20.0, "sim.horizon": 60.0},
                       "i210": {"sim.warmup": 60.0, "sim.horizon": 60.0}},
              sim_steps={"ring": 30, "i210": 30}, num_envs=(1, 8, 27), repeats=1, use_cache=False, highway_env_steps=5)
@@ -85,9 +84,11 @@ def measure(preset, overrides, num_envs, threads, sim_steps, repeats, use_cache)
     k = env.batch.k
     steps = max(1, sim_steps // k)
     assert (PILOT + steps) * k <= env.batch.horizon_steps, "the timed steps stay within one episode"
-    (e_wall, e_upd), _ = best_of(repeats, lambda: time_env(env, steps, threads, action), wall=lambda r: r[0])
-    (r_wall, r_upd), _ = best_of(repeats, lambda: time_raw(env, steps, threads, False), wall=lambda r: r[0])
-    (c_wall, c_upd), _ = best_of(repeats, lambda: time_raw(env, steps, threads, True), wall=lambda r: r[0])
+    # the three interleaved, so that a burst of load on the shared machine falls on all of them
+    runs = [(time_env(env, steps, threads, action), time_raw(env, steps, threads, False),
+             time_raw(env, steps, threads, True)) for _ in range(max(1, repeats))]
+    (e_wall, e_upd), (r_wall, r_upd), (c_wall, c_upd) = (min((r[j] for r in runs), key=lambda w: w[0])
+                                                          for j in range(3))
     row = {"scenario": preset, "num_envs": num_envs, "threads": set_threads(threads, num_envs),
            "action_every_s": k * env.batch.configs[0].sim.dt,
            "max_avs": env.batch.M, "env_steps": steps, "sim_steps_per_env_step": k,
@@ -137,7 +138,7 @@ def table(rows, extra):
 
 
 def main(argv=None):
-    ap = parser(__doc__.splitlines()[0], repeats_help="timed runs per measurement (default 3, quick 1)")
+    ap = parser(__doc__.splitlines()[0], repeats_help="timed runs per measurement (default 5, quick 1)")
     ap.set_defaults(threads=[2])
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
@@ -154,7 +155,7 @@ def main(argv=None):
     for preset, overrides in plan["presets"].items():
         for every in ACTION_EVERY:
             for n in plan["num_envs"]:
-                for t in threads:
+                for t in sorted({min(t, n) for t in threads}):  # threads beyond the batch would idle
                     r = measure(preset, {**overrides, "env.action_every": every}, n, t, plan["sim_steps"][preset],
                                 repeats, plan["use_cache"])
                     rows.append(r)
