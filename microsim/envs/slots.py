@@ -37,11 +37,12 @@ def arrange(held, by_state_slot, obs, vid, slot, n, high, obs_out, mask_out, vid
                 by_state_slot[b, slot[b, q]] = free
                 row_of[b, q] = free
         for j in range(M):
-            mask_out[b, j] = False
-            vid_out[b, j] = -1
-            slot_out[b, j] = -1
-            for d in range(obs_out.shape[2]):
-                obs_out[b, j, d] = 0.0
+            if held[b, j] < 0:  # a free row; the held ones are written below, each row once
+                mask_out[b, j] = False
+                vid_out[b, j] = -1
+                slot_out[b, j] = -1
+                for d in range(obs_out.shape[2]):
+                    obs_out[b, j, d] = 0.0
         for q in range(m):
             j = row_of[b, q]
             mask_out[b, j] = True
