@@ -45,7 +45,7 @@ def default_max_avs(cfg):
 
 def observation_high(history):
     """Upper bounds of the policy input (controllers.observations): two speeds / SPEED_SCALE and the
-    capped gap / GAP_CAP, for the current sample and each of the history."""
+    capped gap / GAP_CAP (at most 1), for the current sample and each of the history."""
     one = np.array([MAX_SPEED / SPEED_SCALE, MAX_SPEED / SPEED_SCALE, 1.0])
     return np.tile(one, history + 1)
 

@@ -6,8 +6,8 @@ import numpy as np
 HEIGHT = 128        # position bins of a frame [-]
 WIDTH = 256         # env steps a frame shows [-]
 SPEED_CMAP = "RdYlGn"  # as microsim.plots.SPEED_CMAP; named here so rendering never selects a plot backend
-EMPTY_RGB = (200, 200, 200)
-AV_RGB = (0, 0, 0)
+EMPTY_RGB = (200, 200, 200)  # a bin without vehicles, grey [0-255]
+AV_RGB = (0, 0, 0)           # a bin holding an AV, black [0-255]
 
 
 def _palette():
