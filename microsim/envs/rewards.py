@@ -35,7 +35,6 @@ COMPONENTS = (
     Component("speed", "speed_m_per_s", "mean speed in the control range [m/s]"),
     Component("throughput", "throughput_veh_per_s", "vehicles leaving the road (rings: passing a point) [veh/s]"),
 )
-INFO_KEYS = tuple(c.info for c in COMPONENTS)
 
 
 def _ratio(num, den):
