@@ -20,6 +20,7 @@ import numba
 from controllers.kernel import KERNEL_OPTIONS
 
 _PACKAGES = ("controllers", "microsim")  # everything a kernel can depend on (imitation sits above)
+_ABOVE = ("microsim/envs",)  # inside microsim, but above every kernel: editing it recompiles nothing
 
 
 @functools.lru_cache(maxsize=1)
@@ -28,6 +29,8 @@ def source_hash():
     h = hashlib.sha256()
     for pkg in _PACKAGES:
         for f in sorted((root / pkg).rglob("*.py")):
+            if f.relative_to(root).as_posix().startswith(_ABOVE):
+                continue
             h.update(str(f.relative_to(root)).encode())
             h.update(f.read_bytes())
     return h.hexdigest()[:16]

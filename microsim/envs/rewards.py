@@ -1,0 +1,113 @@
+"""Reward components of one env step, from the differences of the online accumulators
+(microsim.accumulators) between its start and its end, so they measure exactly what the
+metrics measure, over the vehicles inside the control range (a ring is one all round):
+
+    energy      fuel (set-up energy.setup) / distance                         [g/m]
+    accel       mean |commanded acceleration| (noise-free, after the bounds)  [m/s^2]
+    speed       mean speed                                                    [m/s]
+    throughput  vehicles leaving the road per second; on a ring, the rate at
+                which vehicles pass a point (distance / circumference / time) [veh/s]
+
+The distance under `energy` counts as at least MIN_SPEED times the vehicle-time in range: a
+stopped vehicle burns fuel going nowhere, and the floor keeps the ratio finite. With no vehicle
+in range a component is 0. The reward is the sum of weight x component (EnvConfig.reward).
+"""
+from typing import NamedTuple
+
+import numpy as np
+
+from microsim import accumulators as ACC
+from microsim.energy import MODELS, SETUPS, fuel_rate
+from microsim.metrics import FUEL_COLUMNS
+
+MIN_SPEED = 1.0  # distance floor of the energy component, per second in range [m/s]
+
+
+class Component(NamedTuple):
+    name: str      # its weight's key: env.reward.<name>
+    info: str      # its key in the step's info, named with its unit
+    meaning: str
+
+
+COMPONENTS = (
+    Component("energy", "energy_g_per_m", "fuel per distance of the vehicles in the control range [g/m]"),
+    Component("accel", "accel_abs_m_per_s2", "mean |commanded acceleration| in the control range [m/s^2]"),
+    Component("speed", "speed_m_per_s", "mean speed in the control range [m/s]"),
+    Component("throughput", "throughput_veh_per_s", "vehicles leaving the road (rings: passing a point) [veh/s]"),
+)
+
+
+def _ratio(num, den):
+    return np.divide(num, den, out=np.zeros_like(num), where=den > 0)
+
+
+class ScenarioComponents:
+    """The components of every scenario of a batch over an env step of `seconds` [s]."""
+
+    def __init__(self, configs, seconds):
+        self.rows = np.arange(len(configs))
+        self.fuel = np.array([FUEL_COLUMNS[c.energy.setup] for c in configs])
+        self.dt = np.array([c.sim.dt for c in configs])                     # [s]
+        self.ring = np.array([c.is_ring for c in configs])
+        self.circumference = np.array([c.ring.length if c.is_ring else np.inf for c in configs])  # [m]
+        self.seconds = seconds
+
+    def __call__(self, before, after):
+        """{info key: (B,) float64} from the accumulator rows (B, NACC) before and after the step."""
+        d = after - before
+        n = d[:, ACC.VEH_STEPS]
+        leaving = np.where(self.ring, d[:, ACC.DIST] / self.circumference, d[:, ACC.EXITS])
+        return {
+            "energy_g_per_m": _ratio(d[self.rows, self.fuel], np.maximum(d[:, ACC.DIST], MIN_SPEED * n * self.dt)),
+            "accel_abs_m_per_s2": _ratio(d[:, ACC.SUM_ABS_A], n),
+            "speed_m_per_s": _ratio(d[:, ACC.SUM_V], n),
+            "throughput_veh_per_s": leaving / self.seconds,
+        }
+
+
+def weighted(components, weights):
+    """The reward: sum over components of weight x value (arrays of any shape)."""
+    return sum(getattr(weights, c.name) * components[c.info] for c in COMPONENTS)
+
+
+class AgentSums:
+    """Each agent's own sums over the simulation steps of an env step that it starts inside the
+    control range (the PettingZoo env's per-agent rewards): the quantities the accumulators sum,
+    with the fuel of the AV model of the energy set-up, for scenario 0 of a state."""
+
+    def __init__(self, cfg):
+        self.model, self.dt = MODELS[SETUPS[cfg.energy.setup][1]], cfg.sim.dt
+        self.ring = cfg.is_ring
+        self.lo, self.hi = cfg.control_range()
+        self.track(np.zeros(0, np.int64), np.zeros(0, np.int64))
+
+    def track(self, slots, vids):
+        """Start the sums of the agents in state slots `slots` with vehicle ids `vids`."""
+        self.slots, self.vids = slots, vids
+        n = len(slots)
+        self.steps, self.dist, self.fuel, self.abs_a, self.v = (np.zeros(n) for _ in range(5))
+
+    def before(self, st):
+        s = self.slots
+        x = st.x[0, s]
+        inside = self.ring | ((x >= self.lo) & (x < self.hi))
+        self.w = (st.active[0, s] & st.is_av[0, s] & (st.vid[0, s] == self.vids) & inside).astype(np.float64)
+        self.x0, self.v0 = x, st.v[0, s]
+
+    def after(self, st):
+        s, w = self.slots, self.w
+        a = st.a[0, s]
+        self.steps += w
+        self.dist += w * (st.x[0, s] - self.x0)
+        self.fuel += w * fuel_rate(self.model, self.v0, a) * self.dt
+        self.abs_a += w * np.abs(a)
+        self.v += w * self.v0
+
+    def components(self, throughput):
+        """{info key: (n,)} per agent; throughput is the scenario's [veh/s], shared by its agents."""
+        return {
+            "energy_g_per_m": _ratio(self.fuel, np.maximum(self.dist, MIN_SPEED * self.steps * self.dt)),
+            "accel_abs_m_per_s2": _ratio(self.abs_a, self.steps),
+            "speed_m_per_s": _ratio(self.v, self.steps),
+            "throughput_veh_per_s": np.full(self.steps.shape, float(throughput)),
+        }

@@ -1,0 +1,339 @@
+"""microsim.envs against the real clients: gymnasium's checkers, SyncVectorEnv, PettingZoo's API and
+seed tests, Stable-Baselines3's PPO. Horizons and warm-ups are short so that episodes end and AVs
+enter and leave within a few hundred steps."""
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+
+from gymnasium.utils.env_checker import check_env, data_equivalence  # noqa: E402
+from gymnasium.vector import AutoresetMode, SyncVectorEnv  # noqa: E402
+
+from controllers.validation import ConfigError  # noqa: E402
+from microsim import scenarios  # noqa: E402
+from microsim.envs import MixedAutonomyEnv, MixedAutonomyVectorEnv, registration  # noqa: E402
+from microsim.envs.episodes import default_max_avs  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+RING = {"sim.warmup": 60.0, "sim.horizon": 4.0, "env.action_every": 0.8}  # 5 env steps an episode
+HIGHWAY = {"sim.warmup": 240.0, "sim.horizon": 40.0, "av.penetration": 0.2}  # a full road, AVs in and out
+
+
+def _run(code):
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                          cwd=ROOT).stdout.split()
+
+
+def test_import_microsim_imports_no_rl_library():
+    loaded = _run("import sys, microsim, microsim.simulate, microsim.external, microsim.runs, microsim.cli\n"
+                  "print(*[m for m in ('gymnasium', 'pettingzoo', 'stable_baselines3') if m in sys.modules])")
+    assert loaded == []
+    loaded = _run("import sys, microsim.envs\n"
+                  "print(*[m for m in ('gymnasium', 'pettingzoo', 'stable_baselines3') if m in sys.modules])")
+    assert loaded == ["gymnasium"]  # PettingZoo and SB3 only when their env is asked for
+
+
+def test_check_env_on_the_single_view():
+    env = gym.make("ring-v0", overrides=RING, render_mode="rgb_array").unwrapped
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning of gymnasium's either
+        check_env(env)
+    env.close()
+
+
+def _scenario_keys(overrides):
+    return {k: v for k, v in overrides.items() if not k.startswith("env.")}
+
+
+def _ring_configs():
+    # penetration 0 leaves nothing to control: that sub-env terminates after every step
+    return [scenarios.get("ring", {"av.penetration": p, **_scenario_keys(RING)}) for p in (0.05, 0.15, 0.0)]
+
+
+def _highway_configs():
+    # two demands on one road: AVs enter and leave the rows, and one episode ends within the test
+    return [scenarios.get("highway-1lane", {**_scenario_keys(HIGHWAY), "sim.horizon": 20.0, "inflow.rate": q})
+            for q in (1800.0, 2300.0)]
+
+
+def _pair(mode, configs, env_overrides):
+    vec = MixedAutonomyVectorEnv(configs=configs, overrides=env_overrides, autoreset_mode=mode, render_mode="rgb_array")
+    sync = SyncVectorEnv([lambda c=c: MixedAutonomyEnv(config=c, overrides=env_overrides, render_mode="rgb_array")
+                          for c in configs], autoreset_mode=mode)
+    return vec, sync
+
+
+def _same(a, b, what):
+    assert data_equivalence(a, b, exact=True), f"{what} differ:\n{a}\n{b}"
+
+
+@pytest.mark.parametrize("road", ["ring", "highway"])
+@pytest.mark.parametrize("mode", [AutoresetMode.SAME_STEP, AutoresetMode.DISABLED])
+def test_vector_env_steps_as_a_sync_vector_env_of_single_views(mode, road):
+    """The check of gymnasium.utils.env_match.check_environments_match written out for num_envs > 1
+    (it compares terminations with `==` in an `assert`, which needs one sub-env), bit for bit, with
+    the DISABLED mode's partial resets and the renders."""
+    configs, env_ov = ((_ring_configs(), {"env.max_avs": 4, "env.action_every": 0.8}) if road == "ring" else
+                       (_highway_configs(), {"env.max_avs": 40, "env.action_every": 0.8}))
+    vec, sync = _pair(mode, configs, env_ov)
+    assert vec.metadata["autoreset_mode"] == vec.autoreset_mode == mode
+    assert vec.action_space == sync.action_space and vec.observation_space == sync.observation_space
+    assert vec.single_observation_space == sync.single_observation_space
+    for what, a, b in zip(("obs", "info"), vec.reset(seed=7), sync.reset(seed=7)):
+        _same(a, b, "reset " + what)
+    vec.action_space.seed(7)
+    ends, steps = 0, 13 if road == "ring" else 30
+    for step in range(steps):
+        action = vec.action_space.sample()
+        ra, rb = vec.step(action), sync.step(action)
+        for what, a, b in zip(("obs", "reward", "terminated", "truncated", "info"), ra, rb):
+            _same(a, b, f"step {step} {what}")
+        _same(vec.render(), sync.render(), f"step {step} render")
+        done = ra[2] | ra[3]
+        ends += int(done.sum())
+        if mode == AutoresetMode.DISABLED and done.any():
+            for what, a, b in zip(("obs", "info"), vec.reset(seed=step, options={"reset_mask": done.copy()}),
+                                  sync.reset(seed=step, options={"reset_mask": done.copy()})):
+                _same(a, b, f"partial reset {step} {what}")
+    # rings: the penetration-0 ring terminates every step, the others truncate twice; highways: once each
+    assert ends == (13 + 2 * 2 if road == "ring" else 2)
+    vec.close()
+    vec.close()  # idempotent
+    sync.close()
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.SAME_STEP, AutoresetMode.DISABLED])
+def test_check_environments_match_on_one_sub_env(mode):
+    env_match = pytest.importorskip("gymnasium.utils.env_match")
+    vec, sync = _pair(mode, _ring_configs()[1:2], {"env.action_every": 0.8})
+    # renders are tuples of frames here, which its `np.all(a == b)` cannot compare; the test above does
+    env_match.check_environments_match(vec, sync, num_steps=12, seed=3, skip_render=True, info_comparison="equivalence")
+
+
+def test_make_vec_gives_the_native_batch_and_registration_is_idempotent():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert registration.register_all() == ["ring-v0", "i210-v0", "highway-1lane-v0"]
+    for i in ("ring-v0", "i210-v0", "highway-1lane-v0"):
+        assert gym.spec(i).vector_entry_point == registration.VECTOR
+    env = gym.make_vec("ring-v0", num_envs=4, vectorization_mode="vector_entry_point", overrides=RING)
+    assert isinstance(env, MixedAutonomyVectorEnv) and env.num_envs == 4
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (4, default_max_avs(scenarios.get("ring")), 18) and info["mask"].shape == obs.shape[:2]
+    assert env.autoreset_mode == AutoresetMode.SAME_STEP
+
+
+def test_seed_i_of_an_int_seed_is_seed_plus_i():
+    vec = MixedAutonomyVectorEnv("ring", num_envs=3, overrides={**RING, "av.penetration": 0.2})
+    single = MixedAutonomyEnv("ring", overrides={**RING, "av.penetration": 0.2})
+    obs, _ = vec.reset(seed=10)
+    for i in range(3):
+        _same(obs[i], single.reset(seed=10 + i)[0], f"sub-env {i}")
+    assert not np.array_equal(obs[0], obs[1]), "each episode places its AVs from its own stream"
+
+
+def test_episodes_truncate_at_the_horizon_and_rewards_are_their_components():
+    """Ring, one simulation step per env step: speed is the mean speed before the step, throughput
+    the distance travelled over the circumference and the step, reward the weighted sum."""
+    ov = {"sim.warmup": 60.0, "sim.horizon": 2.0, "av.penetration": 0.1, "env.reward.speed": 0.5,
+          "env.reward.throughput": 2.0}
+    env = MixedAutonomyEnv("ring", overrides=ov)
+    env.reset(seed=0)
+    w = env.env_config.reward
+    for step in range(5):
+        st = env.batch.state
+        v, x = st.v[0].copy(), st.x[0].copy()
+        _, reward, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, np.float32))
+        assert truncated == (step == 4) and not terminated
+        assert info["speed_m_per_s"] == pytest.approx(v.mean(), rel=1e-12)
+        assert info["throughput_veh_per_s"] == pytest.approx((st.x[0] - x).sum() / 260.0 / 0.4, rel=1e-9)
+        assert 0.0 < info["energy_g_per_m"] < 1.0 and 0.0 <= info["accel_abs_m_per_s2"] < 5.0
+        assert reward == pytest.approx(w.energy * info["energy_g_per_m"] + w.accel * info["accel_abs_m_per_s2"]
+                                       + 0.5 * info["speed_m_per_s"] + 2.0 * info["throughput_veh_per_s"])
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(env.action_space.shape, np.float32))
+
+
+def test_open_road_rows_keep_their_av_ids_never_reused_and_the_mask_matches():
+    env = MixedAutonomyVectorEnv("highway-1lane", num_envs=2, overrides={**HIGHWAY, "env.action_every": 0.8})
+    obs, info = env.reset(seed=1)
+    row_of, seen, left = {}, set(), set()
+    for _ in range(50):
+        for b in range(2):
+            m = info["mask"][b]
+            assert (obs[b][~m] == 0).all() and (info["vid"][b][~m] == -1).all() and (obs[b][m, 0] > 0).any()
+            for r in np.flatnonzero(m):
+                vid = (b, int(info["vid"][b, r]))
+                assert vid not in left, "an AV that left came back"
+                assert row_of.setdefault(vid, r) == r, "an AV changed rows while controlled"
+            now = {(b, int(v)) for v in info["vid"][b][m]}
+            left |= {k for k in row_of if k[0] == b and k not in now and k in seen}
+            seen |= now
+        obs, _, _, _, info = env.step(np.full(env.action_space.shape, 0.2, np.float32))
+    assert len(left) >= 3 and len(seen - left) >= 3, "AVs should both leave and stay"
+
+
+def test_termination_when_nothing_is_left_to_control():
+    """No inflow: the road empties and no AV can come; the episode terminates, SAME_STEP resets it."""
+    env = MixedAutonomyVectorEnv("highway-1lane", num_envs=1, overrides={"sim.warmup": 10.0, "sim.horizon": 40.0,
+                                                                          "inflow.rate": 0.0})
+    obs, info = env.reset(seed=0)
+    assert info["n_avs"][0] == 0
+    _, _, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, np.float32))
+    assert terminated[0] and not truncated[0] and info["_final_obs"][0] and info["final_obs"][0].shape == obs.shape[1:]
+
+
+def test_render_draws_a_time_space_strip():
+    env = MixedAutonomyEnv("ring", overrides={**RING, "av.penetration": 0.2}, render_mode="rgb_array")
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(env.action_space.sample())
+    frame = env.render()
+    assert frame.shape == (128, 256, 3) and frame.dtype == np.uint8
+    last = frame[:, -1]
+    assert (last == 0).all(axis=1).any(), "AVs are black"
+    assert 10 <= (last != 200).any(axis=1).sum() <= 22, "each of the 22 vehicles in a 2 m bin of the ring"
+    assert (frame[:, :-4] == 200).all(), "columns before the episode are empty road"
+
+
+@pytest.mark.parametrize("overrides, match", [
+    ({"env.foo": 1}, r"unknown key 'env.foo'"),
+    ({"env.reward.fuel": -1.0}, r"unknown key 'env.reward.fuel'; known keys under env.reward: accel, energy"),
+    ({"env.max_avs": -3}, r"env.max_avs=-3 is out of range"),
+    ({"env.action_every": 0.5}, r"env.action_every=0.5 must be a whole number"),
+    ({"env.action_every": 1.6, "sim.horizon": 2.0}, r"env.action_every=1.6 must divide sim.horizon=2"),
+    ({"idm.nope": 1}, r"unknown key 'idm.nope'"),
+])
+def test_bad_env_config_is_a_clear_error_naming_the_key(overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        MixedAutonomyVectorEnv("ring", overrides={**RING, **overrides})
+
+
+def test_max_avs_below_the_avs_present_is_a_clear_error():
+    env = MixedAutonomyVectorEnv("ring", overrides={**RING, "av.penetration": 0.5, "env.max_avs": 3})
+    with pytest.raises(ConfigError, match=r"^env.max_avs=3 is below the 11 controlled AVs"):
+        env.reset(seed=0)
+
+
+# ---- PettingZoo ---------------------------------------------------------------------------
+
+I210 = {"sim.warmup": 240.0, "sim.horizon": 32.0, "av.penetration": 0.1}  # 80 steps of 0.4 s; AVs in and out
+
+
+def _parallel(**kw):
+    from microsim.envs import parallel_env
+    return parallel_env("i210", overrides={**I210, **kw.pop("overrides", {})}, **kw)
+
+
+class _Tally:
+    """A ParallelEnv's agents as an API test runs it (entered after the reset, left before the end)."""
+
+    def __init__(self, env):
+        self.env, self.entered, self.left = env, set(), set()
+        self._reset, self._step = env.reset, env.step
+        env.reset, env.step = self.reset, self.step
+
+    def reset(self, *args, **kwargs):
+        obs, infos = self._reset(*args, **kwargs)
+        self.start = set(self.env.agents)
+        return obs, infos
+
+    def step(self, actions):
+        out = self._step(actions)
+        self.entered |= set(self.env.agents) - set(actions)
+        self.left |= {a for a, t in out[2].items() if t}
+        return out
+
+
+def test_pettingzoo_parallel_api_with_agents_entering_and_leaving():
+    from pettingzoo.test import parallel_api_test
+    env = _parallel()
+    tally = _Tally(env)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # the one warning the API test gives: possible_agents bounds the ids that *can* appear (see
+        # microsim/envs/parallel.py), so most of them never do in a given episode
+        warnings.filterwarnings("ignore", "No agents present but not all possible_agents are terminated")
+        parallel_api_test(env, num_cycles=200)
+    assert len(tally.entered) >= 3 and len(tally.left) >= 3, (len(tally.entered), len(tally.left))
+    assert tally.entered | tally.left | tally.start <= set(env.possible_agents)
+    assert env.observation_space("av_1") is env.observation_space(env.possible_agents[-1])
+
+
+def test_pettingzoo_parallel_seed_test():
+    from pettingzoo.test import parallel_seed_test
+    parallel_seed_test(_parallel, num_cycles=60)
+
+
+def test_pettingzoo_agents_earn_their_own_reward_and_leave_once():
+    env = _parallel(overrides={"env.action_every": 0.8})
+    obs, _ = env.reset(seed=4)
+    gone, rewards = set(), []
+    while env.agents:
+        actions = {a: np.array([-0.5 if i % 2 else 0.5], np.float32) for i, a in enumerate(env.agents)}
+        obs, rew, term, trunc, infos = env.step(actions)
+        assert not gone & set(rew), "a departed agent was reported again"
+        gone |= {a for a, t in term.items() if t}
+        for a in actions:
+            if not term[a]:
+                assert infos[a]["vid"] == int(a[3:]) and infos[a]["energy_g_per_m"] >= 0.0  # 0 when coasting
+                rewards.append(rew[a])
+        assert set(obs) == set(rew) == set(term) == set(trunc) == set(infos)
+    assert len(gone) >= 3 and np.isfinite(rewards).all() and np.std(rewards) > 0.0
+    assert all(trunc.values()) or not trunc  # the horizon ends it
+
+
+def test_possible_agents_bound_every_id_and_on_a_ring_are_its_vehicles():
+    from microsim.envs import parallel_env
+    ring = parallel_env("ring", overrides={**RING, "av.penetration": 0.2})
+    assert ring.possible_agents == [f"av_{i}" for i in range(22)]
+    obs, _ = ring.reset(seed=0)
+    assert 4 <= len(ring.agents) <= 5 and set(ring.agents) <= set(ring.possible_agents)
+
+    _, _, _, _, infos = ring.step({a: np.zeros(1, np.float32) for a in ring.agents})
+    for a in ring.agents:  # one simulation step: its own speed is the one it observed
+        assert infos[a]["speed_m_per_s"] == pytest.approx(10.0 * obs[a][0], rel=1e-6)
+
+
+def test_pettingzoo_runs_on_until_an_av_is_controlled():
+    """A 20 s warm-up leaves every vehicle in the entry zone: the reset runs on until an AV is in range."""
+    env = _parallel(overrides={"sim.warmup": 20.0, "sim.horizon": 60.0, "av.penetration": 0.2})
+    assert env.batch.warm.x[0, env.batch.warm.active[0]].max() < 600.0  # the entry zone's end
+    env.reset(seed=0)
+    assert env.agents and env.batch.elapsed_steps()[0] > 0
+
+
+# ---- Stable-Baselines3 --------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_sb3_ppo_runs_on_the_ring_through_the_adapter():
+    sb3 = pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from microsim.envs import to_sb3_vec_env
+
+    class Ends(BaseCallback):
+        """Every episode end PPO saw, with the final observation the adapter gave it."""
+        def _on_step(self):
+            for done, info in zip(self.locals["dones"], self.locals["infos"]):
+                if done:
+                    self.ends.append((info.get("terminal_observation"), info["TimeLimit.truncated"]))
+            return True
+
+    venv = to_sb3_vec_env(MixedAutonomyVectorEnv("ring", num_envs=4, overrides={**RING, "av.penetration": 0.1}))
+    venv.seed(0)
+    model = sb3.PPO("MlpPolicy", venv, n_steps=16, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    ends = Ends()
+    ends.ends = []
+    model.learn(total_timesteps=2 * 16 * 4, callback=ends)
+    rewards = model.rollout_buffer.rewards
+    assert rewards.shape == (16, 4) and np.isfinite(rewards).all() and (rewards != 0).all()
+    assert len(ends.ends) == 4 * (2 * 16 // 5), "every 5th step of each of the 4 envs ends its episode"
+    for final, truncated in ends.ends:
+        assert truncated and final.shape == venv.observation_space.shape and (final != 0).any()
+    venv.close()
