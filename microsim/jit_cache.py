@@ -20,7 +20,9 @@ import numba
 from controllers.kernel import KERNEL_OPTIONS
 
 _PACKAGES = ("controllers", "microsim")  # everything a kernel can depend on (imitation sits above)
-_ABOVE = ("microsim/envs",)  # inside microsim, but above every kernel: editing it recompiles nothing
+# inside microsim but above every kernel: editing it recompiles nothing (its own kernels, envs/slots.py,
+# depend on no other file there, so numba's check of their file keeps them current)
+_ABOVE = ("microsim/envs",)
 
 
 @functools.lru_cache(maxsize=1)
