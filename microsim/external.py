@@ -25,14 +25,18 @@ class AVView(NamedTuple):
     n: np.ndarray        # (B,) int64 controlled AVs per scenario [-]
 
 
-def observe(stepper, max_avs):
-    """The controlled AVs of every scenario of `stepper` (a microsim.simulate.Stepper) before its next step."""
+def observe(stepper, max_avs, out=None):
+    """The controlled AVs of every scenario of `stepper` (a microsim.simulate.Stepper) before its next
+    step; `out`, an AVView of the same shape from an earlier call, is reused instead of new arrays
+    (an env step then allocates nothing here)."""
     st = stepper.state
     B = st.x.shape[0]
     D = stepper.work.obs_in.shape[1]
-    obs, raw = np.zeros((B, max_avs, D)), np.zeros((B, max_avs, 4))
-    vid, slot = np.full((B, max_avs), -1, np.int64), np.full((B, max_avs), -1, np.int32)
-    n = np.zeros(B, np.int64)
+    if out is not None and out.obs.shape == (B, max_avs, D):
+        obs, raw, vid, slot, n = out.obs, out.raw, out.vid, out.slot, out.n
+    else:
+        obs, raw = np.empty((B, max_avs, D)), np.empty((B, max_avs, 4))
+        vid, slot, n = np.empty((B, max_avs), np.int64), np.empty((B, max_avs), np.int32), np.empty(B, np.int64)
     place_pending(stepper.P, st)  # at the end of warm-up, the AVs exist before the first step
     observe_avs(stepper.P, st, obs, raw, vid, slot, n)
     if (n > max_avs).any():

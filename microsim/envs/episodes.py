@@ -94,7 +94,7 @@ class EpisodeBatch:
     def observe(self):
         """(obs (B, M, D) float32, mask (B, M) bool, vid (B, M) int64) of the controlled AVs in their rows."""
         try:
-            view = external.observe(self.stepper, self.M)
+            view = external.observe(self.stepper, self.M, out=self.view)
         except ConfigError as e:
             raise ConfigError(f"env.{e}", "env.max_avs") from None
         obs = np.empty((self.B, self.M, self.D), np.float32)

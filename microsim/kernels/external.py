@@ -26,7 +26,8 @@ def observe_avs(P, st, obs, raw, vid, slot, n_avs):
     """For each scenario, the AVs inside the control range in lane order (front first): policy
     input `obs` (M, D), `raw` (M, 4) = (v [m/s], leader speed [m/s], gap [m], has leader), id and
     slot, from the state before the step (the leaders the step's accelerations will use). Writes
-    at most M per scenario; n_avs counts them all, so a caller can tell an overflow."""
+    at most M per scenario and pads the rest (zeros, id and slot -1), so the buffers can be reused;
+    n_avs counts them all, so a caller can tell an overflow."""
     for b in nb.prange(st.x.shape[0]):
         p = read(P, b)
         ring = int(p.road_kind) == RoadKind.RING
@@ -59,6 +60,10 @@ def observe_avs(P, st, obs, raw, vid, slot, n_avs):
                     vid[b, m], slot[b, m] = st.vid[b, i], i
                 m += 1
         n_avs[b] = m
+        for r in range(min(m, M), M):
+            obs[b, r, :] = 0.0
+            raw[b, r, :] = 0.0
+            vid[b, r], slot[b, r] = -1, -1
 
 
 @kernel
