@@ -40,15 +40,26 @@ def test_no_plot(tmp_path):
     (["run", "nowhere"], "invalid choice"),
     (["run", "ring", "--seed", "x"], "invalid int value"),
 ])
-def test_bad_input_one_line_exit_2(args, needle, tmp_path):
-    p = subprocess.run([sys.executable, "-m", "microsim", *args, "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=120)
-    assert p.returncode == 2
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1, p.stderr
+def test_bad_input_one_line_exit_2(args, needle, tmp_path, capsys):
+    try:
+        rc = main([*args, "--out", str(tmp_path / "o")])
+    except SystemExit as e:  # argparse's own errors
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
     assert needle in lines[0]
-    assert "Traceback" not in p.stderr
+    assert "Traceback" not in err
     assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_bad_input_through_python_m(tmp_path):
+    """The same contract through the real entry point, in its own process."""
+    p = subprocess.run([sys.executable, "-m", "microsim", "run", "ring", "--set", "idm.T=-1", "--out",
+                        str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and p.stderr.strip() == "microsim: error: idm.T=-1.0 is out of range; allowed (0, 10]"
+    assert not (tmp_path / "o").exists()
 
 
 def test_scenarios_lists_presets_and_keys(capsys):

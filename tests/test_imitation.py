@@ -113,12 +113,24 @@ def test_resume_refuses_corrupt_or_foreign_checkpoints(tmp_path):
     (["train", "--config", "/nonexistent.json"], "not a readable JSON file"),
     (["evaluate", "/nonexistent.npz"], "not a readable policy file"),
 ])
-def test_cli_bad_input_one_line_exit_2(args, needle, tmp_path):
-    p = subprocess.run([sys.executable, "-m", "imitation", *args, "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=120)
-    assert p.returncode == 2, p.stderr
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and needle in lines[0], p.stderr
+def test_cli_bad_input_one_line_exit_2(args, needle, tmp_path, capsys):
+    from imitation.cli import main
+    try:
+        rc = main([*args, "--out", str(tmp_path / "o")])
+    except SystemExit as e:  # argparse's own errors
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_bad_input_through_python_m(tmp_path):
+    """The same contract through the real entry point, in its own process."""
+    p = subprocess.run([sys.executable, "-m", "imitation", "train", "--set", "dagger.lr=-1", "--out",
+                        str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and p.stderr.strip() == "imitation: error: dagger.lr=-1.0 is out of range; allowed (0, 1]"
 
 
 @pytest.mark.slow
