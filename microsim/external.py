@@ -42,7 +42,7 @@ def observe(stepper, max_avs, out=None):
     if (n > max_avs).any():
         b = int(np.argmax(n))
         raise ConfigError(f"max_avs={max_avs} is below the {int(n[b])} controlled AVs of scenario {b}; "
-                          f"allowed: at least the most AVs a scenario holds in its control range")
+                          f"allowed: at least the most AVs a scenario holds in its control range", "max_avs")
     mask = np.arange(max_avs)[None, :] < n[:, None]
     return AVView(obs, raw, vid, slot, mask, n)
 

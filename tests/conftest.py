@@ -38,5 +38,23 @@ def _private_warmup_cache(tmp_path_factory):
 
 
 @pytest.fixture
+def refused(tmp_path, capsys):
+    """refused(main, argv, needle): a command-line main given bad input answers with exit status 2
+    and one stderr line holding `needle`, no traceback, and writes nothing to its --out folder."""
+    def check(main, argv, needle):
+        out = tmp_path / "o"
+        try:
+            rc = main([*argv, "--out", str(out)])
+        except SystemExit as e:  # argparse's own errors
+            rc = e.code
+        err = capsys.readouterr().err
+        lines = err.strip().splitlines()
+        assert rc == 2, err
+        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in err, err
+        assert not out.exists()
+    return check
+
+
+@pytest.fixture
 def regen_golden(request):
     return request.config.getoption("--regen-golden")

@@ -40,18 +40,8 @@ def test_no_plot(tmp_path):
     (["run", "nowhere"], "invalid choice"),
     (["run", "ring", "--seed", "x"], "invalid int value"),
 ])
-def test_bad_input_one_line_exit_2(args, needle, tmp_path, capsys):
-    try:
-        rc = main([*args, "--out", str(tmp_path / "o")])
-    except SystemExit as e:  # argparse's own errors
-        rc = e.code
-    err = capsys.readouterr().err
-    assert rc == 2
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert needle in lines[0]
-    assert "Traceback" not in err
-    assert not (tmp_path / "o" / "metrics.json").exists()
+def test_bad_input_one_line_exit_2(args, needle, refused):
+    refused(main, args, needle)
 
 
 def test_bad_input_through_python_m(tmp_path):

@@ -113,17 +113,9 @@ def test_resume_refuses_corrupt_or_foreign_checkpoints(tmp_path):
     (["train", "--config", "/nonexistent.json"], "not a readable JSON file"),
     (["evaluate", "/nonexistent.npz"], "not a readable policy file"),
 ])
-def test_cli_bad_input_one_line_exit_2(args, needle, tmp_path, capsys):
+def test_cli_bad_input_one_line_exit_2(args, needle, refused):
     from imitation.cli import main
-    try:
-        rc = main([*args, "--out", str(tmp_path / "o")])
-    except SystemExit as e:  # argparse's own errors
-        rc = e.code
-    err = capsys.readouterr().err
-    assert rc == 2, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in err, err
-    assert not (tmp_path / "o").exists()
+    refused(main, args, needle)
 
 
 def test_cli_bad_input_through_python_m(tmp_path):

@@ -96,7 +96,7 @@ class EpisodeBatch:
         try:
             view = external.observe(self.stepper, self.M, out=self.view)
         except ConfigError as e:
-            raise ConfigError(f"env.{e}", "env.max_avs") from None
+            raise e.within("env") from None
         obs = np.empty((self.B, self.M, self.D), np.float32)
         mask = np.empty((self.B, self.M), np.bool_)
         vid = np.empty((self.B, self.M), np.int64)
