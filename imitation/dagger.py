@@ -11,9 +11,11 @@ evaluated there. After every epoch the model, optimizer, dataset (as per-epoch c
 disk) and every generator state are checkpointed, so `resume=True` continues exactly where a
 run stopped, losing at most the epoch in flight.
 
-Several runs of one observation width train as one group (`train_group`): one stacked model
-evaluated with a batched product per layer, one Adam, and each epoch's rollouts of every run in
-one simulator batch. A single `train` is a group of one.
+Several runs of one observation width train as one group (`train_group`): each epoch's rollouts
+of every run in one simulator batch, each scenario with its run's policy. The minibatch steps run
+in one compiled call per run and epoch (imitation/train_kernel.py), torch only initialises the
+weights, draws the dropout masks and evaluates the exported model. A single `train` is a group
+of one.
 """
 import json
 import math
@@ -24,13 +26,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
 from controllers.observations import input_dim
 from controllers.validation import ConfigError
 from imitation import config as tconfig
 from imitation.dataset import CheckpointError, Dataset, read_chunk, write_chunk
 from imitation.model import MLP, export, make_model
+from imitation.train_kernel import adam_epoch, mask_key, pack, unpack
 from microsim import scenarios, snapshot
 from microsim.config import to_dict
 from microsim.io import atomic, write_json
@@ -38,6 +40,7 @@ from microsim.simulate import reseed, simulate, warm_states
 from microsim.state import copy_state, scenarios_of
 
 CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_VERSION = 3  # 3: parameters and Adam moments as imitation.train_kernel arrays
 POLICY = "policy.npz"
 
 
@@ -45,40 +48,14 @@ def _threads(cfg):
     return cfg.threads if cfg.threads > 0 else os.cpu_count()
 
 
-class GroupMLP(nn.Module):
-    """G MLPs of one architecture (imitation.model.MLP) with stacked parameters: layer l holds weights
-    (G, in, out) and biases (G, 1, out), and one batched product per layer evaluates all members.
-    Member k starts from exactly the weights `make_model` gives its seed."""
-
-    def __init__(self, models):
-        super().__init__()
-        lins = [m.linears() for m in models]
-        self.weights = nn.ParameterList([nn.Parameter(torch.stack([ls[l].weight.detach().T for ls in lins]).contiguous())
-                                         for l in range(len(lins[0]))])
-        self.biases = nn.ParameterList([nn.Parameter(torch.stack([ls[l].bias.detach()[None, :] for ls in lins]))
-                                        for l in range(len(lins[0]))])
-        self.sizes = models[0].sizes
-
-    def forward(self, x, keep=None, scale=1.0):
-        """x (G, B, in) -> (G, B); keep[l] (G, B, width) is layer l's dropout mask, scaled by `scale`."""
-        h = x
-        last = len(self.weights) - 1
-        for l, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b, h, w)
-            if l < last:
-                h = torch.relu(h)
-                if keep is not None:
-                    h = h * keep[l] * scale
-        return h.squeeze(-1)
-
-    def member(self, k):
-        """Member k as an imitation.model.MLP (for export and prediction)."""
-        m = MLP(self.sizes[0], tuple(self.sizes[1:-1]), 0.0)
-        with torch.no_grad():
-            for lin, w, b in zip(m.linears(), self.weights, self.biases):
-                lin.weight.copy_(w[k].T)
-                lin.bias.copy_(b[k, 0])
-        return m.eval()
+def member_model(theta, sizes):
+    """One member's parameters (imitation.train_kernel layout) as an imitation.model.MLP, no dropout."""
+    m = MLP(sizes[0], tuple(sizes[1:-1]), 0.0)
+    with torch.no_grad():
+        for lin, (w, b) in zip(m.linears(), unpack(theta, sizes)):
+            lin.weight.copy_(torch.from_numpy(w.T.copy()))
+            lin.bias.copy_(torch.from_numpy(b.copy()))
+    return m.eval()
 
 
 class Member:
@@ -89,7 +66,7 @@ class Member:
         self.cells = scenarios.grid(cfg.scenario) if cfg.dagger.cells == "grid" else [cfg.scenario]
         self.data = Dataset(input_dim(cfg.history))
         self.rng = np.random.default_rng(cfg.seed)            # cells, rollout seeds, minibatches
-        self.torch_gen = torch.Generator().manual_seed(cfg.seed + 1)  # dropout masks
+        self.mask_key = mask_key(cfg.seed)                        # dropout masks
         self.chunks = []        # (file name, pairs) on disk, in order
         self.log = []
 
@@ -110,19 +87,17 @@ class Member:
 
     def state(self):
         return {"config": to_dict(self.cfg), "numpy_rng": self.rng.bit_generator.state,
-                "torch_gen": self.torch_gen.get_state(), "chunks": self.chunks, "log": self.log}
+                "chunks": self.chunks, "log": self.log}
 
 
 class Trainer:
     """G DAgger runs of one observation width trained as one group (G = 1: a single `imitation train`).
 
-    Each member keeps its own seed, initial weights, dropout masks, dataset and minibatch draws, so
-    member k ends as it would trained alone, to float tolerance (the batched products may round
-    differently). The loss is the sum of the members' mean losses and Adam is elementwise, so one
-    Adam over the stacked parameters is G independent Adams. An epoch's rollouts of every member run
-    as one simulator batch, each scenario with its member's policy. The group's checkpoint (model,
-    optimizer, every generator) lives in `out`, each member's data chunks, policy and logs in its own
-    folder."""
+    Each member keeps its own seed, initial weights, dropout masks, dataset, minibatch draws and
+    Adam, and trains in a call of its own, so member k ends exactly as it would trained alone. An
+    epoch's rollouts of every member run as one simulator batch, each scenario with its member's
+    policy. The group's checkpoint (parameters, Adam moments, every generator) lives in `out`, each
+    member's data chunks, policy and logs in its own folder."""
 
     def __init__(self, cfgs, outs, out=None, progress=True):
         if len({c.history for c in cfgs}) != 1 or len({c.model.widths for c in cfgs}) != 1:
@@ -132,12 +107,14 @@ class Trainer:
         self.out = Path(out if out is not None else outs[0])
         self.members = [Member(c, o) for c, o in zip(cfgs, outs)]
         self.dim = input_dim(cfgs[0].history)
-        self.model = GroupMLP([make_model(c.history, c.model.widths, c.model.dropout, c.seed) for c in cfgs])
-        # fused: one kernel over all parameters (0.80 -> 0.59 ms a step alone, 1.35 -> 1.08 for 5), still elementwise
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfgs[0].dagger.lr, fused=True)
+        models = [make_model(c.history, c.model.widths, c.model.dropout, c.seed) for c in cfgs]
+        self.sizes = models[0].sizes
+        # member g's parameters and Adam moments, imitation.train_kernel's layout; each trains alone
+        self.theta = np.stack([pack(m.linears()) for m in models])
+        self.adam_m, self.adam_v = np.zeros_like(self.theta), np.zeros_like(self.theta)
+        self.adam_t = 0         # Adam steps done, as torch's optimizer counts them
         self.epoch = 0          # epochs completed by every member
         self._warm = None
-        torch.set_num_threads(_threads(cfgs[0]))
 
     # ---- rollouts ---------------------------------------------------------------------------
 
@@ -180,51 +157,37 @@ class Trainer:
     # ---- training ---------------------------------------------------------------------------
 
     def train_epoch(self):
-        """steps_per_epoch Adam steps on each member's minibatches of its own aggregate; returns the
-        members' mean losses. Minibatch indices come from each member's numpy generator, dropout
-        masks from its torch generator, both checkpointed."""
+        """steps_per_epoch Adam steps on each member's minibatches of its own aggregate, one compiled
+        call per member (imitation.train_kernel); returns the members' mean losses. Minibatch rows come
+        from each member's numpy generator (checkpointed), dropout masks from its key and the step."""
         dg = self.cfgs[0].dagger
-        G, steps, B = len(self.members), dg.steps_per_epoch, dg.batch_size
+        steps, B, p = dg.steps_per_epoch, dg.batch_size, self.cfgs[0].model.dropout
         if steps == 0:
-            return [float("nan")] * G
-        offsets = np.cumsum([0] + [m.data.n for m in self.members])
-        obs = torch.from_numpy(np.concatenate([m.data.obs for m in self.members]))
-        act = torch.from_numpy(np.concatenate([m.data.act for m in self.members]))
-        idx = np.stack([m.rng.integers(0, m.data.n, (steps, B)) + offsets[g] for g, m in enumerate(self.members)], 1)
-        idx = torch.from_numpy(idx)  # (steps, G, B)
-        p = self.cfgs[0].model.dropout
-        widths = self.model.sizes[1:-1]
-        # each member's masks for the whole epoch, drawn from its own generator in one call per layer
-        keep = [torch.stack([torch.rand((steps, B, w), generator=m.torch_gen) >= p for m in self.members], 1)
-                for w in widths] if p > 0 else None
-        scale = 1.0 / (1.0 - p)
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)  # 32-wide layers on 128 rows: threading costs more than it gives
-        total = torch.zeros(G, dtype=torch.float64)
-        try:
-            for k in range(steps):
-                j = idx[k]
-                x, y = obs[j], act[j]   # (G, B, D), (G, B)
-                pred = self.model(x, None if keep is None else [kl[k] for kl in keep], scale)
-                losses = torch.mean((pred - y) ** 2, dim=1)
-                self.opt.zero_grad(set_to_none=True)
-                losses.sum().backward()
-                self.opt.step()
-                total += losses.detach()
-        finally:
-            torch.set_num_threads(threads)
-        return (total / steps).tolist()
+            return [float("nan")] * len(self.members)
+        sizes = np.array(self.sizes, np.int64)
+        losses = []
+        for g, m in enumerate(self.members):
+            idx = m.rng.integers(0, m.data.n, (steps, B))
+            losses.append(adam_epoch(self.theta[g], self.adam_m[g], self.adam_v[g], self.adam_t,
+                                     m.data.obs.reshape(-1), m.data.act, idx, sizes, dg.lr, p, m.mask_key))
+        self.adam_t += steps
+        return losses
+
+    def member(self, g):
+        """Member g as an imitation.model.MLP (for export and prediction)."""
+        return member_model(self.theta[g], self.sizes)
 
     def member_predict(self, g, obs):
         """Member g's prediction for observations (n, D), no dropout."""
         with torch.no_grad():
-            return self.model.member(g)(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
+            return self.member(g)(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
 
     # ---- persistence ------------------------------------------------------------------------
 
     def save(self):
-        ckpt = {"format": "microsim-dagger", "version": 2, "epoch": self.epoch,
-                "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+        ckpt = {"format": "microsim-dagger", "version": CHECKPOINT_VERSION, "epoch": self.epoch,
+                "sizes": list(self.sizes), "theta": self.theta, "adam_m": self.adam_m, "adam_v": self.adam_v,
+                "adam_t": self.adam_t,
                 "members": [m.state() for m in self.members]}
         with atomic(self.out / CHECKPOINT) as tmp:
             torch.save(ckpt, tmp)
@@ -238,7 +201,7 @@ class Trainer:
             fmt = ckpt["format"]
         except Exception as e:  # torch raises many types for a damaged file
             raise CheckpointError(f"checkpoint {path} is corrupt: {type(e).__name__}: {e}") from None
-        if fmt != "microsim-dagger" or ckpt.get("version") != 2:
+        if fmt != "microsim-dagger" or ckpt.get("version") != CHECKPOINT_VERSION:
             raise CheckpointError(f"checkpoint {path} is not a DAgger checkpoint of this version")
         if len(ckpt["members"]) != len(self.members):
             raise CheckpointError(f"checkpoint {path} holds {len(ckpt['members'])} runs, this group has "
@@ -251,12 +214,14 @@ class Trainer:
                 diff = sorted(_diff(theirs, mine))
                 raise CheckpointError(f"checkpoint {path} was made with another configuration: "
                                       f"{', '.join(diff[:6])}{' ...' if len(diff) > 6 else ''}")
-        self.model.load_state_dict(ckpt["model"])
-        self.opt.load_state_dict(ckpt["optimizer"])
+        if list(ckpt["sizes"]) != list(self.sizes) or ckpt["theta"].shape != self.theta.shape:
+            raise CheckpointError(f"checkpoint {path} holds layers {ckpt['sizes']}, this group has {self.sizes}")
+        for name in ("theta", "adam_m", "adam_v"):
+            getattr(self, name)[:] = ckpt[name]
+        self.adam_t = int(ckpt["adam_t"])
         self.epoch = ckpt["epoch"]
         for m, st in zip(self.members, ckpt["members"]):
             m.rng.bit_generator.state = st["numpy_rng"]
-            m.torch_gen.set_state(st["torch_gen"])
             m.log = st["log"]
             m.chunks = []
             for name, n in st["chunks"]:
@@ -266,7 +231,7 @@ class Trainer:
 
     def export(self):
         for g, m in enumerate(self.members):
-            export(self.model.member(g), m.out / POLICY, m.cfg.history, m.cfg.scenario.obs.every,
+            export(self.member(g), m.out / POLICY, m.cfg.history, m.cfg.scenario.obs.every,
                    {"train_config": np.array(json.dumps(to_dict(m.cfg)))})
 
     # ---- the loop ---------------------------------------------------------------------------

@@ -43,6 +43,67 @@ def test_numba_forward_matches_torch(tmp_path, history):
     np.testing.assert_allclose(got, want32, rtol=1e-5, atol=1e-6)
 
 
+def _masks(key, t0, steps, B, H, p):
+    """numpy's splitmix64 of the train kernel's mask counters (imitation/train_kernel.py)."""
+    c = ((np.uint64(t0) + np.arange(steps, dtype=np.uint64))[:, None, None] * np.uint64(B)
+         + np.arange(B, dtype=np.uint64)[None, :, None]) * np.uint64(H) + np.arange(H, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        z = key + (c + np.uint64(1)) * np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)).astype(np.float64) / 2.0 ** 53 >= p
+
+
+@pytest.mark.parametrize("hidden,dropout", [((32, 32, 32), 0.5), ((16, 8), 0.0), ((24,), 0.2)])
+def test_train_kernel_matches_torch_autograd_and_adam(hidden, dropout):
+    """imitation.train_kernel against the reference it replaced: torch's autograd through the same
+    MLP with the same dropout masks (from a numpy copy of the kernel's hash), and torch's Adam,
+    for 100 steps of minibatches of 64; and two epochs of 50 steps equal one of 100."""
+    from imitation.train_kernel import adam_epoch, mask_key, pack, unpack
+    steps, B, lr = 100, 64, 1e-3
+    model = make_model(5, hidden, dropout, seed=4)
+    sizes = model.sizes
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(500, sizes[0])).astype(np.float32)
+    act = rng.normal(size=500).astype(np.float32)
+    idx = rng.integers(0, 500, (steps, B))
+    key = mask_key(3)
+    keep = _masks(key, 0, steps, B, sum(sizes[1:-1]), dropout)
+    if dropout:
+        assert abs(keep.mean() - (1 - dropout)) < 0.01
+    scale = 1.0 / (1.0 - dropout)
+    theta = pack(model.linears())
+    params = [torch.from_numpy(a.copy()).requires_grad_() for wb in unpack(theta, sizes) for a in wb]
+    opt = torch.optim.Adam(params, lr=lr)
+    want_losses = []
+    for s in range(steps):
+        h, col = torch.from_numpy(obs[idx[s]]), 0
+        for l in range(len(sizes) - 1):
+            h = h @ params[2 * l] + params[2 * l + 1]
+            if l < len(sizes) - 2:
+                mask = torch.from_numpy(keep[s, :, col:col + sizes[l + 1]])
+                h, col = torch.relu(h) * mask * scale, col + sizes[l + 1]
+        loss = torch.mean((h[:, 0] - torch.from_numpy(act[idx[s]])) ** 2)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        want_losses.append(loss.item())
+    m, v = np.zeros_like(theta), np.zeros_like(theta)
+    start = (theta.copy(), m.copy(), v.copy())
+    sz = np.array(sizes, np.int64)
+    got_loss = adam_epoch(theta, m, v, 0, obs.reshape(-1), act, idx, sz, lr, dropout, key)
+    split = [a.copy() for a in start]
+    for t0 in (0, 50):
+        adam_epoch(*split, t0, obs.reshape(-1), act, idx[t0:t0 + 50], sz, lr, dropout, key)
+    for a, b in zip(split, (theta, m, v)):
+        np.testing.assert_array_equal(a, b)
+    want = np.concatenate([p.detach().numpy().ravel() for p in params])
+    assert np.abs(want - pack(model.linears())).max() > 20 * lr  # the weights really moved
+    np.testing.assert_allclose(theta, want, rtol=0, atol=1e-6)
+    assert got_loss == pytest.approx(np.mean(want_losses), rel=1e-5)
+
+
 def test_corrupt_or_mismatched_policy_files_are_rejected(tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"junk")
@@ -147,8 +208,9 @@ def test_a_group_member_ends_as_it_would_trained_alone(tmp_path):
     group = train_group(cfgs, [tmp_path / f"g{s}" for s in range(3)], tmp_path / "group", progress=False)
     alone = train(cfgs[1], tmp_path / "alone", progress=False)
     wg, wa = np.load(tmp_path / "g1" / "policy.npz"), np.load(tmp_path / "alone" / "policy.npz")
-    np.testing.assert_allclose(wg["weights"], wa["weights"], rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(wg["biases"], wa["biases"], rtol=1e-5, atol=1e-7)
+    # each member trains in a call of its own: not just close, identical
+    np.testing.assert_array_equal(wg["weights"], wa["weights"])
+    np.testing.assert_array_equal(wg["biases"], wa["biases"])
     assert group[1]["pairs"] == alone["pairs"]
     # the members really differ: own seeds, own initial weights, own data
     w0 = np.load(tmp_path / "g0" / "policy.npz")["weights"]

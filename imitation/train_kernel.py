@@ -1,0 +1,195 @@
+"""An epoch of minibatch training of one MLP as one compiled call: forward, the mean squared
+error's backward and Adam, step after step (docs/model.md section 6).
+
+torch did the same work at 0.28 ms per Adam step and member in a group of five (1.1 ms alone),
+almost all of it the cost of dispatching some fifty small operators; the arithmetic is about a
+million multiply-adds. Here one call runs every step of an epoch with no Python in between.
+
+Dropout masks are drawn inside the kernel from a keyed hash, not a stream: unit u of row i at
+Adam step t is kept when splitmix64(key + ((t B + i) H + u) * golden) / 2^64 >= p, H the hidden
+units in all. A mask depends only on (key, t, i, u), so an epoch needs no generator state and a
+resumed run redraws exactly the masks it would have drawn (torch's generator took as long to
+fill an epoch's masks as the kernel took to train on them).
+
+Parameters of one member are one float32 vector `theta`: for each layer l, its weights W_l
+(n_in, n_out) row-major, then its biases b_l (n_out), the layout of `imitation.model.MLP`'s
+linears transposed (`pack`). Hidden layers are ReLU, then dropout: h = relu(x W + b) * keep / (1 - p)
+with the masks above; the output layer is linear and scalar. The loss is the minibatch mean
+of (prediction - action)^2 and Adam is torch's (no weight decay, no amsgrad):
+    m = b1 m + (1 - b1) g,   v = b2 v + (1 - b2) g^2,
+    theta -= lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps).
+Everything is float32 as in torch; only the summation order of the products differs, so the
+result equals torch's autograd and Adam to float rounding (tests/test_imitation.py checks it
+against torch over a hundred steps). A member's result depends on nothing but its own inputs.
+
+Indices are unsigned: numba's wraparound test on signed indices kept LLVM from vectorising the
+loops over a layer's outputs (as in controllers/policy.py).
+"""
+import numpy as np
+
+from microsim.jit_cache import kernel
+from microsim.rng import splitmix64
+
+ADAM_BETAS = (0.9, 0.999)  # torch's defaults [-]
+ADAM_EPS = 1e-8            # [-]
+_U = np.uint64
+_F = np.float32
+
+
+def pack(linears):
+    """theta (P,) float32 of one MLP from its torch Linear layers (weight (out, in), bias (out,))."""
+    parts = []
+    for lin in linears:
+        parts += [lin.weight.detach().T.contiguous().numpy().ravel(), lin.bias.detach().numpy().ravel()]
+    return np.concatenate(parts).astype(np.float32)
+
+
+def unpack(theta, sizes):
+    """[(W (n_in, n_out), b (n_out,))] views into theta, one per layer."""
+    out, o = [], 0
+    for n_in, n_out in zip(sizes[:-1], sizes[1:]):
+        w = theta[o:o + n_in * n_out].reshape(n_in, n_out)
+        o += n_in * n_out
+        out.append((w, theta[o:o + n_out]))
+        o += n_out
+    return out
+
+
+
+def mask_key(seed):
+    """A member's dropout-mask key from its seed."""
+    return np.uint64(splitmix64(np.uint64(seed) ^ np.uint64(0xD1B54A32D192ED03))[1])
+
+
+@kernel
+def kept(key, counter, p):
+    """Whether hidden unit `counter` (((t B + i) H + u), see the module) survives dropout p."""
+    return float(splitmix64(key + counter * _U(0x9E3779B97F4A7C15))[1] >> _U(11)) * (1.0 / 9007199254740992.0) >= p
+
+
+@kernel
+def _offsets(sizes, B):
+    L = sizes.shape[0] - 1
+    woff, boff = np.zeros(L, np.uint64), np.zeros(L, np.uint64)
+    aoff, moff = np.zeros(L + 1, np.uint64), np.zeros(L, np.uint64)
+    o, ao, mo = _U(0), _U(0), _U(0)
+    for l in range(L):
+        n_in, n_out = _U(sizes[l]), _U(sizes[l + 1])
+        woff[l] = o
+        o += n_in * n_out
+        boff[l] = o
+        o += n_out
+        aoff[l] = ao
+        ao += B * n_in
+        moff[l] = mo
+        mo += n_out
+    aoff[L] = ao
+    return woff, boff, aoff, moff, ao + B
+
+
+@kernel
+def adam_epoch(theta, m, v, t0, obs, act, idx, sizes, lr, p, key):
+    """Train one member in place for idx.shape[0] steps; returns the mean of the steps' losses.
+
+    theta, m, v: (P,) float32 parameters and Adam moments; t0: Adam steps done before; obs (n * D,)
+    float32, the member's observations row-major; act (n,) float32; idx (steps, B) rows of each
+    minibatch; sizes: layer widths (D, hidden..., 1); p: the dropout probability; key: the member's
+    mask key (`mask_key`)."""
+    L = sizes.shape[0] - 1
+    steps, B = idx.shape[0], _U(idx.shape[1])
+    D, P = _U(sizes[0]), _U(theta.shape[0])
+    H = _U(0)
+    widest = _U(0)
+    for l in range(L + 1):
+        widest = max(widest, _U(sizes[l]))
+        if 0 < l < L:
+            H += _U(sizes[l])
+    woff, boff, aoff, moff, n_act = _offsets(sizes, B)
+    A = np.zeros(n_act, np.float32)      # each layer's input, then the output, (B, width) blocks
+    dmask = np.zeros(n_act, np.float32)  # d(activation)/d(pre-activation): scale or 0
+    dz = np.zeros(B * widest, np.float32)
+    da = np.zeros(B * widest, np.float32)
+    grad = np.zeros(P, np.float32)
+    wt = np.zeros(widest * widest, np.float32)
+    zero = _F(0.0)
+    fscale = _F(1.0 / (1.0 - p))
+    b1, b2 = ADAM_BETAS
+    total = 0.0
+    for s in range(steps):
+        for i in range(B):
+            r = _U(idx[s, i])
+            for k in range(D):
+                A[i * D + k] = obs[r * D + k]
+        # forward: each output is its bias plus the inputs' terms in input order
+        for l in range(L):
+            n_in, n_out = _U(sizes[l]), _U(sizes[l + 1])
+            wo, bo, ai, az = woff[l], boff[l], aoff[l], aoff[l + 1]
+            for i in range(B):
+                zr, xr = az + i * n_out, ai + i * n_in
+                for j in range(n_out):
+                    A[zr + j] = theta[bo + j]
+                for k in range(n_in):
+                    a = A[xr + k]
+                    row = wo + k * n_out
+                    for j in range(n_out):
+                        A[zr + j] += a * theta[row + j]
+                if l < L - 1:
+                    kr = ((_U(t0) + _U(s)) * B + i) * H + moff[l]
+                    for j in range(n_out):
+                        z = A[zr + j]
+                        f = fscale if (z > zero) & kept(key, kr + j, p) else zero
+                        dmask[zr + j] = f
+                        A[zr + j] = z * f
+        # the minibatch mean of the squared error, and its gradient at the output
+        loss = 0.0
+        ol = aoff[L]
+        for i in range(B):
+            e = A[ol + i] - act[_U(idx[s, i])]
+            loss += e * e
+            dz[i] = _F(2.0) * e / _F(B)
+        total += loss / float(B)
+        # backward: dW = x^T dz, db = sum dz, dx = dz W^T (through W's transpose, unit stride)
+        for l in range(L - 1, -1, -1):
+            n_in, n_out = _U(sizes[l]), _U(sizes[l + 1])
+            wo, bo, ai = woff[l], boff[l], aoff[l]
+            for q in range(wo, bo + n_out):
+                grad[q] = zero
+            for i in range(B):
+                dr, xr = i * n_out, ai + i * n_in
+                for j in range(n_out):
+                    grad[bo + j] += dz[dr + j]
+                for k in range(n_in):
+                    a = A[xr + k]
+                    row = wo + k * n_out
+                    for j in range(n_out):
+                        grad[row + j] += a * dz[dr + j]
+            if l > 0:
+                for k in range(n_in):
+                    for j in range(n_out):
+                        wt[j * n_in + k] = theta[wo + k * n_out + j]
+                for i in range(B):
+                    dr, xr = i * n_out, i * n_in
+                    for k in range(n_in):
+                        da[xr + k] = zero
+                    for j in range(n_out):
+                        d = dz[dr + j]
+                        row = j * n_in
+                        for k in range(n_in):
+                            da[xr + k] += d * wt[row + k]
+                for i in range(B):
+                    xr = i * n_in
+                    for k in range(n_in):
+                        dz[xr + k] = da[xr + k] * dmask[ai + xr + k]
+        # Adam
+        t = t0 + s + 1
+        step_size = _F(lr / (1.0 - b1 ** t))
+        bc2 = _F(np.sqrt(1.0 - b2 ** t))
+        fb1, fb2, c1, c2, eps = _F(b1), _F(b2), _F(1.0 - b1), _F(1.0 - b2), _F(ADAM_EPS)
+        for q in range(P):
+            g = grad[q]
+            mq = fb1 * m[q] + c1 * g
+            vq = fb2 * v[q] + c2 * g * g
+            m[q] = mq
+            v[q] = vq
+            theta[q] -= step_size * mq / (np.sqrt(vq) / bc2 + eps)
+    return total / max(steps, 1)
