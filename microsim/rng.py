@@ -93,7 +93,8 @@ def next_u64(s):
 
 
 @kernel
-def _unit(u):
+def unit(u):
+    """A 64-bit draw as a uniform double in [0, 1) with 53 random bits."""
     return float(u >> _U64(11)) * (1.0 / 9007199254740992.0)
 
 
@@ -105,7 +106,7 @@ def _unit_open(u):
 @kernel
 def uniform(s):
     """Uniform double in [0, 1) with 53 random bits."""
-    return _unit(next_u64(s))
+    return unit(next_u64(s))
 
 
 @kernel
@@ -150,7 +151,7 @@ def _normal_edge(u, s0, s1, s2, s3):
                     break
             return (_R + xt if hz > 0 else -(_R + xt)), s0, s1, s2, s3
         u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
-        if FN[iz] + _unit(u) * (FN[iz - 1] - FN[iz]) < math.exp(-0.5 * x * x):
+        if FN[iz] + unit(u) * (FN[iz - 1] - FN[iz]) < math.exp(-0.5 * x * x):
             return x, s0, s1, s2, s3
         u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
 

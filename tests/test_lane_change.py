@@ -78,7 +78,7 @@ def test_no_change_violates_the_safety_criterion(xi, vi, dl, vl, df, vf, a_c, d_
     free_nf = 1.3 * (1 - (vf / 30.0) ** 4)
     a_new = idm_accel(vi, vl, x_nl - 5.0 - xi, 30.0, 1.0, 1.3, 2.0, 4.0, 2.0)
     a_new = min(max(a_new, -4.5), 2.6)
-    margin = mobil(p, a_c, a_new, d_of, left, True, x_nl, vl, xi, vi, True, x_nf, vf, free_nf, np.inf)
+    margin = mobil(p, a_c, a_new, d_of, left, True, x_nl, vl, xi, vi, True, x_nf, vf, free_nf, np.inf, np.nan)
     if margin > -np.inf:
         assert x_nl - 5.0 - xi > 0.0 and xi - 5.0 - x_nf > 0.0, "gaps must be positive"
         a_nf_new = min(max(idm_accel(vf, vi, xi - 5.0 - x_nf, 30.0, 1.0, 1.3, 2.0, 4.0, 2.0), -4.5), 2.6)

@@ -17,16 +17,18 @@ from microsim.jit_cache import kernel
 from microsim import accumulators as ACC
 from microsim.kernels.lanes import rebuild_lane
 from microsim.kernels.longitudinal import bound_human, clip_accel, human_accel_parts, human_raw
-from microsim.rng import uniform
+from microsim.modes import RoadKind
+from microsim.rng import next_u64_r, unit
 
 
 @kernel
-def mobil(p, a_c, a_new, d_of, left, has_nl, x_nl, v_nl, xi, vi, has_nf, x_nf, v_nf, free_nf, cap_nf):
+def mobil(p, a_c, a_new, d_of, left, has_nl, x_nl, v_nl, xi, vi, has_nf, x_nf, v_nf, free_nf, cap_nf, a_nf):
     """MOBIL margin of one candidate change, from scalars only.
 
     a_c, a_new: the changer's acceleration now and behind its new leader; d_of: the old
     follower's gain; (x, v) of the new leader nl and new follower nf (free_nf, cap_nf: nf's
-    free-road term and limit cap). Returns incentive - threshold (> 0: change), or -inf if unsafe.
+    free-road term and limit cap; a_nf: its acceleration now behind nl, or nan to work it out).
+    Returns incentive - threshold (> 0: change), or -inf if unsafe.
     """
     length = p.len
     if has_nl and x_nl - length - xi <= 0.0:
@@ -40,7 +42,9 @@ def mobil(p, a_c, a_new, d_of, left, has_nl, x_nl, v_nl, xi, vi, has_nf, x_nf, v
         a_nf_new = human_accel_parts(p, v_nf, free_nf, cap_nf, True, vi, xi - length - x_nf)
         if a_nf_new < -p.lc_bsafe:
             return -np.inf
-        d_nf = a_nf_new - human_accel_parts(p, v_nf, free_nf, cap_nf, has_nl, v_nl, x_nl - length - x_nf)
+        if np.isnan(a_nf):
+            a_nf = human_accel_parts(p, v_nf, free_nf, cap_nf, has_nl, v_nl, x_nl - length - x_nf)
+        d_nf = a_nf_new - a_nf
     gain = (a_new - a_c) + p.lc_polite * (d_nf + d_of)
     thr = p.lc_thresh + (p.lc_bias if left else -p.lc_bias)
     return gain - thr
@@ -60,10 +64,16 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
     """Generate phase: humans who reconsider this step propose their best safe, worthwhile change.
 
     Walking a lane front to back, the insertion index into each neighbour lane only grows, so it
-    is carried along rather than searched. Returns the number of proposals."""
+    is carried along rather than searched. A human follower's acceleration behind its current
+    leader is its command of this step, a_cmd, bit for bit (the same function of the same
+    operands), so it is read back rather than worked out again; an AV's (its controller's) and
+    that of a ring lane's front vehicle behind no one (it follows a lap ahead) are worked out.
+    The stream is carried in locals through the loop. Returns the number of proposals."""
     p_look = p.lc_freq * p.dt
     length = p.len
     n_prop = 0
+    ring = int(p.road_kind) == RoadKind.RING
+    r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]
     for l in range(n_lanes):
         n = count[l]
         j_r, j_l = 0, 0
@@ -76,8 +86,10 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
                 j_l = _advance(order[l + 1], count[l + 1], x, j_l, xi)
             if is_av[i]:
                 continue
-            if p_look < 1.0 and uniform(rs) >= p_look:
-                continue
+            if p_look < 1.0:
+                u, r0, r1, r2, r3 = next_u64_r(r0, r1, r2, r3)
+                if unit(u) >= p_look:
+                    continue
             vi, fi, ci = v[i], free[i], cap[i]
             # the old follower's gain does not depend on the target lane
             d_of = 0.0
@@ -89,7 +101,8 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
                     a_o_new = human_accel_parts(p, v[of], free[of], cap[of], True, v[ol], x[ol] - length - x[of])
                 else:
                     a_o_new = human_accel_parts(p, v[of], free[of], cap[of], False, 0.0, 0.0)
-                d_of = a_o_new - human_accel_parts(p, v[of], free[of], cap[of], True, vi, gap_o)
+                a_o = a_cmd[of] if not is_av[of] else human_accel_parts(p, v[of], free[of], cap[of], True, vi, gap_o)
+                d_of = a_o_new - a_o
             best, best_tl, best_j, best_nf, best_a, best_raw = 0.0, -1, -1, -1, 0.0, 0.0
             # right first: on a tie the keep-right move wins
             for side in range(2):
@@ -104,14 +117,16 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
                 x_nl, v_nl = (x[nl], v[nl]) if has_nl else (0.0, 0.0)
                 raw = human_raw(p, vi, fi, has_nl, v_nl, x_nl - length - xi)
                 a_new = bound_human(p, raw, ci)
+                a_nf = a_cmd[nf] if has_nf and not is_av[nf] and (has_nl or not ring) else np.nan
                 margin = mobil(p, a_cmd[i], a_new, d_of, side == 1, has_nl, x_nl, v_nl, xi, vi,
-                               has_nf, x[nf], v[nf], free[nf], cap[nf])
+                               has_nf, x[nf], v[nf], free[nf], cap[nf], a_nf)
                 if margin > best:
                     best, best_tl, best_j, best_nf, best_a, best_raw = margin, tl, j, (nf if has_nf else -1), a_new, raw
             if best_tl >= 0:
                 prop[n_prop], prop_tl[n_prop], prop_j[n_prop] = i, best_tl, best_j
                 prop_nf[n_prop], prop_a[n_prop], prop_raw[n_prop] = best_nf, best_a, best_raw
                 n_prop += 1
+    rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     return n_prop
 
 
