@@ -97,11 +97,12 @@ def cmd_demo(args):
 
 
 def cmd_reproduce(args):
-    from imitation.report import terminal_summary
+    from imitation.report import terminal_summary, timings_table
     from imitation.reproduce import reproduce
     out = args.out or ("out/reproduce_quick" if args.quick else "results")
     s = reproduce(out, quick=args.quick)
     print(terminal_summary(s))
+    print(timings_table(s["timings_s"]))
     print(f"wall time {s['timings_s']['total']:.0f} s; report -> {out}/REPRODUCTION.md, figures -> {out}/figures")
 
 

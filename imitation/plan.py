@@ -16,6 +16,7 @@ EVAL_HORIZON = 1200.0  # [s] the authors' evaluation scripts: 3000 steps after t
 PENETRATIONS = (0.025, 0.05, 0.075, 0.1)
 HUMAN_A = (0.9, 1.1, 1.3, 1.5, 1.7)             # IDM a of the humans [m/s^2]; the paper's is 1.3
 LC_FREQUENCY = (0.25, 0.5, 1.0, 2.0, 4.0)       # lane reconsiderations per second; ours is 1.0
+PARTS = ("warmups", "train", "grid", "ablation", "robustness", "diagnostics", "figures")  # timings.json's wall parts
 ROBUST_METHODS = ("baseline", "expert", "imitated_current", "imitated_history")
 
 

@@ -3,7 +3,7 @@ its results; the claims and their tolerances live in `imitation.claims`."""
 import numpy as np
 
 from imitation.claims import CLAIMS, verdict
-from imitation.plan import EVAL_HORIZON, HUMAN_A, LC_FREQUENCY, METHODS, PENETRATIONS, ROBUST_METHODS
+from imitation.plan import EVAL_HORIZON, HUMAN_A, LC_FREQUENCY, METHODS, PARTS, PENETRATIONS, ROBUST_METHODS
 from microsim import plots, scenarios
 from microsim.io import atomic
 from microsim.runs import ACCEL, ACCEL_PAPER, MPG, MPG_PAPER, OUTFLOW, compare_heatmap, grid_values, marks
@@ -178,6 +178,14 @@ def terminal_summary(s):
     return render(["method", "mpg (paper's def.)", "mpg", "mpg vs base [%]", "|accel| (paper's def.)",
                    "|accel| vs base [%]", "outflow", "outflow vs base [%]"], rows,
                   title="grid averages (imitated: mean over seeds)")
+
+
+def timings_table(timings):
+    """Where the study's time went: each part's wall time, and the training workers' split."""
+    rows = [[k, timings[k]] for k in PARTS if k in timings] + [["total", timings.get("total", float("nan"))]]
+    for k, v in timings.get("train_worker_s", {}).items():
+        rows.append([f"train: {k.replace('_', ' ')} (worker-s)", v])
+    return render(["part", "seconds"], rows, title="where the time went (wall, but for the workers' split)")
 
 
 # ---- figures --------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ import numpy as np
 from imitation import config as tconfig
 from imitation import report
 from imitation.evaluate import policy_config
-from imitation.plan import (HUMAN_A, KEYS, LC_FREQUENCY, METHODS, PENETRATIONS, ROBUST_METHODS, VARIANTS,
+from imitation.plan import (HUMAN_A, KEYS, LC_FREQUENCY, METHODS, PARTS, PENETRATIONS, ROBUST_METHODS, VARIANTS,
                             train_config, train_overrides)
 from microsim import scenarios
 from microsim.io import write_json, write_text
@@ -75,7 +75,7 @@ class Study:
         r = fn()
         if not done_before:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
-            self.timings["total"] = sum(v for k, v in self.timings.items() if k != "total")
+            self.timings["total"] = sum(v for k, v in self.timings.items() if k in PARTS)
             write_json(self.out / "timings.json", self.timings)
         return r
 
@@ -87,9 +87,8 @@ class Study:
 
     # ---- 1. training ---------------------------------------------------------------------------
 
-    def train_all(self, bar):
-        """Every DAgger run, as groups of one observation width (imitation.dagger.Trainer) on
-        `plan.workers` processes of one core each; a group's runs share its model and its batches."""
+    def _jobs(self):
+        """Per worker, its groups still to train: [[(group folder, [(overrides, run folder)])]]."""
         runs = [(v, sd) for v in VARIANTS for sd in range(self.plan.seeds)]
         jobs = []
         for share in training_plan(runs, self.plan.workers):
@@ -99,12 +98,20 @@ class Study:
                       if not all(_is_trained(self.run_dir(v, sd), train_config(self.plan, v, sd)) for v, sd in g)]
             if groups:
                 jobs.append(groups)
-        total = len(runs) * train_config(self.plan, "imitated_history", 0).dagger.epochs
+        return jobs
+
+    def warm_up(self):
+        """The rollout cells' warm-ups, once here, so the training workers only read the cache."""
+        from microsim.simulate import warm_states
+        warm_states(scenarios.grid(train_config(self.plan, "imitated_history", 0).scenario),
+                    threads=self.plan.threads, progress=self.progress)
+
+    def train_all(self, bar):
+        """Every DAgger run, as groups of one observation width (imitation.dagger.Trainer) on
+        `plan.workers` processes of one core each; a group's runs share its simulator batches."""
+        jobs = self._jobs()
+        total = len(VARIANTS) * self.plan.seeds * train_config(self.plan, "imitated_history", 0).dagger.epochs
         if jobs:
-            # the first warm-ups happen here once, so the workers only read the cache
-            from microsim.simulate import warm_states
-            warm_states(scenarios.grid(train_config(self.plan, "imitated_history", 0).scenario),
-                        threads=self.plan.threads, progress=self.progress)
             import multiprocessing as mp
             with ProcessPoolExecutor(max_workers=self.plan.workers, mp_context=mp.get_context("spawn")) as ex:
                 futs = [ex.submit(_train_worker, groups) for groups in jobs]
@@ -113,7 +120,20 @@ class Study:
                     self._train_progress(bar, total)
                 for f in futs:
                     f.result()  # re-raise a worker's error
+            self.timings["train_worker_s"] = self._worker_seconds()
         self._train_progress(bar, total)
+
+    def _worker_seconds(self):
+        """Where the training workers' time went, summed over the groups (worker-seconds, not wall)."""
+        out = {"rollouts": 0.0, "minibatch_steps": 0.0}
+        for v in VARIANTS:
+            for seed in range(self.plan.seeds):
+                p = self.run_dir(v, seed) / "train_log.json"
+                if p.exists():  # each member's log holds its group's totals: a 1/G share each
+                    lg = json.loads(p.read_text())
+                    out["rollouts"] += lg["rollout_s"] / lg["group"]
+                    out["minibatch_steps"] += lg["train_s"] / lg["group"]
+        return out
 
     def _train_progress(self, bar, total):
         done = 0
@@ -257,6 +277,7 @@ class Study:
             bar = tqdm(total=total, desc="reproduce", unit="step", dynamic_ncols=True)
         trained = all(_is_trained(self.run_dir(v, sd), train_config(self.plan, v, sd))
                       for v in VARIANTS for sd in range(self.plan.seeds))
+        self._timed("warmups", self.warm_up, trained)
         self._timed("train", lambda: self.train_all(bar), trained)
         steps = (("grid", self.grid), ("ablation", self.ablation), ("robustness", self.robustness),
                  ("diagnostics", self.diagnostics))

@@ -23,6 +23,12 @@ def test_quick_reproduction_end_to_end_and_resume(tmp_path):
     for f in ("fig1_timespace_baseline.png", "fig3_gap_recovery.png", "fig4_mpg.png", "fig6_penetration.png"):
         assert (out / "figures" / f).stat().st_size > 5_000, f
     assert s["ablation"]["imitated_no_gap_recovery"]["av_gap_mean_m"] > 0
+    # where the time went: every part's wall time, and the training workers' split
+    t = json.loads((out / "timings.json").read_text())
+    assert all(t[k] > 0 for k in ("warmups", "train", "grid", "ablation", "robustness", "diagnostics", "figures"))
+    assert t["total"] == pytest.approx(sum(t[k] for k in ("warmups", "train", "grid", "ablation", "robustness",
+                                                          "diagnostics", "figures")))
+    assert t["train_worker_s"]["rollouts"] > 0 and t["train_worker_s"]["minibatch_steps"] > 0
     # a second run finds every part done and only redraws the report: no part's file is rewritten,
     # and timings.json, which a part adds its wall time to only when it runs, is unchanged
     parts = [out / n / f"{n}.json" for n in ("grid", "ablation", "robustness", "diagnostics")]
