@@ -6,8 +6,8 @@ For each group size G: G runs of the `imitated_history` variant (seeds 0..G-1, t
 counts unless --quick) are set up as one `imitation.dagger.Trainer`, seeded with their initial
 expert rollouts (untimed), then one epoch is timed in its two parts:
 
-- torch: `steps_per_epoch` Adam steps of `batch_size` rows for every member (one stacked model,
-  one batched product per layer, one fused Adam), on 1 thread as DAgger runs them;
+- minibatch steps: `steps_per_epoch` Adam steps of `batch_size` rows for every member, one compiled
+  call per member (imitation/train_kernel.py), on 1 thread as DAgger runs them;
 - rollouts: `rollouts_per_epoch` policy rollouts per member, all in one simulator batch, on
   `--threads` numba threads.
 
@@ -29,7 +29,7 @@ QUICK = {"dagger.steps_per_epoch": 50, "dagger.initial_rollouts": 2, "dagger.rol
 
 
 def time_group(G, threads, quick, repeats):
-    """(torch seconds per group step, rollout seconds per epoch, settings) for a group of G runs."""
+    """(minibatch seconds per group step, rollout seconds per epoch, settings) for a group of G runs."""
     over = dict(QUICK) if quick else {}
     cfgs = [tconfig.build({**over, "seed": s, "threads": threads}) for s in range(G)]
     with tempfile.TemporaryDirectory() as d:
@@ -39,7 +39,7 @@ def time_group(G, threads, quick, repeats):
             m.add_chunk(obs, act, steps)
         tr.export()
         tr.rollouts(1, "policy")  # compile the policy path, untimed
-        torch_s, roll_s = [], []
+        step_s, roll_s = [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
             tr.train_epoch()
@@ -47,10 +47,10 @@ def time_group(G, threads, quick, repeats):
             tr.export()
             tr.rollouts(dg.rollouts_per_epoch, "policy")
             t2 = time.perf_counter()
-            torch_s.append((t1 - t0) / dg.steps_per_epoch)
+            step_s.append((t1 - t0) / dg.steps_per_epoch)
             roll_s.append(t2 - t1)
         pairs = sum(m.data.n for m in tr.members)
-    return min(torch_s), min(roll_s), {"steps_per_epoch": dg.steps_per_epoch, "batch_size": dg.batch_size,
+    return min(step_s), min(roll_s), {"steps_per_epoch": dg.steps_per_epoch, "batch_size": dg.batch_size,
                                        "rollouts_per_epoch": dg.rollouts_per_epoch,
                                        "horizon_s": cfgs[0].scenario.sim.horizon, "pairs_trained_on": pairs}
 
@@ -65,18 +65,18 @@ def main(argv=None):
     rows, data = [], {"benchmark": "train_speed", "quick": args.quick, "groups": []}
     for G in args.groups:
         step_s, roll_s, settings = time_group(G, threads, args.quick, repeats)
-        data["groups"].append({"G": G, "torch_s_per_group_step": step_s, "torch_s_per_member_step": step_s / G,
+        data["groups"].append({"G": G, "minibatch_s_per_group_step": step_s, "minibatch_s_per_member_step": step_s / G,
                                "rollout_s_per_epoch": roll_s, "rollout_s_per_member_epoch": roll_s / G,
                                "threads": threads, **settings})
         rows.append([G, step_s * 1e3, step_s / G * 1e3, step_s * settings["steps_per_epoch"], roll_s, roll_s / G])
     one = data["groups"][0]
     for g in data["groups"]:
-        g["member_step_speedup_vs_first"] = one["torch_s_per_member_step"] / g["torch_s_per_member_step"]
+        g["member_step_speedup_vs_first"] = one["minibatch_s_per_member_step"] / g["minibatch_s_per_member_step"]
     data["machine"] = machine_info([threads])
-    table = render(["runs in group", "torch ms / Adam step", "ms / member-step", "torch s / epoch",
+    table = render(["runs in group", "ms / Adam step of the group", "ms / member-step", "minibatch s / epoch",
                     "rollouts s / epoch", "rollouts s / member-epoch"], rows,
                    title=f"one DAgger epoch ({'quick' if args.quick else 'paper counts'}, best of {repeats}; "
-                         f"torch on 1 thread, rollouts on {threads})")
+                         f"minibatch steps on 1 thread, rollouts on {threads})")
     finish(args.out, "train_speed", data, [table], t_start)
     return data
 

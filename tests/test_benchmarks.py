@@ -92,7 +92,7 @@ def test_train_speed_quick(tmp_path):
     _machine_ok(d["machine"])
     assert [g["G"] for g in d["groups"]] == [1, 2]
     for g in d["groups"]:
-        assert _positive(g["torch_s_per_group_step"]) and _positive(g["rollout_s_per_epoch"])
+        assert _positive(g["minibatch_s_per_group_step"]) and _positive(g["rollout_s_per_epoch"])
         assert g["pairs_trained_on"] > 0
 
 
