@@ -8,8 +8,9 @@ from typing import NamedTuple
 import numpy as np
 
 from controllers.validation import ConfigError
-from microsim import plots, scenarios
+from microsim import plots, scenarios, tasks
 from microsim.config import apply_overrides, parse_set_args, to_dict
+from microsim.engine import LocalEngine
 from microsim.io import write_json
 from microsim.metrics import grid_average
 from microsim.simulate import simulate
@@ -99,18 +100,21 @@ def run_with_baseline(cfg, out, plot=True, threads=None):
     return m, base
 
 
-def run_grids(methods, threads=None, quiet=False):
+def run_grids(methods, threads=None, quiet=False, engine=None):
     """{name: the 27 cells' metrics} for each method's config; methods whose scenarios can share a
-    batch (the same observation spec) run as one batch, each scenario with its own policy."""
+    batch (the same observation spec) run as one batch, each scenario with its own policy. The
+    batches run as tasks of `engine` (default: this process, on `threads` numba threads)."""
     batches = {}
     for name, cfg in methods.items():
         batches.setdefault((cfg.obs.history, cfg.obs.every), []).append(name)
+    groups = list(batches.values())
+    grids = [[scenarios.grid(methods[n]) for n in names] for names in groups]
+    results = tasks.run(engine or LocalEngine(threads), [[c for g in gs for c in g] for gs in grids],
+                        progress=not quiet)
     out = {}
-    for names in batches.values():
-        grids = [scenarios.grid(methods[n]) for n in names]
-        res = simulate([c for g in grids for c in g], threads=threads, progress=not quiet)
+    for names, gs, res in zip(groups, grids, results):
         k = 0
-        for name, cells in zip(names, grids):
+        for name, cells in zip(names, gs):
             out[name] = [dict(cell=scenarios.cell_name(c), inflow=c.inflow.rate, end_speed=c.road.end_speed,
                               controller=c.av.controller, seed=c.sim.seed, **m)
                          for c, m in zip(cells, res.metrics[k:k + len(cells)])]
@@ -128,7 +132,7 @@ def grid_values(cells, key):
     return vals
 
 
-def run_grid(cfg, out, threads=None, quiet=False):
+def run_grid(cfg, out, threads=None, quiet=False, engine=None):
     """All 27 cells as one batch (and the all-human baseline beside any controller)."""
     if cfg.is_ring:
         raise ConfigError(f"--grid applies to open roads; scenario {cfg.name!r} is a ring")
@@ -136,15 +140,15 @@ def run_grid(cfg, out, threads=None, quiet=False):
     if cfg.av.controller != "idm":
         methods["baseline"] = cfg.with_controller("idm")
     methods["baseline" if cfg.av.controller == "idm" else cfg.av.controller] = cfg
-    return run_methods_grid(methods, out, threads, quiet)
+    return run_methods_grid(methods, out, threads, quiet, engine)
 
 
-def run_methods_grid(methods, out, threads=None, quiet=False):
+def run_methods_grid(methods, out, threads=None, quiet=False, engine=None):
     """Each method's config over the 27 cells; writes cells/, grid.json, heatmaps and, with several
     methods, side-by-side comparisons. The first method is the reference."""
     out = Path(out)
     t0 = time.perf_counter()
-    results = run_grids(methods, threads, quiet)
+    results = run_grids(methods, threads, quiet, engine)
     first = next(iter(methods.values()))
     summary = {"scenario": first.name, "configs": {n: to_dict(c) for n, c in methods.items()},
                "inflows": scenarios.GRID_INFLOWS, "end_speeds": scenarios.GRID_END_SPEEDS, "methods": {}}

@@ -35,13 +35,23 @@ class Result:
     data: object = None                 # Data of (observation, expert action) pairs when collecting
 
 
+# what the scenarios of one batch share (a batch is one State of one shape, one time grid, one
+# observation layout): simulate() refuses a batch where any of these differ
+BATCH_FIELDS = (("road.kind", lambda c: c.road.kind), ("road.lanes", lambda c: c.road.lanes),
+                ("sim.dt", lambda c: c.sim.dt), ("sim.warmup", lambda c: c.sim.warmup),
+                ("sim.horizon", lambda c: c.sim.horizon), ("capacity", lambda c: c.capacity()),
+                ("obs.history", lambda c: c.obs.history), ("obs.every", lambda c: c.obs.every))
+
+
+def batch_key(cfg):
+    """The values of BATCH_FIELDS: configs with equal keys can run as one batch."""
+    return tuple(get(cfg) for _, get in BATCH_FIELDS)
+
+
 def _check_batch(configs):
     c0 = configs[0]
     for c in configs[1:]:
-        for what, get in (("road.kind", lambda c: c.road.kind), ("road.lanes", lambda c: c.road.lanes),
-                          ("sim.dt", lambda c: c.sim.dt), ("sim.warmup", lambda c: c.sim.warmup),
-                          ("sim.horizon", lambda c: c.sim.horizon), ("capacity", lambda c: c.capacity()),
-                          ("obs.history", lambda c: c.obs.history), ("obs.every", lambda c: c.obs.every)):
+        for what, get in BATCH_FIELDS:
             if get(c) != get(c0):
                 raise ConfigError(f"{what}={get(c)!r} differs within one batch (first scenario has {get(c0)!r}); "
                                   "a batch shares road kind, lanes, time grid, geometry, observation and policy")
@@ -57,19 +67,26 @@ def set_threads(threads, batch=None):
     return numba.get_num_threads()
 
 
-def load_policies(configs):
-    """(KernelPolicies, per-scenario index) for a batch: every distinct av.policy file of the scenarios
-    that run the "policy" controller, stacked in order of first use; a placeholder when none does.
-    A scenario's result does not depend on which other policies share its batch."""
+def policy_paths(configs):
+    """The distinct av.policy files of the scenarios that run the "policy" controller, in order of first use."""
     paths = []
     for c in configs:
         if c.av.controller == "policy" and c.av.policy not in paths:
             paths.append(c.av.policy)
+    return paths
+
+
+def load_policies(configs, loaded=None):
+    """(KernelPolicies, per-scenario index) for a batch: every distinct av.policy file of the scenarios
+    that run the "policy" controller, stacked in order of first use; a placeholder when none does.
+    `loaded` {path: policy_file.load(path)} holds files already read (by a driver, for its workers).
+    A scenario's result does not depend on which other policies share its batch."""
+    paths = policy_paths(configs)
     if not paths:
         return no_policy(), [0] * len(configs)
     arrays = []
     for path in paths:
-        pol, meta = policy_file.load(path)
+        pol, meta = loaded[path] if loaded and path in loaded else policy_file.load(path)
         c = next(c for c in configs if c.av.policy == path)
         if meta["history"] != c.obs.history or abs(meta["every_s"] - c.obs.every) > 1e-9:
             raise ConfigError(f"obs.history={c.obs.history} obs.every={c.obs.every:g} do not match the policy "
@@ -143,23 +160,37 @@ class _ScaledBar:
         self.bar.update(n * self.k)
 
 
+def run_warmups(configs, threads=None, progress=False):
+    """The warm-ups of configs simulated now as one batch, no cache: (State, wall_s). Warm-ups are
+    all human and run without observation history (docs/architecture.md, snapshots)."""
+    set_threads(threads, len(configs))
+    sub = [replace(c, obs=replace(c.obs, history=0)) for c in configs]
+    st = make_state(sub)
+    runner = Stepper(np.stack([pack(c) for c in configs]), st)
+    runner.compile()
+    w = configs[0].sim.warmup_steps
+    bar = _progress(w * len(sub), f"warm-up x{len(sub)}", progress)
+    wall = runner.step(w, _ScaledBar(bar, len(sub)) if bar else None)
+    if bar:
+        bar.close()
+    return st, wall
+
+
+def start_state(configs, states):
+    """The batch State of configs from one end-of-warm-up state per scenario (copied): the
+    observation history starts empty at its configured size, since warm-ups are all human."""
+    state = snapshot.concat(states)
+    B, N = state.x.shape
+    return state._replace(hist=np.zeros((B, N, configs[0].obs.history, 3)), hist_n=np.zeros((B, N), np.int64))
+
+
 def warm_states(configs, use_cache=True, threads=None, progress=False):
     """Batch State at the end of warm-up, from the snapshot cache where possible.
 
     Returns (state, warmup_wall_s, n_cached)."""
     set_threads(threads, len(configs))
-    P = np.stack([pack(c) for c in configs])
-    w = configs[0].sim.warmup_steps
     keys = [snapshot.warmup_key(c) for c in configs]
-    states = [None] * len(configs)
-    if use_cache:
-        for b, k in enumerate(keys):
-            path = snapshot.cache_dir() / f"{k}.npz"
-            if path.exists():
-                try:
-                    states[b] = snapshot.load(path)[0]
-                except snapshot.SnapshotError:
-                    states[b] = None  # a stale or broken cache entry is rebuilt below, never used
+    states = [snapshot.load_warmup(k) if use_cache else None for k in keys]
     # scenarios that share a warm-up (seeds of a policy, say) warm it up once
     first = {}
     for b, s in enumerate(states):
@@ -168,26 +199,15 @@ def warm_states(configs, use_cache=True, threads=None, progress=False):
     missing = list(first.values())
     wall = 0.0
     if missing:
-        sub = [replace(configs[b], obs=replace(configs[b].obs, history=0)) for b in missing]
-        st = make_state(sub)
-        runner = Stepper(P[missing], st)
-        runner.compile()
-        bar = _progress(w * len(sub), f"warm-up x{len(sub)}", progress)
-        wall = runner.step(w, _ScaledBar(bar, len(sub)) if bar else None)
-        if bar:
-            bar.close()
+        st, wall = run_warmups([configs[b] for b in missing], threads, progress)
         for j, b in enumerate(missing):
             if use_cache:
-                snapshot.save(snapshot.cache_dir() / f"{keys[b]}.npz", st, j, {"key": keys[b]})
+                snapshot.save_warmup(keys[b], st, j)
             states[b] = scenarios_of(st, j, copy=True)
     for b, s in enumerate(states):
         if s is None:
             states[b] = copy_state(states[first[keys[b]]])
-    state = snapshot.concat(states)
-    # warm-ups are all human, so the AV observation history starts empty at its configured size
-    B, N = state.x.shape
-    state = state._replace(hist=np.zeros((B, N, configs[0].obs.history, 3)), hist_n=np.zeros((B, N), np.int64))
-    return state, wall, len(configs) - len(missing)  # scenarios that did not run their own warm-up
+    return start_state(configs, states), wall, len(configs) - len(missing)  # scenarios that did not run their own warm-up
 
 
 def reseed(state, seeds):
@@ -197,7 +217,7 @@ def reseed(state, seeds):
 
 
 def simulate(configs, *, threads=None, record=False, progress=False, use_cache=None, state=None,
-             collect=0.0, data_capacity=0, salts=None):
+             collect=0.0, data_capacity=0, salts=None, policies=None):
     """Simulate a batch of scenarios through warm-up and the evaluation window.
 
     Parameters
@@ -212,6 +232,7 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
                               AV-steps in the control range, into `Result.data`
     data_capacity : int       pairs kept per scenario when collecting (the count beyond is reported)
     salts : list of int       per-scenario salt of the keep decision (default: the seeds)
+    policies : dict           {av.policy path: policy_file.load(path)} already read (default: read the files)
     """
     configs = list(configs) if isinstance(configs, (list, tuple)) else [configs]
     _check_batch(configs)
@@ -222,7 +243,7 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     c0 = configs[0]
     if use_cache is None:
         use_cache = not c0.is_ring
-    pol, pol_index = load_policies(configs)
+    pol, pol_index = load_policies(configs, policies)
     salts = salts if salts is not None else [c.sim.seed for c in configs]
     P = np.stack([pack(c, collect, s, k) for c, s, k in zip(configs, salts, pol_index)])
     compile_s = Stepper(P[:1], make_state(configs[:1]), pol=pol).compile()

@@ -63,3 +63,20 @@ def warmup_key(cfg):
 
 def cache_dir():
     return Path(os.environ.get("MICROSIM_CACHE", Path.home() / ".cache" / "microsim")) / "warmup"
+
+
+def load_warmup(key):
+    """The cached end-of-warm-up State of a warm-up key, or None (a missing, stale or broken entry:
+    it is rebuilt by its caller, never used)."""
+    path = cache_dir() / f"{key}.npz"
+    if not path.exists():
+        return None
+    try:
+        return load(path)[0]
+    except SnapshotError:
+        return None
+
+
+def save_warmup(key, state, b=None):
+    """Cache an end-of-warm-up State (or scenario b of a batch) under its warm-up key."""
+    save(cache_dir() / f"{key}.npz", state, b, {"key": key})
