@@ -1,4 +1,5 @@
-"""Command line: `microsim run`, `microsim scenarios`, `microsim gap-recovery` (docs/architecture.md contract; the demo is `imitation demo`).
+"""Command line: `microsim run`, `microsim sweep`, `microsim scenarios`, `microsim gap-recovery`
+(docs/architecture.md contract; the demo is `imitation demo`).
 
 The runs themselves are library functions in microsim/runs.py; this module only parses.
 """
@@ -6,7 +7,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from microsim import command, scenarios
+from microsim import command, engine, scenarios
+from controllers.validation import ConfigError
 from microsim.config import CONTROLLERS, known_keys
 from microsim.io import write_json
 from microsim.runs import build_config, run_grid, run_one, run_with_baseline
@@ -40,12 +42,24 @@ def cmd_scenarios(_args):
 def cmd_run(args):
     cfg = build_config(args.scenario, args.set, args.controller, args.seed)
     out = args.out or f"out/{cfg.name}" + ("_grid" if args.grid else "")
+    if args.engine != "local" and not args.grid:
+        raise ConfigError(f"engine={args.engine!r} applies to --grid and `microsim sweep`; a single run is one "
+                          "batch, run here (drop --engine, or add --grid)")
     if args.grid:
-        run_grid(cfg, out, args.threads)
+        if cfg.is_ring:
+            raise ConfigError(f"--grid applies to open roads; scenario {cfg.name!r} is a ring")
+        with engine.get_engine(args.engine, args.address, args.threads) as eng:
+            run_grid(cfg, out, args.threads, engine=eng)
     elif cfg.av.controller != "idm" and not args.no_baseline:
         run_with_baseline(cfg, out, plot=not args.no_plot, threads=args.threads)
     else:
         run_one(cfg, out, plot=not args.no_plot, threads=args.threads)
+
+
+def cmd_sweep(args):
+    from microsim.sweep import sweep
+    sweep(args.scenario, args.vary, args.set, args.controller, args.seeds, args.out,
+          lambda: engine.get_engine(args.engine, args.address, args.threads), args.batch, args.plot)
 
 
 def cmd_gap_recovery(args):
@@ -73,8 +87,24 @@ def main(argv=None):
     r.add_argument("--grid", action="store_true", help="all 27 (inflow, end speed) cells as one batch")
     r.add_argument("--no-baseline", action="store_true",
                    help="with a controller, skip the all-human baseline run beside it")
-    r.add_argument("--threads", type=int, help="numba threads (default: all cores)")
+    r.add_argument("--threads", type=int, help="numba threads (default: all cores; with ray: of each task)")
+    engine.add_arguments(r)
     r.set_defaults(fn=cmd_run)
+    w = sub.add_parser("sweep", help="the product of varied config values x seeds, in shared batches")
+    w.add_argument("scenario", choices=scenarios.names())
+    w.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="a config key and its values; several --vary give their product")
+    w.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    w.add_argument("--controller", action="append", default=[], type=_controller,
+                   metavar="{idm,fs,expert,policy:PATH}", help="AV controller; repeat it to sweep controllers")
+    w.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 of every combination (default 1)")
+    w.add_argument("--batch", type=int, default=27, help="scenarios per batch, one engine task (default 27)")
+    w.add_argument("--plot", action="append", default=[], metavar="KEY1,KEY2,METRIC",
+                   help="heatmap of METRIC over two varied keys (mean over the rest and the seeds)")
+    w.add_argument("--out", help="output folder (default out/sweep_SCENARIO); a rerun skips the runs done there")
+    w.add_argument("--threads", type=int, help="numba threads (default: all cores; with ray: of each task)")
+    engine.add_arguments(w)
+    w.set_defaults(fn=cmd_sweep)
     s = sub.add_parser("scenarios", help="list presets and their parameters")
     s.set_defaults(fn=cmd_scenarios)
     g = sub.add_parser("gap-recovery", help="paper Figure 3: the Follower Stopper with and without gap recovery")

@@ -21,8 +21,9 @@ from controllers.kernel import KERNEL_OPTIONS
 
 _PACKAGES = ("controllers", "microsim")  # everything a kernel can depend on (imitation sits above)
 # inside microsim but above every kernel: editing it recompiles nothing (its own kernels, envs/slots.py,
-# depend on no other file there, so numba's check of their file keeps them current)
-_ABOVE = ("microsim/envs",)
+# depend on no other file there, so numba's check of their file keeps them current; the engines, their
+# tasks and the sweep hold no kernel)
+_ABOVE = ("microsim/envs", "microsim/engine.py", "microsim/tasks.py", "microsim/sweep.py")
 
 
 @functools.lru_cache(maxsize=1)

@@ -59,18 +59,23 @@ def timespace(traj, path, title="", marks=(), vmax=None, dx=10.0):
     plt.close(fig)
 
 
-def heatmaps(panels, inflows, end_speeds, path, suptitle=""):
-    """A row of grid heatmaps: panels = [(title, values (len(end_speeds), len(inflows)), cmap, fmt), ...]."""
+def _tick(v):
+    return format(v, "g") if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+
+
+def heatmaps(panels, inflows, end_speeds, path, suptitle="", xlabel="inflow [veh/h/lane]", ylabel="end speed [m/s]"):
+    """A row of grid heatmaps: panels = [(title, values (len(end_speeds), len(inflows)), cmap, fmt, (vmin, vmax)
+    or None), ...]; the axes are the grid's unless `xlabel`, `ylabel` name other values."""
     n = len(panels)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.2), squeeze=False)
     for ax, (title, vals, cmap, fmt, vlim) in zip(axes[0], panels):
         vals = np.asarray(vals, float)
         vmin, vmax = vlim if vlim else (np.nanmin(vals), np.nanmax(vals))
         im = ax.imshow(vals, origin="lower", aspect="auto", cmap=cmap, vmin=vmin, vmax=vmax)
-        ax.set_xticks(range(len(inflows)), [str(int(q)) for q in inflows], rotation=60, fontsize=7)
-        ax.set_yticks(range(len(end_speeds)), [f"{u:g}" for u in end_speeds])
-        ax.set_xlabel("inflow [veh/h/lane]")
-        ax.set_ylabel("end speed [m/s]")
+        ax.set_xticks(range(len(inflows)), [_tick(q) for q in inflows], rotation=60, fontsize=7)
+        ax.set_yticks(range(len(end_speeds)), [_tick(u) for u in end_speeds])
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
         ax.set_title(title, fontsize=10)
         for r in range(vals.shape[0]):
             for c in range(vals.shape[1]):
