@@ -9,7 +9,7 @@ from pathlib import Path
 from controllers.validation import ConfigError
 from imitation import config as tconfig
 from imitation.dataset import CheckpointError, DatasetError
-from microsim import command
+from microsim import command, engine
 from microsim.runs import build_config, run_one
 from microsim.config import parse_set_args
 from microsim.table import render
@@ -45,7 +45,9 @@ def cmd_train(args):
     cfg = _train_config(args)  # validated before torch is imported
     from imitation.dagger import train
     out = args.out or f"out/train_seed{cfg.seed}"
-    s = train(cfg, out, resume=args.resume)
+    # a ray task of the rollouts takes the run's threads (one batch an epoch)
+    with engine.get_engine(args.engine, args.address, cfg.threads or None) as eng:
+        s = train(cfg, out, resume=args.resume, engine=None if eng.local else eng)
     last = [e for e in s["log"] if e["kind"] == "policy"][-1:] or s["log"][-1:]
     rows = [["epochs", s["epoch"]], ["dataset: simulation steps (paper's samples)", s["steps"]],
             ["dataset: (observation, action) pairs", s["pairs"]], ["rollout time [s]", s["rollout_s"]],
@@ -100,7 +102,8 @@ def cmd_reproduce(args):
     from imitation.report import terminal_summary, timings_table
     from imitation.reproduce import reproduce
     out = args.out or ("out/reproduce_quick" if args.quick else "results")
-    s = reproduce(out, quick=args.quick)
+    with engine.get_engine(args.engine, args.address) as eng:
+        s = reproduce(out, quick=args.quick, engine=None if eng.local else eng)
     print(terminal_summary(s))
     print(timings_table(s["timings_s"]))
     print(f"wall time {s['timings_s']['total']:.0f} s; report -> {out}/REPRODUCTION.md, figures -> {out}/figures")
@@ -116,6 +119,7 @@ def main(argv=None):
     t.add_argument("--seed", type=int)
     t.add_argument("--out", help="run folder (default out/train_seedN)")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    engine.add_arguments(t)
     t.set_defaults(fn=cmd_train)
     e = sub.add_parser("evaluate", help="evaluate policy files beside the baseline and the expert")
     e.add_argument("policy", nargs="+", help="one or more policy files (on the grid: evaluated in one batch)")
@@ -133,6 +137,7 @@ def main(argv=None):
     r = sub.add_parser("reproduce", help="every figure and table of the paper, with REPRODUCTION.md")
     r.add_argument("--quick", action="store_true", help="a tiny version of every step (smoke test)")
     r.add_argument("--out", help="output folder (default results/, or out/reproduce_quick with --quick)")
+    engine.add_arguments(r)
     r.set_defaults(fn=cmd_reproduce)
     return command.run(ap, argv, (CheckpointError, DatasetError))
 

@@ -33,10 +33,11 @@ from imitation import config as tconfig
 from imitation.dataset import CheckpointError, Dataset, read_chunk, write_chunk
 from imitation.model import MLP, export, make_model
 from imitation.train_kernel import adam_epoch, mask_key, pack, unpack
-from microsim import scenarios, snapshot
+from microsim import scenarios, snapshot, tasks
 from microsim.config import to_dict
 from microsim.io import atomic, write_json
-from microsim.simulate import reseed, simulate, warm_states
+from microsim.engine import LocalEngine
+from microsim.simulate import reseed, warm_states
 from microsim.state import copy_state, scenarios_of
 
 CHECKPOINT = "checkpoint.pt"
@@ -99,7 +100,7 @@ class Trainer:
     policy. The group's checkpoint (parameters, Adam moments, every generator) lives in `out`, each
     member's data chunks, policy and logs in its own folder."""
 
-    def __init__(self, cfgs, outs, out=None, progress=True):
+    def __init__(self, cfgs, outs, out=None, progress=True, engine=None):
         if len({c.history for c in cfgs}) != 1 or len({c.model.widths for c in cfgs}) != 1:
             raise ConfigError("a training group shares scenario.obs.history and model.hidden; got "
                               f"{sorted({c.history for c in cfgs})} and {sorted({c.model.hidden for c in cfgs})}")
@@ -115,6 +116,8 @@ class Trainer:
         self.adam_t = 0         # Adam steps done, as torch's optimizer counts them
         self.epoch = 0          # epochs completed by every member
         self._warm = None
+        # where an epoch's rollout batch runs (microsim.engine); default: here, as one batch
+        self.engine = engine if engine is not None else LocalEngine(_threads(cfgs[0]))
 
     # ---- rollouts ---------------------------------------------------------------------------
 
@@ -141,8 +144,11 @@ class Trainer:
         # AV-steps in the control range cannot exceed (slots x share, with margin) x steps
         expect = c0.capacity() * max(c0.av.penetration, 1e-3) * 2.0 * c0.sim.horizon_steps
         capacity = int(math.ceil(expect * self.cfgs[0].dagger.keep * 1.5 + 100))
-        res = simulate(cfgs, state=state, threads=_threads(self.cfgs[0]), collect=self.cfgs[0].dagger.keep,
-                       data_capacity=capacity, salts=seeds)
+        # one engine task; the members' policy files are read here and put once (this epoch's weights)
+        opts = tasks.Options(threads=self.engine.threads, collect=self.cfgs[0].dagger.keep, data_capacity=capacity,
+                             salts=tuple(seeds))
+        res = self.engine.map(tasks.simulate_batch, [(cfgs, opts, state, tasks.shared_policies(self.engine, cfgs))])[0]
+        tasks.check_code(res.code)
         d = res.data
         if (d.n > capacity).any():
             raise RuntimeError(f"rollout data overflowed its buffer ({int(d.n.max())} > {capacity} pairs)")
@@ -307,16 +313,17 @@ def _diff(a, b, prefix=""):
             yield f"{prefix}{k}: {va!r} -> {vb!r}"
 
 
-def train(cfg=None, out="out/train", resume=False, progress=True, stop_after=None):
-    """Run (or resume) one DAgger run; returns a summary dict. Refuses to overwrite an existing run."""
+def train(cfg=None, out="out/train", resume=False, progress=True, stop_after=None, engine=None):
+    """Run (or resume) one DAgger run; returns a summary dict. Refuses to overwrite an existing run.
+    The rollouts run on `engine` (microsim.engine; default: this process)."""
     cfg = cfg or tconfig.TrainConfig()
-    return train_group([cfg], [out], out, resume, progress, stop_after)[0]
+    return train_group([cfg], [out], out, resume, progress, stop_after, engine)[0]
 
 
-def train_group(cfgs, outs, out, resume=False, progress=True, stop_after=None):
+def train_group(cfgs, outs, out, resume=False, progress=True, stop_after=None, engine=None):
     """Run (or resume) DAgger for several configs of one observation width as one group (checkpoint
     in `out`, each run's files in its own folder of `outs`); returns one summary per run."""
-    trainer = Trainer(cfgs, outs, out, progress)
+    trainer = Trainer(cfgs, outs, out, progress, engine)
     if resume:
         trainer.load()
     elif (Path(out) / CHECKPOINT).exists():

@@ -17,7 +17,8 @@ from imitation.plan import Plan
 from imitation.study import Study
 
 
-def reproduce(out="results", quick=False, progress=True):
-    """Run (or continue) the whole study in `out`; returns the summary (summary.json)."""
+def reproduce(out="results", quick=False, progress=True, engine=None):
+    """Run (or continue) the whole study in `out`; returns the summary (summary.json). `engine`
+    (microsim.engine; default: this process and its training processes) runs the batches."""
     plan = Plan.quick() if quick else Plan()
-    return Study(out, plan, progress).run()
+    return Study(out, plan, progress, engine).run()

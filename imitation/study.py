@@ -3,7 +3,7 @@ robustness, diagnostics), each part kept on disk and skipped when done, with the
 took; `Study.run` does them in order and writes summary.json, the figures and REPRODUCTION.md."""
 import json
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,10 +14,10 @@ from imitation import report
 from imitation.evaluate import policy_config
 from imitation.plan import (HUMAN_A, KEYS, LC_FREQUENCY, METHODS, PARTS, PENETRATIONS, ROBUST_METHODS, VARIANTS,
                             train_config, train_overrides)
-from microsim import scenarios
+from microsim import scenarios, tasks
+from microsim.engine import LocalEngine
 from microsim.io import write_json, write_text
 from microsim.metrics import grid_average
-from microsim.simulate import simulate
 
 
 def _train_worker(groups):
@@ -60,8 +60,10 @@ def _is_trained(out, cfg):
 class Study:
     """The study of one plan in the folder `out`."""
 
-    def __init__(self, out, plan, progress=True):
+    def __init__(self, out, plan, progress=True, engine=None):
         self.out, self.plan, self.progress = Path(out), plan, progress
+        # where the evaluations' batches and, on another engine than local, the training groups run
+        self.engine = engine if engine is not None else LocalEngine(plan.threads)
         self.base = scenarios.get("i210", dict(plan.eval_overrides))  # every evaluation's scenario
         path = self.out / "timings.json"
         # wall seconds each part took when it actually ran, accumulated over resumed invocations
@@ -88,12 +90,15 @@ class Study:
     # ---- 1. training ---------------------------------------------------------------------------
 
     def _jobs(self):
-        """Per worker, its groups still to train: [[(group folder, [(overrides, run folder)])]]."""
+        """Per worker, its groups still to train: [[(group folder, [(overrides, run folder)])]]; on
+        another engine than local, one share per engine worker, with absolute folders."""
         runs = [(v, sd) for v in VARIANTS for sd in range(self.plan.seeds)]
+        root = self.out if self.engine.local else self.out.resolve()
         jobs = []
-        for share in training_plan(runs, self.plan.workers):
-            groups = [(str(self.out / "train" / "groups" / name),
-                       [(tuple(train_overrides(self.plan, v, sd).items()), str(self.run_dir(v, sd))) for v, sd in g])
+        for share in training_plan(runs, self.plan.workers if self.engine.local else self.engine.workers):
+            groups = [(str(root / "train" / "groups" / name),
+                       [(tuple(train_overrides(self.plan, v, sd).items()), str(root / self.run_dir(v, sd).relative_to(self.out)))
+                        for v, sd in g])
                       for name, g in share
                       if not all(_is_trained(self.run_dir(v, sd), train_config(self.plan, v, sd)) for v, sd in g)]
             if groups:
@@ -108,13 +113,21 @@ class Study:
 
     def train_all(self, bar):
         """Every DAgger run, as groups of one observation width (imitation.dagger.Trainer) on
-        `plan.workers` processes of one core each; a group's runs share its simulator batches."""
+        `plan.workers` processes of one core each; a group's runs share its simulator batches.
+        On another engine than local, each process's share of the groups is one engine task
+        instead (its rollouts run inside it), writing to `out` as the processes do: the cluster's
+        nodes must see `out` and the warm-up cache (one machine, or a shared filesystem)."""
         jobs = self._jobs()
         total = len(VARIANTS) * self.plan.seeds * train_config(self.plan, "imitated_history", 0).dagger.epochs
         if jobs:
-            import multiprocessing as mp
-            with ProcessPoolExecutor(max_workers=self.plan.workers, mp_context=mp.get_context("spawn")) as ex:
-                futs = [ex.submit(_train_worker, groups) for groups in jobs]
+            if self.engine.local:
+                import multiprocessing as mp
+                pool = ProcessPoolExecutor(max_workers=self.plan.workers, mp_context=mp.get_context("spawn"))
+                futs = [pool.submit(_train_worker, groups) for groups in jobs]
+            else:  # the engine's map waits for all its tasks, so it waits in a thread while this one reports
+                pool = ThreadPoolExecutor(1)
+                futs = [pool.submit(self.engine.map, _train_worker, [(groups,) for groups in jobs])]
+            with pool:
                 while not all(f.done() for f in futs):
                     time.sleep(1.0)
                     self._train_progress(bar, total)
@@ -162,17 +175,21 @@ class Study:
         cfg = replace(base, av=replace(base.av, fs=replace(base.av.fs, c=c)))
         return [(f"{method}_s{s}", policy_config(cfg, p)) for s, p in enumerate(self.policies(method))]
 
+    def simulate(self, batches, record=False):
+        """Each batch (a list of configs) as tasks of the study's engine; [BatchResult] in order."""
+        return tasks.run(self.engine, batches, record=record, spread=True)
+
     def grid(self):
         """Every method over the 27 cells; the cells of all seeds of a method run as one batch."""
         res = {}
-        for method in METHODS:
-            labelled = self.method_configs(self.base, method)
-            grids = [scenarios.grid(cfg) for _, cfg in labelled]
-            metrics = simulate([c for g in grids for c in g], threads=self.plan.threads).metrics
-            per_seed = []
-            for k, (label, _) in enumerate(labelled):
-                cells = metrics[k * len(grids[k]):(k + 1) * len(grids[k])]
-                for c, m in zip(grids[k], cells):
+        labelled = {method: self.method_configs(self.base, method) for method in METHODS}
+        grids = {method: [scenarios.grid(cfg) for _, cfg in labelled[method]] for method in METHODS}
+        results = self.simulate([[c for g in grids[method] for c in g] for method in METHODS])
+        for method, result in zip(METHODS, results):
+            per_seed, gs, metrics = [], grids[method], result.metrics
+            for k, (label, _) in enumerate(labelled[method]):
+                cells = metrics[k * len(gs[k]):(k + 1) * len(gs[k])]
+                for c, m in zip(gs[k], cells):
                     m.update(inflow=c.inflow.rate, end_speed=c.road.end_speed)
                 per_seed.append({"label": label, "cells": cells, "average": grid_average(cells)})
             res[method] = per_seed
@@ -186,9 +203,9 @@ class Study:
         out = {}
         cases = (("without gap recovery", "imitated_no_gap_recovery"), ("without history", "imitated_current"),
                  ("final approach", "imitated_history"), ("expert", "expert"), ("baseline", "baseline"))
-        for title, method in cases:
-            label, cfg = self.method_configs(cell, method)[0]
-            res = simulate(cfg, record=True, threads=self.plan.threads)
+        labelled = [self.method_configs(cell, method)[0] for _, method in cases]
+        results = self.simulate([[cfg] for _, cfg in labelled], record=True)
+        for (title, method), (label, cfg), res in zip(cases, labelled, results):
             tr = res.trajectories[0]
             report.timespace(tr, cfg, self.out / "ablation" / f"timespace_{method}.png",
                              f"{title} ({label}): 2100 veh/h/lane, 5 m/s")
@@ -209,16 +226,19 @@ class Study:
                                                        lane_change=replace(q.lane_change, frequency=f)))
                                       for f in LC_FREQUENCY],
         }
+        # all seeds of a method in one batch: [seed 0's cells, seed 1's cells, ...]; every batch in one call
+        cases = [(name, method) for name in sweeps for method in ROBUST_METHODS]
+        n_seeds = {method: len(self.method_configs(q, method)) for method in ROBUST_METHODS}
+        batches = [[self.method_configs(c, method)[s_idx][1] for s_idx in range(n_seeds[method])
+                    for _, _, c in sweeps[name]] for name, method in cases]
+        metrics = {case: res.metrics for case, res in zip(cases, self.simulate(batches))}
         out = {}
         for name, cells in sweeps.items():
             table = {}
             for method in ROBUST_METHODS:
-                # all seeds of a method in one batch: [seed 0's cells, seed 1's cells, ...]
-                n_seeds = len(self.method_configs(q, method))
-                cfgs = [self.method_configs(c, method)[s_idx][1] for s_idx in range(n_seeds) for _, _, c in cells]
-                ms = simulate(cfgs, threads=self.plan.threads).metrics
+                ms = metrics[name, method]
                 seeds = [[{k: m.get(k) for k in KEYS} for m in ms[s_idx * len(cells):(s_idx + 1) * len(cells)]]
-                         for s_idx in range(n_seeds)]
+                         for s_idx in range(n_seeds[method])]
                 table[method] = [{"x": x, "end_speed": u,
                                   **{k: float(np.mean([s[i][k] for s in seeds])) for k in KEYS},
                                   **{k + "_std": float(np.std([s[i][k] for s in seeds])) for k in KEYS}}
@@ -232,7 +252,7 @@ class Study:
         """Baseline and expert over the grid with one thing changed: no lane changes; no human noise;
         SUMO's native limit semantics (`desired`) instead of the paper's hard cap; the approach rule
         on; the 600 s window of the DAgger rollouts instead of the evaluations' 1200 s."""
-        out = {}
+        cases = []
         short = min(600.0, self.base.sim.horizon / 2)
         for name, change in (("no_lane_changes", lambda c: replace(c, lane_change=replace(c.lane_change, enabled=False))),
                              ("no_noise", lambda c: replace(c, idm=replace(c.idm, noise=0.0))),
@@ -240,9 +260,8 @@ class Study:
                              ("approach", lambda c: replace(c, road=replace(c.road, approach=True))),
                              ("window_600", lambda c: replace(c, sim=replace(c.sim, horizon=short)))):
             for method in ("baseline", "expert"):
-                cfg = change(self.method_configs(self.base, method)[0][1])
-                out[f"{method}_{name}"] = grid_average(simulate(scenarios.grid(cfg), threads=self.plan.threads).metrics)
-        return out
+                cases.append((f"{method}_{name}", scenarios.grid(change(self.method_configs(self.base, method)[0][1]))))
+        return {name: grid_average(res.metrics) for (name, _), res in zip(cases, self.simulate([g for _, g in cases]))}
 
     # ---- 6. summary, figures, report --------------------------------------------------------
 
