@@ -67,8 +67,9 @@ class RayEngine:
 
     address: None starts a Ray instance on this machine (or joins the one `RAY_ADDRESS` names);
     "auto" joins the cluster running on this machine or named by `RAY_ADDRESS`; "HOST:PORT" or
-    "ray://HOST:PORT" joins that cluster. A process where ray is already initialized uses it as it
-    is. Workers must run this code: on a cluster of other machines, install the package there."""
+    "ray://HOST:PORT" joins that cluster (refused at once when nothing answers there). A process
+    where ray is already initialized uses it as it is. Workers must run this code (every result is
+    checked): on a cluster of other machines, install the package there."""
     local = False
 
     def __init__(self, address=None, cpus_per_task=1, retries=TASK_RETRIES):
@@ -78,9 +79,9 @@ class RayEngine:
             raise ConfigError("engine='ray' needs Ray installed; install the extra: pip install -e '.[ray]'") from None
         self.ray, self.threads, self.retries = ray, int(cpus_per_task), retries
         self._owned = False
+        if address not in (None, "auto"):
+            _check_reachable(address)
         if not ray.is_initialized():
-            if address not in (None, "auto"):
-                _check_reachable(address)
             # no accelerator here: keeps Ray's warning about overriding their variables quiet
             os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")
             try:
