@@ -110,3 +110,14 @@ def test_env_speed_quick(tmp_path):
         for k in ("env_steps_per_s", "env_vups", "raw_vups", "raw_per_call_vups", "env_over_raw", "vehicles_mean"):
             assert _positive(r[k]), (k, r)
     assert isinstance(d["target_met"], bool)
+
+
+def test_sweep_speed_quick(tmp_path):
+    from benchmarks import sweep_speed
+    out = tmp_path / "bench"
+    d = sweep_speed.main(["--quick", "--out", str(out)])
+    assert (out / "sweep_speed.txt").read_text().strip()
+    _machine_ok(d["machine"])
+    assert d["rows_identical"] is True and d["runs"] == 12 and d["ray_workers"] >= 1
+    assert [e["engine"] for e in d["engines"]] == ["local", "ray, cold workers", "ray, warm workers"]
+    assert all(_positive(e["wall_s"]) and _positive(e["runs_per_s"]) for e in d["engines"])
