@@ -110,7 +110,7 @@ def run_grids(methods, threads=None, quiet=False, engine=None):
     groups = list(batches.values())
     grids = [[scenarios.grid(methods[n]) for n in names] for names in groups]
     results = tasks.run(engine or LocalEngine(threads), [[c for g in gs for c in g] for gs in grids],
-                        progress=not quiet)
+                        progress=not quiet, spread=True)
     out = {}
     for names, gs, res in zip(groups, grids, results):
         k = 0

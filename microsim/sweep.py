@@ -151,7 +151,8 @@ def run_sweep(runs, out, engine, batch=DEFAULT_BATCH, progress=True):
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(runs), initial=skipped, desc="sweep", unit="run", dynamic_ncols=True)
-    batches = [[pending[i] for i in idx] for idx in tasks.group([r.config for r in pending], batch)]
+    # at least one batch per worker, so a small sweep still keeps every worker busy
+    batches = [[pending[i] for i in idx] for idx in tasks.group([r.config for r in pending], batch, engine.workers)]
 
     def finished(i, res):
         for r, m in zip(batches[i], res.metrics):
@@ -166,7 +167,7 @@ def run_sweep(runs, out, engine, batch=DEFAULT_BATCH, progress=True):
                 bar.set_postfix_str("warm-ups")
             warmed = tasks.warm(engine, [r.config for r in pending], batch)
             if bar is not None:
-                bar.set_postfix_str(f"{len(batches)} batches")
+                bar.set_postfix_str(f"batches of up to {max(len(b) for b in batches)}")
             tasks.run(engine, [[r.config for r in b] for b in batches], done=finished, warmed=warmed)
     finally:
         if bar is not None:

@@ -82,13 +82,13 @@ def chunks(items, size=None, parts=1):
     return [c for c in out if c]
 
 
-def group(configs, size=None):
+def group(configs, size=None, parts=1):
     """Indices of configs as batches: configs that can share a batch (microsim.simulate.batch_key),
-    in order of first appearance, split into chunks of at most `size`."""
+    in order of first appearance, each group split into chunks of at most `size`, at least `parts`."""
     groups = {}
     for i, c in enumerate(configs):
         groups.setdefault(batch_key(c), []).append(i)
-    return [ch for idx in groups.values() for ch in chunks(idx, size)]
+    return [ch for idx in groups.values() for ch in chunks(idx, size, parts)]
 
 
 def warm(engine, configs, chunk=None, progress=False):
@@ -121,33 +121,53 @@ def shared_policies(engine, configs):
     return engine.put({p: policy_file.load(p) for p in paths}) if paths else None
 
 
-def run(engine, batches, record=False, progress=False, done=None, warmed=None, chunk=None):
+def join(results):
+    """The BatchResults of consecutive pieces of one batch as one."""
+    r0 = results[0]
+    if len(results) == 1:
+        return r0
+    return BatchResult([m for r in results for m in r.metrics], [t for r in results for t in r.trajectories], None,
+                       sum(r.wall_s for r in results), sum(r.warmup_wall_s for r in results),
+                       max(r.compile_s for r in results), r0.code)
+
+
+def run(engine, batches, record=False, progress=False, done=None, warmed=None, chunk=None, spread=False):
     """Each batch (a list of configs that can share one) as one task; [BatchResult] in batch order.
 
     done(i, result) is called as batch i finishes. With `progress`, a local engine shows each
     batch's own step bars, another engine one bar over all scenarios. `warmed` is `warm`'s output
-    when the caller made it already; `chunk` caps the scenarios of one warm-up task."""
+    when the caller made it already; `chunk` caps the scenarios of one warm-up task. `spread`
+    splits each batch into `engine.workers` tasks (joined back; nothing changes on one worker)."""
     configs = [c for b in batches for c in b]
     if warmed is None:
         warmed = warm(engine, configs, chunk, progress)
     policies = shared_policies(engine, configs)
     opts = Options(threads=engine.threads, record=record, progress=progress and engine.local)
-    tasks = [(list(b), opts, None, policies,
-              *([warmed[snapshot.warmup_key(c)] for c in b] if b[0].sim.warmup_steps > 0 else []))
-             for b in batches]
+    pieces = [(i, ch) for i, b in enumerate(batches) for ch in (chunks(list(b), None, engine.workers) if spread
+                                                                  else [list(b)])]
+    tasks = [(ch, opts, None, policies,
+              *([warmed[snapshot.warmup_key(c)] for c in ch] if ch[0].sim.warmup_steps > 0 else []))
+             for _, ch in pieces]
     bar = None
     if progress and not engine.local:
         from tqdm import tqdm
-        bar = tqdm(total=len(configs), desc=f"{len(batches)} batches", unit="run", dynamic_ncols=True)
+        bar = tqdm(total=len(configs), desc=f"{len(tasks)} tasks", unit="run", dynamic_ncols=True)
+    parts = [[] for _ in batches]
+    for k, (i, _) in enumerate(pieces):
+        parts[i].append(k)
+    got = {}
 
-    def finished(i, res):
+    def finished(k, res):
         check_code(res.code)
+        got[k] = res
         if bar is not None:
-            bar.update(len(batches[i]))
-        if done is not None:
-            done(i, res)
+            bar.update(len(pieces[k][1]))
+        i = pieces[k][0]
+        if done is not None and all(j in got for j in parts[i]):
+            done(i, join([got[j] for j in parts[i]]))
     try:
-        return engine.map(simulate_batch, tasks, finished)
+        results = engine.map(simulate_batch, tasks, finished)
     finally:
         if bar is not None:
             bar.close()
+    return [join([results[k] for k in ks]) for ks in parts]
