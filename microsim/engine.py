@@ -153,14 +153,15 @@ def _check_reachable(address):
 
 
 def get_engine(name="local", address=None, threads=None):
-    """The engine `name` ("local" or "ray"); `address` applies to ray only, `threads` to local only."""
+    """The engine `name` ("local" or "ray"); `address` applies to ray only; `threads` are the local
+    engine's numba threads, or the CPUs (and numba threads) of each ray task (default 1)."""
     if name not in ENGINES:
         raise ConfigError(f"engine={name!r} is not allowed; choose one of {', '.join(ENGINES)}")
     if name == "local":
         if address is not None:
             raise ConfigError(f"address={address!r} applies to engine=ray only; add --engine ray")
         return LocalEngine(threads)
-    return RayEngine(address)
+    return RayEngine(address, cpus_per_task=threads or 1)
 
 
 def add_arguments(parser):

@@ -26,7 +26,7 @@ import numpy as np
 from controllers.validation import ConfigError, check_range
 from microsim import plots, tasks
 from microsim.accumulators import NACC
-from microsim.config import to_dict
+from microsim.config import _flatten, to_dict
 from microsim.io import write_json, write_text
 from microsim.jit_cache import source_hash
 from microsim.metrics import scenario_metrics
@@ -175,19 +175,9 @@ def run_sweep(runs, out, engine, batch=DEFAULT_BATCH, progress=True):
     return [rows[r.key] for r in runs], skipped
 
 
-def _flat(row, prefix=""):
-    out = {}
-    for k, v in row.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def to_csv(rows):
     """The rows as CSV text, nested metrics as dotted columns, in the first row's order."""
-    flat = [_flat(r) for r in rows]
+    flat = [dict(_flatten(r)) for r in rows]
     columns = list(dict.fromkeys(k for f in flat for k in f))
     buf = io.StringIO()
     w = csv.DictWriter(buf, columns, lineterminator="\n")

@@ -13,12 +13,12 @@ it, and a worker running other code is an error, not a silent difference.
 """
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from microsim import policy_file, snapshot
 from microsim.jit_cache import source_hash
 from microsim.simulate import batch_key, policy_paths, run_warmups, simulate, start_state
 from microsim.state import copy_state, scenarios_of
-from typing import NamedTuple
 
 
 class BatchResult(NamedTuple):
