@@ -229,7 +229,9 @@ def _observations(draw, ov, dt):
 def _controller(draw, ov):
     kind = draw(st.sampled_from(CONTROLLERS))
     ov["av.controller"] = kind
-    ov["av.penetration"] = draw(_floats(0.0, 1.0))
+    # the bound 1 (every vehicle an AV) drawn on purpose: hypothesis mixes in constants from the
+    # modules already imported, so how often a plain float draw hits it depended on test order
+    ov["av.penetration"] = 1.0 if _rarely(draw) else draw(_floats(0.0, 1.0))
     if kind == "fs":
         ov["av.u"] = draw(_floats(*FS_U))
     if kind == "policy":
@@ -474,11 +476,27 @@ def check_metrics(cfg, state, where):
 
 # ---- command line -------------------------------------------------------------------------------
 
+def _import_the_project():
+    """Import every module of the project's packages. Hypothesis mixes the literal constants of
+    the non-test modules already imported into its draws, so without this the cases of a seed
+    depended on which tests had run before (a lazily imported module added its constants)."""
+    import importlib
+    import pkgutil
+    root = Path(__file__).resolve().parent.parent
+    for pkg in ("controllers", "microsim", "imitation", "benchmarks"):
+        for m in pkgutil.walk_packages([str(root / pkg)], prefix=f"{pkg}."):
+            if not m.name.endswith(".__main__"):  # that one runs its command line
+                importlib.import_module(m.name)
+
+
 def explore(n_cases, seed, on_case):
     """Run n_cases drawn cases through on_case(case), generation only: a failure is counted by
-    on_case, not raised, so the run goes on and the counts cover every case."""
+    on_case, not raised, so the run goes on and the counts cover every case. The draws of a seed
+    are the same whatever ran before in the process."""
     from hypothesis import HealthCheck, Phase, given, settings
     from hypothesis import seed as hyp_seed
+
+    _import_the_project()
 
     @hyp_seed(seed)
     @settings(max_examples=n_cases, deadline=None, database=None, phases=[Phase.generate],
