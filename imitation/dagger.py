@@ -7,14 +7,14 @@
         every state the policy visits (no beta mixing); D <- D + those pairs
 
 Rollouts run entirely in the numba step: the policy is exported to its plain-array file and
-evaluated there. After every epoch the model, optimizer, dataset (as per-epoch chunks on
-disk) and every generator state are checkpointed, so `resume=True` continues exactly where a
+evaluated there. After every epoch the parameters, Adam's moments, the dataset (as per-epoch
+chunks on disk) and every generator state are checkpointed, so `resume=True` continues exactly where a
 run stopped, losing at most the epoch in flight.
 
 Several runs of one observation width train as one group (`train_group`): each epoch's rollouts
 of every run in one simulator batch, each scenario with its run's policy. The minibatch steps run
 in one compiled call per run and epoch (imitation/train_kernel.py), torch only initialises the
-weights, draws the dropout masks and evaluates the exported model. A single `train` is a group
+weights and evaluates the model. A single `train` is a group
 of one.
 """
 import json

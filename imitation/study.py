@@ -296,7 +296,8 @@ class Study:
             bar = tqdm(total=total, desc="reproduce", unit="step", dynamic_ncols=True)
         trained = all(_is_trained(self.run_dir(v, sd), train_config(self.plan, v, sd))
                       for v in VARIANTS for sd in range(self.plan.seeds))
-        self._timed("warmups", self.warm_up, trained)
+        if not trained:  # the workers read the warm-ups from the cache; a finished study needs none
+            self._timed("warmups", self.warm_up, False)
         self._timed("train", lambda: self.train_all(bar), trained)
         steps = (("grid", self.grid), ("ablation", self.ablation), ("robustness", self.robustness),
                  ("diagnostics", self.diagnostics))
