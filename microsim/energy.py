@@ -65,18 +65,18 @@ def coeff_tuple(coeffs, model):
 
 
 @kernel
-def fuel_rates(c1_human, c1_av, c2_human, c2_av, v, a, n, av_at, n_av, out):
-    """out[0, k] and out[1, k] = fuel rates [g/s] of the first n vehicle-steps of (v, a) under the
-    two fuel set-ups: humans under c1_human and c2_human, and the n_av AVs, at positions
-    av_at[:n_av], under c1_av and c2_av (coeff_tuples). The humans' loop has no reduction and no
-    choice of coefficients in it, so LLVM vectorises it; the AVs are then redone."""
+def fuel_rates(c1_human, c1_av, c2_human, c2_av, v, a, is_av, n, out1, out2):
+    """out1[k], out2[k] = fuel rates [g/s] of the first n vehicle-steps of (v, a) under the two
+    fuel set-ups: humans under c1_human and c2_human, AVs (is_av[k]) under c1_av and c2_av
+    (coeff_tuples). The humans' loop has no reduction and no choice of coefficients in it, so
+    LLVM vectorises it; the AVs are then redone."""
     for k in range(n):
-        out[0, k] = fuel_rate_kernel(c1_human, v[k], a[k])
-        out[1, k] = fuel_rate_kernel(c2_human, v[k], a[k])
-    for q in range(n_av):
-        k = av_at[q]
-        out[0, k] = fuel_rate_kernel(c1_av, v[k], a[k])
-        out[1, k] = fuel_rate_kernel(c2_av, v[k], a[k])
+        out1[k] = fuel_rate_kernel(c1_human, v[k], a[k])
+        out2[k] = fuel_rate_kernel(c2_human, v[k], a[k])
+    for k in range(n):
+        if is_av[k]:
+            out1[k] = fuel_rate_kernel(c1_av, v[k], a[k])
+            out2[k] = fuel_rate_kernel(c2_av, v[k], a[k])
 
 
 @kernel

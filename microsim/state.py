@@ -33,6 +33,7 @@ import numpy as np
 
 from microsim import accumulators as A
 from microsim import rng as _rng
+from microsim.kernels.lane_passes import FLAG_ROWS, LANE_ROWS
 
 
 class State(NamedTuple):
@@ -82,14 +83,10 @@ class Work(NamedTuple):
     mlp_a: np.ndarray    # (B, W) float64 MLP scratch
     mlp_b: np.ndarray    # (B, W) float64 MLP scratch
     rng_pad: np.ndarray  # (B, 16) uint64 the stream being stepped, at words 8..11, away from its neighbours' lines
-    eval_v: np.ndarray   # float64 speed before the step of each evaluated vehicle, in lane order [m/s]
-    eval_a: np.ndarray   # float64 its metric acceleration [m/s^2]
-    eval_raw: np.ndarray  # float64 its raw command (the paper's |accel|) [m/s^2]
-    eval_d: np.ndarray   # float64 the distance it travelled in the step [m]
-    eval_i: np.ndarray   # int32 its slot
-    eval_av_at: np.ndarray  # int32 positions of the AVs among them
-    eval_f: np.ndarray   # (B, 2, N) float64 its fuel rates under the two fuel set-ups [g/s]
     ext_a: np.ndarray    # float64 input: the caller's acceleration for each AV slot, controller "external" [m/s^2]
+    eval_sums: np.ndarray  # (B, 9) float64 this step's sums over the evaluated vehicle-steps (lane_passes.evaluation_sums)
+    lane: np.ndarray     # (B, LANE_ROWS, N) float64 the lane being stepped, in lane order (microsim.kernels.lane_passes)
+    lane_flags: np.ndarray  # (B, FLAG_ROWS, N) uint8 its flags, in the same order
 
 
 class Data(NamedTuple):
@@ -139,8 +136,8 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1):
     return Work(a_cmd=f(), a_tot=f(), a_raw=f(), noise=f(), free=f(), cap=f(), prop=i(), prop_tl=i(), prop_j=i(),
                 prop_nf=i(), prop_a=f(), prop_raw=f(), tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)),
                 mlp_a=np.zeros((B, mlp_width)), mlp_b=np.zeros((B, mlp_width)),
-                rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64), eval_v=f(), eval_a=f(), eval_raw=f(), eval_d=f(),
-                eval_i=i(), eval_av_at=i(), eval_f=np.zeros((B, 2, N)), ext_a=f())
+                rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64), ext_a=f(),
+                eval_sums=np.zeros((B, 9)), lane=np.zeros((B, LANE_ROWS, N)), lane_flags=np.zeros((B, FLAG_ROWS, N), np.uint8))
 
 
 def make_state(configs):

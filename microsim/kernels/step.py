@@ -14,15 +14,14 @@ from microsim.jit_cache import kernel
 from microsim import accumulators as ACC
 from microsim.energy import METERS_PER_MILE, coeff_tuple, fuel_rates
 from microsim.kernels.boundaries import av_mode, exits, inflow, place_avs
-from microsim.kernels.integrate import safe_step
+from microsim.kernels import lane_passes as LP
 from microsim.kernels.lane_change import lane_changes
 from controllers.observations import build_input, observe, push
 from controllers.policy import forward
-from microsim.kernels.longitudinal import (av_accel, bound_human, bounded_av_accel, cap_accel, clip_accel, expert_accel,
-                                           free_accel, human_raw, limit_cap)
+from microsim.kernels.longitudinal import av_accel, bounded_av_accel, expert_accel
 from microsim.modes import Controller, RoadKind
 from microsim.params import read
-from microsim.rng import normal_r, splitmix64
+from microsim.rng import splitmix64
 from microsim.state import RNG_PAD
 
 
@@ -42,135 +41,140 @@ def keep_pair(p, s, i):
 
 
 @kernel
+def av_command(p, s, k, i, xs, vs, has, x_l, v_l, rw, ac, hist, hist_n, obs_in, pol, mlp_a, mlp_b, ext_a, data, b,
+               n_data):
+    """An AV's local observation, and inside the control range its controller's command, which
+    replaces the human one in rw[k] (raw) and ac[k] (bounded): the policy acts on the observation,
+    and the expert's action at that state is recorded with it when collecting. The observation
+    enters the AV's history every HIST_EVERY steps. Returns the pairs recorded so far."""
+    kind = int(p.controller)
+    collect = p.collect > 0.0 and s >= p.warmup_steps
+    xi, vi = xs[k], vs[k]
+    gap = x_l - p.len - xi if has else 0.0
+    v_l = v_l if has else 0.0
+    o0, o1, o2 = observe(vi, has, v_l, gap)
+    if _in_control(p, xi):
+        if kind == Controller.POLICY or collect:
+            build_input(obs_in, o0, o1, o2, hist[i], hist_n[i])
+        if kind == Controller.POLICY:
+            k_pol = int(p.pol)
+            out = forward(pol.sizes, pol.weights[k_pol], pol.biases[k_pol], obs_in, mlp_a, mlp_b)
+            r = min(max(out, -p.fs_amax), p.fs_amax)  # the same lower-level bound as the expert's
+            a = bounded_av_accel(p, xi, vi, r)
+        elif kind == Controller.EXTERNAL:
+            r = min(max(ext_a[i], -p.fs_amax), p.fs_amax)  # the caller's, through the policy's bounds
+            a = bounded_av_accel(p, xi, vi, r)
+        else:
+            r, a = av_accel(p, xi, vi, has, v_l, gap)
+        if collect and keep_pair(p, s, i):
+            data_obs = data.obs[b]
+            if n_data < data_obs.shape[0]:
+                for q in range(obs_in.shape[0]):
+                    data_obs[n_data, q] = obs_in[q]
+                data.act[b, n_data] = a if kind == Controller.EXPERT else expert_accel(p, xi, vi, has, v_l, gap)
+            n_data += 1
+        rw[k], ac[k] = r, a
+    if hist.shape[1] > 0 and s % int(p.hist_every) == 0:
+        hist_n[i] = push(hist[i], hist_n[i], o0, o1, o2)
+    return n_data
+
+
+@kernel
 def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_accel, do_move):
     """One pass over every lane, front to back, doing phase 2 (do_accel), phase 4 (do_move) or
     both in one go, which is how a step runs when no lane changes sit between them.
 
-    Phase 2: commanded noise-free accelerations, and applied ones with the noise
-    sqrt(dt)*N(0, sigma) drawn here, in lane order, for humans and for AVs outside the control
-    range. AVs build their local observation: the policy acts on it, the expert's action at that
-    state is recorded with it when collecting, and it enters the AV's history every HIST_EVERY
-    steps. Each vehicle's raw command (before the approach rule, bounds and noise) is kept for
-    the paper's |accel|. With lane changes to come, it stores the accelerations in wk (and each
-    vehicle's IDM free term, approach cap and noise, which MOBIL reuses).
+    A lane's positions, speeds and AV flags are gathered into lane order (Work.lane) and the
+    step runs as passes over them (microsim.kernels.lane_passes): the uniform work vectorised,
+    the sequential work (the noise, the AVs, the safety bound) in small loops of its own.
+
+    Phase 2: commanded noise-free accelerations (IDM under the approach rule and the vehicle
+    bounds for humans and for AVs outside the control range, the controller's inside: av_command),
+    and applied ones with the noise sqrt(dt)*N(0, sigma) drawn in lane order for all but the AVs
+    inside the control range. Each vehicle's raw command (before the approach rule, bounds and
+    noise) is kept for the paper's |accel|. With lane changes to come, it stores the
+    accelerations in wk by slot (and each vehicle's IDM free term, approach cap and noise,
+    which MOBIL reuses).
 
     Phase 4: under road.limit_model = cap, the hard speed cap on the noisy and on the noise-free
-    acceleration; then the safety bound and the ballistic update, and the online accumulators,
-    summed in locals and added to st.acc once. The evaluated vehicles' speeds, metric and raw
-    accelerations, distances and slots go to wk.eval_* (the AVs' positions among them to
-    eval_av_at), and the sums over them are taken afterwards (`_add_evaluation`,
-    `_add_paper_metrics`).
+    acceleration; then the safety bound and the ballistic update, and the counters, summed in
+    locals and added to st.acc once; for the vehicles evaluated (those in the control range, a
+    run of each lane), the fuel rates, the sums of the metrics in lane order (the order of the
+    integration) and the paper's fuel-economy segments, lane by lane.
 
-    Each vehicle's leader is the one before it in the lane, so the loop carries the leader's
-    state before and after its update instead of looking it up; on a ring the front vehicle
-    follows the lane's last one a lap ahead, not yet updated, which is conservative."""
+    Each vehicle's leader is the one before it in the lane; on a ring the front vehicle follows
+    the lane's last one a lap ahead, not yet updated, which is conservative."""
     x, v, a_out, is_av, order, count = st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b]
-    hist, hist_n, acc = st.hist[b], st.hist_n[b], st.acc[b]
-    a_cmd, a_tot, a_raw, noise = wk.a_cmd[b], wk.a_tot[b], wk.a_raw[b], wk.noise[b]
-    free_out, cap_out = wk.free[b], wk.cap[b]
-    obs_in, mlp_a, mlp_b, ext_a = wk.obs_in[b], wk.mlp_a[b], wk.mlp_b[b], wk.ext_a[b]
-    ev_v, ev_a, ev_r, ev_d, ev_i, ev_av_at = wk.eval_v[b], wk.eval_a[b], wk.eval_raw[b], wk.eval_d[b], wk.eval_i[b], wk.eval_av_at[b]
-    data_obs, data_act = data.obs[b], data.act[b]
-    dt, length, b_e = p.dt, p.len, p.b_emerg
+    acc = st.acc[b]
+    ln, fl = wk.lane[b], wk.lane_flags[b]
+    xs, vs, fr, cp, rw, ac, at, eps = ln[LP.X], ln[LP.V], ln[LP.FREE], ln[LP.CAP], ln[LP.RAW], ln[LP.A_CMD], ln[LP.A_TOT], ln[LP.EPS]
+    xn, vn, am, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.FUEL1], ln[LP.FUEL2]
+    avs, ok, code = fl[LP.AV], fl[LP.OK], fl[LP.CODE]
     ring = int(p.road_kind) == RoadKind.RING
     sig = p.noise * np.sqrt(p.dt)
-    lc_on = p.lc_on > 0.0
-    keep = do_accel and not do_move  # phase 4 runs later and reads the accelerations back
-    kind = int(p.controller)
-    k_pol = int(p.pol)
+    keep = do_accel and not do_move  # lane changes come between: phase 4 runs later and reads the accelerations back
     eval_window = s >= p.warmup_steps
-    collect = p.collect > 0.0 and eval_window
-    push_now = hist.shape[1] > 0 and s % int(p.hist_every) == 0
     n_data = data.n[b]
     r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]  # the stream, in registers for the loop
     n_upd, n_safe, n_hard, n_coll = 0, 0, 0, 0
-    n_ctrl, n_av, s_d, s_ar = 0, 0, 0.0, 0.0
-    n_appr, s_appr = 0, 0.0
+    n_ctrl, n_av, n_appr = 0, 0, 0
+    sums = wk.eval_sums[b]
+    sums[:] = 0.0
+    late = s >= p.half_step
+    c1_h, c1_av = coeff_tuple(coeffs, energy_models[0, 0]), coeff_tuple(coeffs, energy_models[0, 1])
+    c2_h, c2_av = coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1])
     for l in range(n_lanes):
         n = count[l]
+        if n == 0:
+            continue
         n_upd += n
-        # the leader's (x, v) before (xo, vo) and after (xn, vn) its update
-        xo_l, vo_l = 0.0, 0.0
-        if ring and n > 0:
-            last = order[l, n - 1]
-            xo_l, vo_l = x[last] + p.length, v[last]
-        xn_l, vn_l = xo_l, vo_l
-        for k in range(n):
-            i = np.uint32(order[l, k])  # unsigned: no wraparound code for negative indices on each access
-            xi, vi = x[i], v[i]
-            has = k > 0 or ring
-            if do_accel:
-                gap = xo_l - length - xi if has else 0.0
-                v_l = vo_l if has else 0.0
-                # posted limits depend on x only on open roads (a ring has no slow segment)
-                free, cap = free_accel(p, xi, vi), cap_accel(p, xi, vi)
-                if lc_on:  # only MOBIL reads them back
-                    free_out[i], cap_out[i] = free, cap
-                if is_av[i]:
-                    o0, o1, o2 = observe(vi, has, v_l, gap)
-                    if _in_control(p, xi):
-                        if kind == Controller.POLICY or collect:
-                            build_input(obs_in, o0, o1, o2, hist[i], hist_n[i])
-                        if kind == Controller.POLICY:
-                            out = forward(pol.sizes, pol.weights[k_pol], pol.biases[k_pol], obs_in, mlp_a, mlp_b)
-                            r = min(max(out, -p.fs_amax), p.fs_amax)  # the same lower-level bound as the expert's
-                            a = bounded_av_accel(p, xi, vi, r)
-                        elif kind == Controller.EXTERNAL:
-                            r = min(max(ext_a[i], -p.fs_amax), p.fs_amax)  # the caller's, through the policy's bounds
-                            a = bounded_av_accel(p, xi, vi, r)
-                        else:
-                            r, a = av_accel(p, xi, vi, has, v_l, gap)
-                        if collect and keep_pair(p, s, i):
-                            if n_data < data_obs.shape[0]:
-                                for q in range(obs_in.shape[0]):
-                                    data_obs[n_data, q] = obs_in[q]
-                                data_act[n_data] = a if kind == Controller.EXPERT else expert_accel(p, xi, vi, has, v_l, gap)
-                            n_data += 1
-                    else:
-                        r = human_raw(p, vi, free, has, v_l, gap)
-                        a = bound_human(p, r, cap)
-                    if push_now:
-                        hist_n[i] = push(hist[i], hist_n[i], o0, o1, o2)
-                else:
-                    r = human_raw(p, vi, free, has, v_l, gap)
-                    a = bound_human(p, r, cap)
-                eps = 0.0
-                if sig > 0.0 and not (is_av[i] and _in_control(p, xi)):
-                    z, r0, r1, r2, r3 = normal_r(r0, r1, r2, r3)
-                    eps = sig * z
-                if lc_on:
-                    noise[i] = eps
-                a_c, a_t = a, clip_accel(p, a + eps)
-                if keep:
-                    a_cmd[i], a_tot[i], a_raw[i] = a_c, a_t, r
+        order_l = order[l]
+        LP.gather(order_l, n, x, v, is_av, xs, vs, avs)
+        # the front vehicle's leader (x, v): on a ring the lane's last vehicle a lap ahead, before its update
+        x_f, v_f = (xs[n - 1] + p.length, vs[n - 1]) if ring else (0.0, 0.0)
+        if do_accel:
+            LP.human_accels(p, xs, vs, n, ring, x_f, v_f, fr, rw)
+            LP.approach_caps(p, xs, vs, n, cp)
+            LP.bounded(p, rw, cp, n, ac)
+            for k in range(n):
+                if avs[k]:
+                    x_l, v_l = (xs[k - 1], vs[k - 1]) if k > 0 else (x_f, v_f)
+                    n_data = av_command(p, s, k, np.uint32(order_l[k]), xs, vs, k > 0 or ring, x_l, v_l, rw, ac,
+                                        st.hist[b], st.hist_n[b], wk.obs_in[b], pol, wk.mlp_a[b], wk.mlp_b[b],
+                                        wk.ext_a[b], data, b, n_data)
+            if sig > 0.0:
+                r0, r1, r2, r3 = LP.noise_draws(p, xs, avs, n, sig, eps, r0, r1, r2, r3)
             else:
-                a_c, a_t, r = a_cmd[i], a_tot[i], a_raw[i]
-            if do_move:
-                # the hard cap (limit_model = cap) after the noise, then the vehicle bounds again, as
-                # Flow's failsafes; +inf under "desired", where both lines change nothing
-                lim = limit_cap(p, xi, vi)
-                a_t, a_c = clip_accel(p, min(a_t, lim)), clip_accel(p, min(a_c, lim))
-                x_new, v_new, code = safe_step(xi, vi, a_t, dt, has, xn_l, vn_l, length, b_e)
-                a_metric = a_c
-                if code > 0:
-                    n_safe += 1
-                    a_metric = min(a_metric, (v_new - vi) / dt)
-                    n_hard += code == 2
-                    n_coll += code == 3
-                if eval_window and _in_control(p, xi):
-                    ev_v[n_ctrl], ev_a[n_ctrl], ev_r[n_ctrl], ev_d[n_ctrl], ev_i[n_ctrl] = vi, a_metric, r, x_new - xi, i
-                    if is_av[i]:
-                        ev_av_at[n_av] = n_ctrl
-                        n_av += 1
-                    n_ctrl += 1
-                    s_d += x_new - xi
-                    s_ar += abs((v_new - vi) / dt)
-                    if xi >= p.approach_start:  # the control range ends where the slow segment starts
-                        n_appr += 1
-                        s_appr += vi
-                x[i], v[i], a_out[i] = x_new, v_new, a_metric
-                xn_l, vn_l = x_new, v_new
-            xo_l, vo_l = xi, vi
+                eps[:n] = 0.0
+            LP.applied(p, ac, eps, n, at)
+            if keep:
+                LP.scatter_accels(order_l, n, fr, cp, eps, ac, at, rw, wk.free[b], wk.cap[b], wk.noise[b],
+                                  wk.a_cmd[b], wk.a_tot[b], wk.a_raw[b])
+        else:
+            LP.gather_accels(order_l, n, wk.a_cmd[b], wk.a_tot[b], wk.a_raw[b], ac, at, rw)
+        if do_move:
+            LP.capped(p, xs, vs, n, ac, at)
+            LP.moves(p, xs, vs, at, n, xn, vn)
+            LP.bound_holds(p, xn, vn, n, ring, x_f, v_f, ok)
+            c_safe, c_hard, c_coll = LP.settle(p, xs, vs, at, ac, ok, n, ring, x_f, v_f, xn, vn, am, code)
+            n_safe += c_safe
+            n_hard += c_hard
+            n_coll += c_coll
+            if eval_window:
+                k0, k1 = LP.control_range(p, xs, n)
+                m = k1 - k0
+                if m > 0:
+                    # views from k0: the passes index from 0, which needs no wraparound code
+                    xs_e, vs_e, xn_e, am_e, f1_e, f2_e, avs_e = (xs[k0:], vs[k0:], xn[k0:], am[k0:], f1[k0:], f2[k0:],
+                                                                 avs[k0:])
+                    fuel_rates(c1_h, c1_av, c2_h, c2_av, vs_e, am_e, avs_e, m, f1_e, f2_e)
+                    c_av, c_appr = LP.evaluation_sums(p, m, xs_e, vs_e, xn_e, vn[k0:], am_e, rw[k0:], avs_e, f1_e, f2_e,
+                                                      sums)
+                    n_av += c_av
+                    n_appr += c_appr
+                    _paper_segments(p, acc, late, m, order_l[k0:], xs_e, xn_e, f1_e, f2_e, st.seg[b])
+                    n_ctrl += m
+            LP.scatter_moves(order_l, n, xn, vn, am, x, v, a_out)
     rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     data.n[b] = n_data
     if do_move:
@@ -181,36 +185,18 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
         if eval_window:
             acc[ACC.VEH_STEPS] += n_ctrl
             acc[ACC.AV_STEPS] += n_av
-            acc[ACC.DIST] += s_d
-            acc[ACC.SUM_ABS_A_REAL] += s_ar
             acc[ACC.N_APPROACH] += n_appr
-            acc[ACC.SUM_V_APPROACH] += s_appr
-            _add_evaluation(acc, dt, n_ctrl, ev_v, ev_a, ev_av_at, n_av, wk.eval_f[b], energy_models, coeffs)
-            if n_ctrl > 0:
-                _add_paper_metrics(p, acc, s, n_ctrl, ev_r, ev_d, ev_i, wk.eval_f[b], st.seg[b])
-
-
-@kernel
-def _add_evaluation(acc, dt, n, ev_v, ev_a, av_at, n_av, ev_f, energy_models, coeffs):
-    """The speed, acceleration and fuel sums over this step's n evaluated vehicle-steps. The fuel
-    rates are worked out in vectorised loops first; every sum then runs in the order of the
-    integration, as if taken there."""
-    fuel_rates(coeff_tuple(coeffs, energy_models[0, 0]), coeff_tuple(coeffs, energy_models[0, 1]),
-               coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1]),
-               ev_v, ev_a, n, av_at, n_av, ev_f)
-    s_v, s_v2, s_a, f_rav4, f_pap = 0.0, 0.0, 0.0, 0.0, 0.0
-    for k in range(n):
-        vk = ev_v[k]
-        s_v += vk
-        s_v2 += vk * vk
-        s_a += abs(ev_a[k])
-        f_rav4 += ev_f[0, k]
-        f_pap += ev_f[1, k]
-    acc[ACC.SUM_V] += s_v
-    acc[ACC.SUM_V2] += s_v2
-    acc[ACC.SUM_ABS_A] += s_a
-    acc[ACC.FUEL_RAV4] += f_rav4 * dt
-    acc[ACC.FUEL_PAPER] += f_pap * dt
+            acc[ACC.SUM_V] += sums[0]
+            acc[ACC.SUM_V2] += sums[1]
+            acc[ACC.SUM_ABS_A] += sums[2]
+            acc[ACC.FUEL_RAV4] += sums[3] * p.dt
+            acc[ACC.FUEL_PAPER] += sums[4] * p.dt
+            acc[ACC.DIST] += sums[5]
+            acc[ACC.SUM_ABS_A_REAL] += sums[6]
+            acc[ACC.SUM_V_APPROACH] += sums[7]
+            if n_ctrl > 0:  # the paper's |accel|: this step's mean over the evaluated vehicles of |raw command|
+                acc[ACC.EVAL_STEPS] += 1.0
+                acc[ACC.SUM_STEP_A_PAPER] += sums[8] / n_ctrl
 
 
 SEGMENT_M = 50.0        # [m] the authors' fuel-economy segment
@@ -219,22 +205,19 @@ SEGMENT_EPS_GAL = 1e-6  # [gal] added to a segment's fuel before dividing (the a
 
 
 @kernel
-def _add_paper_metrics(p, acc, s, n, ev_r, ev_d, ev_i, ev_f, seg):
-    """The paper's metric definitions (docs/model.md section 7), beside ours. |accel|: this step's
-    mean over the n evaluated vehicles of |raw command|, summed over steps. mpg: each vehicle's
-    open segment gathers distance and fuel; every SEGMENT_M metres it records
-    SEGMENT_M / (1609.344 * (1e-6 + gallons)) per set-up, kept if below SEGMENT_MPG_MAX and taken
-    in the window's second half, and starts again. A vehicle's open segment is dropped when it
-    leaves the control range (it never accumulates again) and cleared when its slot is reused."""
-    late = s >= p.half_step
+def _paper_segments(p, acc, late, m, slots, xs, xn, f1, f2, seg):
+    """The paper's mpg (docs/model.md section 7) over m evaluated vehicle-steps (views of the
+    lane's rows, and their slots): each vehicle's open segment gathers distance and fuel; every
+    SEGMENT_M metres it records SEGMENT_M / (1609.344 * (1e-6 + gallons)) per set-up, kept if
+    below SEGMENT_MPG_MAX and taken in the window's second half (late), and starts again. A
+    vehicle's open segment is dropped when it leaves the control range (it never accumulates
+    again) and cleared when its slot is reused."""
     dt = p.dt
-    s_r = 0.0
-    for k in range(n):
-        s_r += abs(ev_r[k])
-        i = np.uint32(ev_i[k])  # no row view per vehicle: ring 1,000 34.1 -> 37.9 Mvups
-        d = seg[i, 0] + ev_d[k]
-        g1 = seg[i, 1] + ev_f[0, k] * dt
-        g2 = seg[i, 2] + ev_f[1, k] * dt
+    for k in range(m):
+        i = np.uint32(slots[k])  # no row view per vehicle: ring 1,000 34.1 -> 37.9 Mvups
+        d = seg[i, 0] + (xn[k] - xs[k])
+        g1 = seg[i, 1] + f1[k] * dt
+        g2 = seg[i, 2] + f2[k] * dt
         if d >= SEGMENT_M:
             if late:
                 m_rav4 = SEGMENT_M / (METERS_PER_MILE * (SEGMENT_EPS_GAL + g1 * p.gal_rav4))
@@ -247,8 +230,6 @@ def _add_paper_metrics(p, acc, s, n, ev_r, ev_d, ev_i, ev_f, seg):
                     acc[ACC.SEG_N_PAPER] += 1.0
             d, g1, g2 = 0.0, 0.0, 0.0
         seg[i, 0], seg[i, 1], seg[i, 2] = d, g1, g2
-    acc[ACC.EVAL_STEPS] += 1.0
-    acc[ACC.SUM_STEP_A_PAPER] += s_r / n
 
 
 @kernel

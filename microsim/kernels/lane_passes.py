@@ -1,0 +1,222 @@
+"""The passes of a step over one lane's vehicles, held contiguous in lane order (front first).
+
+The step (microsim/kernels/step.py) gathers a lane's positions, speeds and AV flags from their
+slots into the rows of `Work.lane` and `Work.lane_flags`, runs the passes below over them, and
+scatters the results back. Two rules make them fast, both measured (benchmarks/RESULTS.md):
+
+- A uniform pass is a loop with no call, no branch on the data (selects only), no reduction,
+  and at most three arrays written, so LLVM vectorises it: IDM took 4.8 ns a vehicle as a
+  scalar loop, 1.8 ns vectorised. A loop writing four arrays besides reading two was not
+  vectorised, since it needs more run-time alias checks than LLVM allows.
+- A sequential pass has few live values and its calls only on rare paths. In one big loop, a
+  call anywhere (the safety bound, the ziggurat's edge, an AV's controller) makes every
+  floating-point value live across it go to the stack: the profile showed the step's sums
+  and the random stream's four words reloaded and stored back for every vehicle.
+
+The work that couples a vehicle to its leader's *new* state, the safety bound, stays
+sequential but is rarely needed: `moves` integrates every vehicle as if unbounded and
+`bound_holds` tests the bound against the leader's unbounded step. Only a vehicle that fails
+the test, or whose leader was bounded, is stepped again, in order, by `safe_step` (`settle`);
+every other one's unbounded step is what `safe_step` would return, bit for bit.
+"""
+import numpy as np
+
+from microsim.jit_cache import kernel
+from microsim.kernels.integrate import ballistic, safe_step
+from microsim.kernels.longitudinal import bound_human, cap_accel, clip_accel, free_accel, human_raw, limit_cap
+from microsim.modes import RoadKind
+from microsim.rng import normal_r
+
+# rows of Work.lane: one scenario's scratch, each row one quantity of the lane being stepped, in lane order
+X, V, FREE, CAP, RAW, A_CMD, A_TOT, EPS, X_NEW, V_NEW, A_MET, FUEL1, FUEL2 = range(13)
+LANE_ROWS = 13
+# rows of Work.lane_flags
+AV, OK, CODE = range(3)
+FLAG_ROWS = 3
+
+
+@kernel
+def gather(order_l, n, x, v, is_av, xs, vs, avs):
+    """xs[k], vs[k], avs[k] = x, v, is_av of the lane's k-th vehicle."""
+    for k in range(n):
+        i = np.uint32(order_l[k])  # unsigned: no wraparound code for negative indices
+        xs[k], vs[k], avs[k] = x[i], v[i], is_av[i]
+
+
+@kernel
+def gather_accels(order_l, n, a_cmd, a_tot, a_raw, ac, at, rw):
+    """The accelerations worked out before the lane changes, from their slots into lane order."""
+    for k in range(n):
+        i = np.uint32(order_l[k])
+        ac[k], at[k], rw[k] = a_cmd[i], a_tot[i], a_raw[i]
+
+
+@kernel
+def scatter_accels(order_l, n, fr, cp, eps, ac, at, rw, free, cap, noise, a_cmd, a_tot, a_raw):
+    """What MOBIL and the move after the lane changes read back, from lane order into the slots."""
+    for k in range(n):
+        i = np.uint32(order_l[k])
+        free[i], cap[i], noise[i] = fr[k], cp[k], eps[k]
+        a_cmd[i], a_tot[i], a_raw[i] = ac[k], at[k], rw[k]
+
+
+@kernel
+def scatter_moves(order_l, n, xn, vn, am, x, v, a):
+    """The lane's new positions, speeds and metric accelerations into their slots."""
+    for k in range(n):
+        i = np.uint32(order_l[k])
+        x[i], v[i], a[i] = xn[k], vn[k], am[k]
+
+
+@kernel
+def human_accels(p, xs, vs, n, has0, x0, v0, free, raw):
+    """Every vehicle's IDM free-road term and raw IDM acceleration behind the one ahead of it
+    (an AV's are replaced later). Vehicle 0's leader is (x0, v0) if has0, else it has none."""
+    length = p.len
+    if n == 0:
+        return
+    f0 = free_accel(p, xs[0], vs[0])
+    free[0] = f0
+    raw[0] = human_raw(p, vs[0], f0, has0, v0, x0 - length - xs[0])
+    for k in range(1, n):
+        xi, vi = xs[k], vs[k]
+        fk = free_accel(p, xi, vi)
+        free[k] = fk
+        raw[k] = human_raw(p, vi, fk, True, vs[k - 1], xs[k - 1] - length - xi)
+
+
+@kernel
+def approach_caps(p, xs, vs, n, cap):
+    """The approach rule's acceleration cap of every vehicle (+inf where it does not apply)."""
+    for k in range(n):
+        cap[k] = cap_accel(p, xs[k], vs[k])
+
+
+@kernel
+def bounded(p, rw, cp, n, ac):
+    """The human command: the raw one under the approach rule and the vehicle bounds."""
+    for k in range(n):
+        ac[k] = bound_human(p, rw[k], cp[k])
+
+
+@kernel
+def noise_draws(p, xs, avs, n, sig, eps, r0, r1, r2, r3):
+    """eps[k] = sig * N(0, 1) for every vehicle but the AVs inside the control range, drawn in
+    lane order from the stream (r0..r3), whose new words are returned."""
+    ring = int(p.road_kind) == RoadKind.RING  # every position is in the control range
+    c0, c1 = p.ctrl_start, p.ctrl_end
+    for k in range(n):
+        e = 0.0
+        if not (avs[k] and (ring or (c0 <= xs[k] < c1))):
+            z, r0, r1, r2, r3 = normal_r(r0, r1, r2, r3)
+            e = sig * z
+        eps[k] = e
+    return r0, r1, r2, r3
+
+
+@kernel
+def applied(p, ac, eps, n, at):
+    """The applied acceleration: the command plus the noise, within the vehicle bounds."""
+    for k in range(n):
+        at[k] = clip_accel(p, ac[k] + eps[k])
+
+
+@kernel
+def capped(p, xs, vs, n, ac, at):
+    """The hard speed cap of road.limit_model = cap on the noise-free and the applied
+    accelerations, then the vehicle bounds again (Flow's failsafes); no change under "desired"."""
+    for k in range(n):
+        lim = limit_cap(p, xs[k], vs[k])
+        at[k] = clip_accel(p, min(at[k], lim))
+        ac[k] = clip_accel(p, min(ac[k], lim))
+
+
+@kernel
+def moves(p, xs, vs, at, n, xn, vn):
+    """Every vehicle's ballistic step as if the safety bound did not bind."""
+    dt = p.dt
+    for k in range(n):
+        xn[k], vn[k] = ballistic(xs[k], vs[k], at[k], dt)
+
+
+@kernel
+def bound_holds(p, xn, vn, n, has0, x0, v0, ok):
+    """ok[k] = 1 where vehicle k's unbounded step keeps the safety bound behind its leader's
+    unbounded step (vehicle 0: behind (x0, v0) if has0), with safe_step's test and operations."""
+    length, b_e = p.len, p.b_emerg
+    if n == 0:
+        return
+    g = x0 - length - xn[0]
+    ok[0] = (not has0) or (g >= 0.0 and vn[0] * vn[0] <= v0 * v0 + 2.0 * b_e * g)
+    for k in range(1, n):
+        g = xn[k - 1] - length - xn[k]
+        ok[k] = g >= 0.0 and vn[k] * vn[k] <= vn[k - 1] * vn[k - 1] + 2.0 * b_e * g
+
+
+@kernel
+def settle(p, xs, vs, at, ac, ok, n, has0, x0, v0, xn, vn, am, code):
+    """The safety bound, in lane order: a vehicle whose unbounded step breaks it, or whose
+    leader's step was bounded, is stepped by safe_step behind its leader's final state. am[k]
+    is the metric acceleration: the command, or less if the bound held the vehicle back.
+    Returns the counts of bounded steps, hard stops and collisions."""
+    dt, length, b_e = p.dt, p.len, p.b_emerg
+    n_safe, n_hard, n_coll = 0, 0, 0
+    c = 0
+    for k in range(n):
+        a_m = ac[k]
+        if ok[k] == 0 or c > 0:
+            x_l, v_l = (xn[k - 1], vn[k - 1]) if k > 0 else (x0, v0)
+            x_new, v_new, c = safe_step(xs[k], vs[k], at[k], dt, k > 0 or has0, x_l, v_l, length, b_e)
+            xn[k], vn[k] = x_new, v_new
+            if c > 0:
+                n_safe += 1
+                a_m = min(a_m, (v_new - vs[k]) / dt)
+                n_hard += c == 2
+                n_coll += c == 3
+        am[k], code[k] = a_m, c
+    return n_safe, n_hard, n_coll
+
+
+@kernel
+def control_range(p, xs, n):
+    """(k0, k1): the lane's vehicles in the control range are k0 <= k < k1, a run since the lane
+    is sorted front first (all of them on a ring)."""
+    if int(p.road_kind) == RoadKind.RING:
+        return 0, n
+    k0 = 0
+    while k0 < n and xs[k0] >= p.ctrl_end:
+        k0 += 1
+    k1 = k0
+    while k1 < n and xs[k1] >= p.ctrl_start:
+        k1 += 1
+    return k0, k1
+
+
+@kernel
+def evaluation_sums(p, m, xs, vs, xn, vn, am, rw, avs, f1, f2, sums):
+    """Add m evaluated vehicle-steps (views of the lane's rows) to the step's running sums, in
+    lane order: speed, its square, |metric acceleration|, the two fuel rates, distance, realised
+    |acceleration|, approach-zone speed, |raw command|; and count the AVs and those in the
+    approach zone. The loop holds nothing else, so its nine chains of additions stay in
+    registers. Returns (AVs, in the approach zone)."""
+    dt, x_appr = p.dt, p.approach_start
+    s_v, s_v2, s_a, s_f1, s_f2, s_d, s_ar, s_ap, s_r = (sums[0], sums[1], sums[2], sums[3], sums[4], sums[5],
+                                                       sums[6], sums[7], sums[8])
+    n_av, n_appr = 0, 0
+    for k in range(m):
+        vk, xk = vs[k], xs[k]
+        appr = xk >= x_appr  # the control range ends where the slow segment starts
+        s_v += vk
+        s_v2 += vk * vk
+        s_a += abs(am[k])
+        s_f1 += f1[k]
+        s_f2 += f2[k]
+        s_d += xn[k] - xk
+        s_ar += abs((vn[k] - vk) / dt)
+        s_ap += vk if appr else 0.0  # adding +0.0 leaves a sum of speeds unchanged, bit for bit
+        s_r += abs(rw[k])
+        n_av += avs[k]
+        n_appr += appr
+    sums[0], sums[1], sums[2], sums[3], sums[4], sums[5], sums[6], sums[7], sums[8] = (s_v, s_v2, s_a, s_f1, s_f2,
+                                                                                       s_d, s_ar, s_ap, s_r)
+    return n_av, n_appr
