@@ -133,7 +133,9 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1):
     B, N = batch, capacity
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
-    return Work(a_cmd=f(), a_tot=f(), a_raw=f(), noise=f(), free=f(), cap=f(), prop=i(), prop_tl=i(), prop_j=i(),
+    rec = np.zeros((B, N, 8))
+    return Work(a_cmd=rec[:, :, 0], a_tot=rec[:, :, 1], a_raw=rec[:, :, 2], noise=rec[:, :, 3], free=rec[:, :, 4],
+                cap=rec[:, :, 5], prop=i(), prop_tl=i(), prop_j=i(),
                 prop_nf=i(), prop_a=f(), prop_raw=f(), tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)),
                 mlp_a=np.zeros((B, mlp_width)), mlp_b=np.zeros((B, mlp_width)),
                 rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64), ext_a=f(),

@@ -36,36 +36,28 @@ FLAG_ROWS = 3
 
 
 @kernel
-def gather(order_l, n, x, v, is_av, xs, vs, avs):
-    """xs[k], vs[k], avs[k] = x, v, is_av of the lane's k-th vehicle."""
+def gather(order_l, n, a, b, c, a_l, b_l, c_l):
+    """a_l[k], b_l[k], c_l[k] = a, b, c of the lane's k-th vehicle (three per loop: more arrays
+    than that would take the loop's pointers out of registers)."""
     for k in range(n):
         i = np.uint32(order_l[k])  # unsigned: no wraparound code for negative indices
-        xs[k], vs[k], avs[k] = x[i], v[i], is_av[i]
+        a_l[k], b_l[k], c_l[k] = a[i], b[i], c[i]
 
 
 @kernel
-def gather_accels(order_l, n, a_cmd, a_tot, a_raw, ac, at, rw):
-    """The accelerations worked out before the lane changes, from their slots into lane order."""
+def scatter(order_l, n, a_l, b_l, c_l, a, b, c):
+    """a, b, c of the lane's k-th vehicle = a_l[k], b_l[k], c_l[k]."""
     for k in range(n):
         i = np.uint32(order_l[k])
-        ac[k], at[k], rw[k] = a_cmd[i], a_tot[i], a_raw[i]
+        a[i], b[i], c[i] = a_l[k], b_l[k], c_l[k]
 
 
 @kernel
-def scatter_accels(order_l, n, fr, cp, eps, ac, at, rw, free, cap, noise, a_cmd, a_tot, a_raw):
-    """What MOBIL and the move after the lane changes read back, from lane order into the slots."""
+def scatter2(order_l, n, a_l, b_l, a, b):
+    """a, b of the lane's k-th vehicle = a_l[k], b_l[k]."""
     for k in range(n):
         i = np.uint32(order_l[k])
-        free[i], cap[i], noise[i] = fr[k], cp[k], eps[k]
-        a_cmd[i], a_tot[i], a_raw[i] = ac[k], at[k], rw[k]
-
-
-@kernel
-def scatter_moves(order_l, n, xn, vn, am, x, v, a):
-    """The lane's new positions, speeds and metric accelerations into their slots."""
-    for k in range(n):
-        i = np.uint32(order_l[k])
-        x[i], v[i], a[i] = xn[k], vn[k], am[k]
+        a[i], b[i] = a_l[k], b_l[k]
 
 
 @kernel

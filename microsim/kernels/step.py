@@ -40,7 +40,7 @@ def keep_pair(p, s, i):
     return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0) < p.keep
 
 
-@kernel
+@kernel(inline="always")  # a call passing every array measured 15 % off i210 with the expert
 def av_command(p, s, k, i, xs, vs, has, x_l, v_l, rw, ac, hist, hist_n, obs_in, pol, mlp_a, mlp_b, ext_a, data, b,
                n_data):
     """An AV's local observation, and inside the control range its controller's command, which
@@ -146,13 +146,13 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                 r0, r1, r2, r3 = LP.noise_draws(p, xs, avs, n, sig, eps, r0, r1, r2, r3)
             else:
                 eps[:n] = 0.0
-            LP.applied(p, ac, eps, n, at)
-            if keep:
-                LP.scatter_accels(order_l, n, fr, cp, eps, ac, at, rw, wk.free[b], wk.cap[b], wk.noise[b],
-                                  wk.a_cmd[b], wk.a_tot[b], wk.a_raw[b])
+            if keep:  # what MOBIL reads, and what the move after the lane changes starts from
+                LP.scatter(order_l, n, fr, cp, eps, wk.free[b], wk.cap[b], wk.noise[b])
+                LP.scatter2(order_l, n, ac, rw, wk.a_cmd[b], wk.a_raw[b])
         else:
-            LP.gather_accels(order_l, n, wk.a_cmd[b], wk.a_tot[b], wk.a_raw[b], ac, at, rw)
+            LP.gather(order_l, n, wk.a_cmd[b], wk.noise[b], wk.a_raw[b], ac, eps, rw)
         if do_move:
+            LP.applied(p, ac, eps, n, at)
             LP.capped(p, xs, vs, n, ac, at)
             LP.moves(p, xs, vs, at, n, xn, vn)
             LP.bound_holds(p, xn, vn, n, ring, x_f, v_f, ok)
@@ -174,7 +174,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                     n_appr += c_appr
                     _paper_segments(p, acc, late, m, order_l[k0:], xs_e, xn_e, f1_e, f2_e, st.seg[b])
                     n_ctrl += m
-            LP.scatter_moves(order_l, n, xn, vn, am, x, v, a_out)
+            LP.scatter(order_l, n, xn, vn, am, x, v, a_out)
     rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     data.n[b] = n_data
     if do_move:
