@@ -27,9 +27,10 @@ from microsim.kernels.longitudinal import bound_human, cap_accel, clip_accel, fr
 from microsim.modes import RoadKind
 from microsim.rng import normal_r
 
+CHUNK = 512  # [vehicles] a lane is stepped in runs of this many, so that its rows (14 x 4 KB) stay in the core's caches
 # rows of Work.lane: one scenario's scratch, each row one quantity of the lane being stepped, in lane order
-X, V, FREE, CAP, RAW, A_CMD, A_TOT, EPS, X_NEW, V_NEW, A_MET, FUEL1, FUEL2 = range(13)
-LANE_ROWS = 13
+X, V, FREE, CAP, RAW, A_CMD, A_TOT, EPS, X_NEW, V_NEW, A_MET, A_REAL, FUEL1, FUEL2 = range(14)
+LANE_ROWS = 14
 # rows of Work.lane_flags
 AV, OK, CODE = range(3)
 FLAG_ROWS = 3
@@ -185,13 +186,22 @@ def control_range(p, xs, n):
 
 
 @kernel
-def evaluation_sums(p, m, xs, vs, xn, vn, am, rw, avs, f1, f2, sums):
+def realised(p, vs, vn, n, ar):
+    """The realised |acceleration| over the step of every vehicle (a division: vectorised here,
+    it would hold up the sums' loop)."""
+    dt = p.dt
+    for k in range(n):
+        ar[k] = abs((vn[k] - vs[k]) / dt)
+
+
+@kernel
+def evaluation_sums(p, m, xs, vs, xn, ar, am, rw, avs, f1, f2, sums):
     """Add m evaluated vehicle-steps (views of the lane's rows) to the step's running sums, in
     lane order: speed, its square, |metric acceleration|, the two fuel rates, distance, realised
     |acceleration|, approach-zone speed, |raw command|; and count the AVs and those in the
     approach zone. The loop holds nothing else, so its nine chains of additions stay in
     registers. Returns (AVs, in the approach zone)."""
-    dt, x_appr = p.dt, p.approach_start
+    x_appr = p.approach_start
     s_v, s_v2, s_a, s_f1, s_f2, s_d, s_ar, s_ap, s_r = (sums[0], sums[1], sums[2], sums[3], sums[4], sums[5],
                                                        sums[6], sums[7], sums[8])
     n_av, n_appr = 0, 0
@@ -204,7 +214,7 @@ def evaluation_sums(p, m, xs, vs, xn, vn, am, rw, avs, f1, f2, sums):
         s_f1 += f1[k]
         s_f2 += f2[k]
         s_d += xn[k] - xk
-        s_ar += abs((vn[k] - vk) / dt)
+        s_ar += ar[k]
         s_ap += vk if appr else 0.0  # adding +0.0 leaves a sum of speeds unchanged, bit for bit
         s_r += abs(rw[k])
         n_av += avs[k]

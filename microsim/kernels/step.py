@@ -108,7 +108,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     acc = st.acc[b]
     ln, fl = wk.lane[b], wk.lane_flags[b]
     xs, vs, fr, cp, rw, ac, at, eps = ln[LP.X], ln[LP.V], ln[LP.FREE], ln[LP.CAP], ln[LP.RAW], ln[LP.A_CMD], ln[LP.A_TOT], ln[LP.EPS]
-    xn, vn, am, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.FUEL1], ln[LP.FUEL2]
+    xn, vn, am, ar, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.A_REAL], ln[LP.FUEL1], ln[LP.FUEL2]
     avs, ok, code = fl[LP.AV], fl[LP.OK], fl[LP.CODE]
     ring = int(p.road_kind) == RoadKind.RING
     sig = p.noise * np.sqrt(p.dt)
@@ -124,57 +124,66 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     c1_h, c1_av = coeff_tuple(coeffs, energy_models[0, 0]), coeff_tuple(coeffs, energy_models[0, 1])
     c2_h, c2_av = coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1])
     for l in range(n_lanes):
-        n = count[l]
-        if n == 0:
+        n_l = count[l]
+        if n_l == 0:
             continue
-        n_upd += n
-        order_l = order[l]
-        LP.gather(order_l, n, x, v, is_av, xs, vs, avs)
-        # the front vehicle's leader (x, v): on a ring the lane's last vehicle a lap ahead, before its update
-        x_f, v_f = (xs[n - 1] + p.length, vs[n - 1]) if ring else (0.0, 0.0)
-        if do_accel:
-            LP.human_accels(p, xs, vs, n, ring, x_f, v_f, fr, rw)
-            LP.approach_caps(p, xs, vs, n, cp)
-            LP.bounded(p, rw, cp, n, ac)
-            for k in range(n):
-                if avs[k]:
-                    x_l, v_l = (xs[k - 1], vs[k - 1]) if k > 0 else (x_f, v_f)
-                    n_data = av_command(p, s, k, np.uint32(order_l[k]), xs, vs, k > 0 or ring, x_l, v_l, rw, ac,
-                                        st.hist[b], st.hist_n[b], wk.obs_in[b], pol, wk.mlp_a[b], wk.mlp_b[b],
-                                        wk.ext_a[b], data, b, n_data)
-            if sig > 0.0:
-                r0, r1, r2, r3 = LP.noise_draws(p, xs, avs, n, sig, eps, r0, r1, r2, r3)
+        n_upd += n_l
+        # the lane's first vehicle's leader: on a ring the lane's last vehicle a lap ahead, before its
+        # update, both for its command (pre) and for the safety bound (post); on an open road none
+        has_pre = has_post = ring
+        last = np.uint32(order[l, n_l - 1])
+        x_pre = x_post = x[last] + p.length if ring else 0.0
+        v_pre = v_post = v[last] if ring else 0.0
+        for c0 in range(0, n_l, LP.CHUNK):  # in chunks that keep the rows in the first-level cache
+            n = min(LP.CHUNK, n_l - c0)
+            order_l = order[l, c0:]
+            LP.gather(order_l, n, x, v, is_av, xs, vs, avs)
+            if do_accel:
+                LP.human_accels(p, xs, vs, n, has_pre, x_pre, v_pre, fr, rw)
+                LP.approach_caps(p, xs, vs, n, cp)
+                LP.bounded(p, rw, cp, n, ac)
+                for k in range(n):
+                    if avs[k]:
+                        x_l, v_l = (xs[k - 1], vs[k - 1]) if k > 0 else (x_pre, v_pre)
+                        n_data = av_command(p, s, k, np.uint32(order_l[k]), xs, vs, k > 0 or has_pre, x_l, v_l, rw,
+                                            ac, st.hist[b], st.hist_n[b], wk.obs_in[b], pol, wk.mlp_a[b], wk.mlp_b[b],
+                                            wk.ext_a[b], data, b, n_data)
+                if sig > 0.0:
+                    r0, r1, r2, r3 = LP.noise_draws(p, xs, avs, n, sig, eps, r0, r1, r2, r3)
+                else:
+                    eps[:n] = 0.0
+                if keep:  # what MOBIL reads, and what the move after the lane changes starts from
+                    LP.scatter(order_l, n, fr, cp, eps, wk.free[b], wk.cap[b], wk.noise[b])
+                    LP.scatter2(order_l, n, ac, rw, wk.a_cmd[b], wk.a_raw[b])
             else:
-                eps[:n] = 0.0
-            if keep:  # what MOBIL reads, and what the move after the lane changes starts from
-                LP.scatter(order_l, n, fr, cp, eps, wk.free[b], wk.cap[b], wk.noise[b])
-                LP.scatter2(order_l, n, ac, rw, wk.a_cmd[b], wk.a_raw[b])
-        else:
-            LP.gather(order_l, n, wk.a_cmd[b], wk.noise[b], wk.a_raw[b], ac, eps, rw)
-        if do_move:
-            LP.applied(p, ac, eps, n, at)
-            LP.capped(p, xs, vs, n, ac, at)
-            LP.moves(p, xs, vs, at, n, xn, vn)
-            LP.bound_holds(p, xn, vn, n, ring, x_f, v_f, ok)
-            c_safe, c_hard, c_coll = LP.settle(p, xs, vs, at, ac, ok, n, ring, x_f, v_f, xn, vn, am, code)
-            n_safe += c_safe
-            n_hard += c_hard
-            n_coll += c_coll
-            if eval_window:
-                k0, k1 = LP.control_range(p, xs, n)
-                m = k1 - k0
-                if m > 0:
-                    # views from k0: the passes index from 0, which needs no wraparound code
-                    xs_e, vs_e, xn_e, am_e, f1_e, f2_e, avs_e = (xs[k0:], vs[k0:], xn[k0:], am[k0:], f1[k0:], f2[k0:],
-                                                                 avs[k0:])
-                    fuel_rates(c1_h, c1_av, c2_h, c2_av, vs_e, am_e, avs_e, m, f1_e, f2_e)
-                    c_av, c_appr = LP.evaluation_sums(p, m, xs_e, vs_e, xn_e, vn[k0:], am_e, rw[k0:], avs_e, f1_e, f2_e,
-                                                      sums)
-                    n_av += c_av
-                    n_appr += c_appr
-                    _paper_segments(p, acc, late, m, order_l[k0:], xs_e, xn_e, f1_e, f2_e, st.seg[b])
-                    n_ctrl += m
-            LP.scatter(order_l, n, xn, vn, am, x, v, a_out)
+                LP.gather(order_l, n, wk.a_cmd[b], wk.noise[b], wk.a_raw[b], ac, eps, rw)
+            has_pre, x_pre, v_pre = True, xs[n - 1], vs[n - 1]  # the next chunk's leader, before its update
+            if do_move:
+                LP.applied(p, ac, eps, n, at)
+                LP.capped(p, xs, vs, n, ac, at)
+                LP.moves(p, xs, vs, at, n, xn, vn)
+                LP.bound_holds(p, xn, vn, n, has_post, x_post, v_post, ok)
+                c_safe, c_hard, c_coll = LP.settle(p, xs, vs, at, ac, ok, n, has_post, x_post, v_post, xn, vn, am, code)
+                n_safe += c_safe
+                n_hard += c_hard
+                n_coll += c_coll
+                has_post, x_post, v_post = True, xn[n - 1], vn[n - 1]  # and after it
+                if eval_window:
+                    k0, k1 = LP.control_range(p, xs, n)
+                    m = k1 - k0
+                    if m > 0:
+                        # views from k0: the passes index from 0, which needs no wraparound code
+                        xs_e, vs_e, xn_e, am_e, f1_e, f2_e, avs_e = (xs[k0:], vs[k0:], xn[k0:], am[k0:], f1[k0:],
+                                                                     f2[k0:], avs[k0:])
+                        fuel_rates(c1_h, c1_av, c2_h, c2_av, vs_e, am_e, avs_e, m, f1_e, f2_e)
+                        LP.realised(p, vs_e, vn[k0:], m, ar[k0:])
+                        c_av, c_appr = LP.evaluation_sums(p, m, xs_e, vs_e, xn_e, ar[k0:], am_e, rw[k0:], avs_e, f1_e,
+                                                          f2_e, sums)
+                        n_av += c_av
+                        n_appr += c_appr
+                        _paper_segments(p, acc, late, m, order_l[k0:], xs_e, xn_e, f1_e, f2_e, st.seg[b])
+                        n_ctrl += m
+                LP.scatter(order_l, n, xn, vn, am, x, v, a_out)
     rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     data.n[b] = n_data
     if do_move:
