@@ -58,73 +58,160 @@ def _advance(order_t, nt, x, j, xq):
     return j
 
 
+# rows of propose's scratch: per candidate (a human who reconsiders), its rank in its lane, its
+# insertion index to the right and to the left, a flag "some side may be worth it"; and a list
+_K, _J_R, _J_L, _LIVE, _LIST = 0, 1, 2, 3, 4
+
+
+@kernel
+def _candidates(x, is_av, order, count, l, n_lanes, p_look, buf, r0, r1, r2, r3):
+    """Walk lane l front to back and list the humans who reconsider this step, with their
+    insertion indices into both neighbour lanes (the index only grows along the walk, so it is
+    carried rather than searched; an edge lane's missing neighbour leaves 0).
+
+    One uniform per human in lane order, as always, but the draw decides only whether the
+    counter moves on (the entry is written either way), so the walk has no branch on a random
+    outcome to mispredict. Returns (the number of candidates, the stream)."""
+    n = count[l]
+    j_r, j_l, m = 0, 0, 0
+    for k in range(n):
+        i = order[l, k]
+        xi = x[i]
+        if l > 0:
+            j_r = _advance(order[l - 1], count[l - 1], x, j_r, xi)
+        if l + 1 < n_lanes:
+            j_l = _advance(order[l + 1], count[l + 1], x, j_l, xi)
+        if is_av[i]:
+            continue
+        look = True
+        if p_look < 1.0:
+            u, r0, r1, r2, r3 = next_u64_r(r0, r1, r2, r3)
+            look = unit(u) < p_look
+        buf[_K, m], buf[_J_R, m], buf[_J_L, m], buf[_LIVE, m] = k, j_r, j_l, 0
+        m += look
+    return m, r0, r1, r2, r3
+
+
+@kernel
+def _mark_hopeful(p, x, v, free, cap, a_cmd, is_av, order, count, l, tl, ring, buf, m):
+    """Flag the candidates of lane l whose change to lane tl might be taken: a filter, exact in
+    the sense that every candidate it leaves unflagged would get a margin <= 0 from `mobil`.
+
+    A margin > 0 needs both gaps > 0, a_new >= -b_safe and the new follower's a_nf_new >= -b_safe
+    (the safety tests), and an incentive above the threshold. The incentive is bounded from above
+    by replacing each follower's acceleration now by a lower bound (a_cmd when it is known, else
+    a_min) and the old follower's after the change by an upper bound: IDM's interaction term is
+    >= 0, so a human's command behind any leader is at most bound_human(free, cap), its command
+    behind none. Rounding is monotone, so the bound computed with the margin's own operations in
+    their order is >= the exact margin; unflagged candidates are never taken.
+
+    Two passes, each without a branch on the data: the gap tests (most sides fail them) compact
+    the list of candidates to the few that get the IDM terms worked out. A loop that branches on
+    these tests mispredicts often, and that, not the arithmetic, was most of the phase's cost."""
+    length, b_safe = p.len, p.lc_bsafe
+    n, nt = count[l], count[tl]
+    side = 0 if tl < l else 1
+    thr = p.lc_thresh + (p.lc_bias if side == 1 else -p.lc_bias)
+    # the neighbours are read at clamped indices whether or not they exist (an empty lane's entry
+    # is -1 and reads the last slot): the values are then ignored, never branched around
+    n_gap = 0
+    for q in range(m):
+        k, j = buf[_K, q], buf[_J_R + side, q]
+        xi = x[order[l, k]]
+        x_nl, x_nf = x[order[tl, max(j - 1, 0)]], x[order[tl, min(j, nt - 1)]]
+        ok = ((j == 0) | (x_nl - length - xi > 0.0)) & ((j >= nt) | (xi - length - x_nf > 0.0))
+        buf[_LIST, n_gap] = q
+        n_gap += ok
+    for r in range(n_gap):
+        q = buf[_LIST, r]
+        k, j = buf[_K, q], buf[_J_R + side, q]
+        i = order[l, k]
+        xi, vi, a_c = x[i], v[i], a_cmd[i]
+        has_of, has_nl, has_nf = k + 1 < n, j > 0, j < nt
+        of, nl, nf = order[l, min(k + 1, n - 1)], order[tl, max(j - 1, 0)], order[tl, min(j, nt - 1)]
+        a_of = a_cmd[of]
+        d_of_up = bound_human(p, free[of], cap[of]) - (p.a_min if is_av[of] else a_of)
+        a_new = bound_human(p, human_raw(p, vi, free[i], has_nl, v[nl], x[nl] - length - xi), cap[i])
+        a_nf_new = human_accel_parts(p, v[nf], free[nf], cap[nf], True, vi, xi - length - x[nf])
+        a_nf, known = a_cmd[nf], (not is_av[nf]) & (has_nl | (not ring))
+        d_nf_up = a_nf_new - (a_nf if known else p.a_min)
+        up = ((a_new - a_c) + p.lc_polite * ((d_nf_up if has_nf else 0.0) + (d_of_up if has_of else 0.0))) - thr
+        buf[_LIVE, q] |= (a_new >= -b_safe) & ((not has_nf) | (a_nf_new >= -b_safe)) & (up > 0.0)
+
+
+@kernel
+def _best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l, k, j_r, j_l, ring):
+    """The candidate at rank k of lane l: (target lane or -1, insertion index, new follower or
+    -1, a_new, its raw value) of its best change by `mobil`, right first (it wins a tie)."""
+    length = p.len
+    n = count[l]
+    i = order[l, k]
+    xi, vi, fi, ci = x[i], v[i], free[i], cap[i]
+    # the old follower's gain does not depend on the target lane
+    d_of = 0.0
+    if k + 1 < n:
+        of = order[l, k + 1]
+        gap_o = xi - length - x[of]
+        if k > 0:
+            ol = order[l, k - 1]
+            a_o_new = human_accel_parts(p, v[of], free[of], cap[of], True, v[ol], x[ol] - length - x[of])
+        else:
+            a_o_new = human_accel_parts(p, v[of], free[of], cap[of], False, 0.0, 0.0)
+        a_o = a_cmd[of] if not is_av[of] else human_accel_parts(p, v[of], free[of], cap[of], True, vi, gap_o)
+        d_of = a_o_new - a_o
+    best, best_tl, best_j, best_nf, best_a, best_raw = 0.0, -1, -1, -1, 0.0, 0.0
+    for side in range(2):
+        tl = l - 1 if side == 0 else l + 1
+        if tl < 0 or tl >= n_lanes:
+            continue
+        j = j_r if side == 0 else j_l
+        nt = count[tl]
+        has_nl, has_nf = j > 0, j < nt
+        nl = order[tl, j - 1] if has_nl else 0
+        nf = order[tl, j] if has_nf else 0
+        x_nl, v_nl = (x[nl], v[nl]) if has_nl else (0.0, 0.0)
+        raw = human_raw(p, vi, fi, has_nl, v_nl, x_nl - length - xi)
+        a_new = bound_human(p, raw, ci)
+        a_nf = a_cmd[nf] if has_nf and not is_av[nf] and (has_nl or not ring) else np.nan
+        margin = mobil(p, a_cmd[i], a_new, d_of, side == 1, has_nl, x_nl, v_nl, xi, vi,
+                       has_nf, x[nf], v[nf], free[nf], cap[nf], a_nf)
+        if margin > best:
+            best, best_tl, best_j, best_nf, best_a, best_raw = margin, tl, j, (nf if has_nf else -1), a_new, raw
+    return best_tl, best_j, best_nf, best_a, best_raw
+
+
 @kernel
 def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, prop_tl, prop_j, prop_nf, prop_a,
             prop_raw):
     """Generate phase: humans who reconsider this step propose their best safe, worthwhile change.
 
-    Walking a lane front to back, the insertion index into each neighbour lane only grows, so it
-    is carried along rather than searched. A human follower's acceleration behind its current
-    leader is its command of this step, a_cmd, bit for bit (the same function of the same
-    operands), so it is read back rather than worked out again; an AV's (its controller's) and
-    that of a ring lane's front vehicle behind no one (it follows a lap ahead) are worked out.
-    The stream is carried in locals through the loop. Returns the number of proposals."""
+    A human follower's acceleration behind its current leader is its command of this step,
+    a_cmd, bit for bit (the same function of the same operands), so it is read back rather than
+    worked out again; an AV's (its controller's) and that of a ring lane's front vehicle behind
+    no one (it follows a lap ahead) are worked out.
+
+    Lane by lane: list the candidates (`_candidates`), flag those a side might be worth it to
+    (`_mark_hopeful`, a few percent of them), and evaluate only these exactly (`_best_change`),
+    in lane order, front first. The proposals are those of evaluating every candidate, bit for
+    bit. Returns the number of proposals."""
     p_look = p.lc_freq * p.dt
-    length = p.len
-    n_prop = 0
     ring = int(p.road_kind) == RoadKind.RING
+    n_prop = 0
+    buf = np.empty((5, max(count.max(), 1)), np.int32)
     r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]
     for l in range(n_lanes):
-        n = count[l]
-        j_r, j_l = 0, 0
-        for k in range(n):
-            i = order[l, k]
-            xi = x[i]
-            if l > 0:
-                j_r = _advance(order[l - 1], count[l - 1], x, j_r, xi)
-            if l + 1 < n_lanes:
-                j_l = _advance(order[l + 1], count[l + 1], x, j_l, xi)
-            if is_av[i]:
+        m, r0, r1, r2, r3 = _candidates(x, is_av, order, count, l, n_lanes, p_look, buf, r0, r1, r2, r3)
+        for tl in (l - 1, l + 1):
+            if 0 <= tl < n_lanes:
+                _mark_hopeful(p, x, v, free, cap, a_cmd, is_av, order, count, l, tl, ring, buf, m)
+        for q in range(m):
+            if not buf[_LIVE, q]:
                 continue
-            if p_look < 1.0:
-                u, r0, r1, r2, r3 = next_u64_r(r0, r1, r2, r3)
-                if unit(u) >= p_look:
-                    continue
-            vi, fi, ci = v[i], free[i], cap[i]
-            # the old follower's gain does not depend on the target lane
-            d_of = 0.0
-            if k + 1 < n:
-                of = order[l, k + 1]
-                gap_o = x[i] - length - x[of]
-                if k > 0:
-                    ol = order[l, k - 1]
-                    a_o_new = human_accel_parts(p, v[of], free[of], cap[of], True, v[ol], x[ol] - length - x[of])
-                else:
-                    a_o_new = human_accel_parts(p, v[of], free[of], cap[of], False, 0.0, 0.0)
-                a_o = a_cmd[of] if not is_av[of] else human_accel_parts(p, v[of], free[of], cap[of], True, vi, gap_o)
-                d_of = a_o_new - a_o
-            best, best_tl, best_j, best_nf, best_a, best_raw = 0.0, -1, -1, -1, 0.0, 0.0
-            # right first: on a tie the keep-right move wins
-            for side in range(2):
-                tl = l - 1 if side == 0 else l + 1
-                if tl < 0 or tl >= n_lanes:
-                    continue
-                j = j_r if side == 0 else j_l
-                nt = count[tl]
-                has_nl, has_nf = j > 0, j < nt
-                nl = order[tl, j - 1] if has_nl else 0
-                nf = order[tl, j] if has_nf else 0
-                x_nl, v_nl = (x[nl], v[nl]) if has_nl else (0.0, 0.0)
-                raw = human_raw(p, vi, fi, has_nl, v_nl, x_nl - length - xi)
-                a_new = bound_human(p, raw, ci)
-                a_nf = a_cmd[nf] if has_nf and not is_av[nf] and (has_nl or not ring) else np.nan
-                margin = mobil(p, a_cmd[i], a_new, d_of, side == 1, has_nl, x_nl, v_nl, xi, vi,
-                               has_nf, x[nf], v[nf], free[nf], cap[nf], a_nf)
-                if margin > best:
-                    best, best_tl, best_j, best_nf, best_a, best_raw = margin, tl, j, (nf if has_nf else -1), a_new, raw
-            if best_tl >= 0:
-                prop[n_prop], prop_tl[n_prop], prop_j[n_prop] = i, best_tl, best_j
-                prop_nf[n_prop], prop_a[n_prop], prop_raw[n_prop] = best_nf, best_a, best_raw
+            tl, j, nf, a_new, raw = _best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l,
+                                                 buf[_K, q], buf[_J_R, q], buf[_J_L, q], ring)
+            if tl >= 0:
+                prop[n_prop], prop_tl[n_prop], prop_j[n_prop] = order[l, buf[_K, q]], tl, j
+                prop_nf[n_prop], prop_a[n_prop], prop_raw[n_prop] = nf, a_new, raw
                 n_prop += 1
     rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     return n_prop
