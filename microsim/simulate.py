@@ -15,6 +15,7 @@ from microsim.kernels.step import run_batch
 from microsim.metrics import scenario_metrics
 from microsim.params import pack
 from microsim.record import RecordBuffers
+from microsim.kernels.lane_passes import LANE_RUN
 from microsim.state import Data, copy_state, make_state, make_work, no_data, scenarios_of
 
 _MODELS, _ = setup_arrays()
@@ -101,15 +102,16 @@ class Stepper:
     tests, benchmarks and anything that drives the simulation step by step.
 
     `P` holds one `params.pack` row per scenario; `rec`, `pol` and `data` default to no recording,
-    no policy and no collected pairs. `Stepper.of(configs)` builds P and the policies from configs."""
+    no policy and no collected pairs; `lane_run` is the vehicles per run of a lane (results do not
+    depend on it: tests/test_lane_passes.py). `Stepper.of(configs)` builds P and the policies from configs."""
 
-    def __init__(self, P, state, rec=None, pol=None, data=None):
+    def __init__(self, P, state, rec=None, pol=None, data=None, lane_run=LANE_RUN):
         B, N = state.x.shape
         self.P, self.state = P, state
         self.rec = (rec if rec is not None else RecordBuffers.none(B, N)).arrays()
         self.pol = pol if pol is not None else no_policy()
         self.data = data if data is not None else no_data(B)
-        self.work = make_work(B, N, input_dim(state.hist.shape[2]), max(int(self.pol.sizes.max()), 1))
+        self.work = make_work(B, N, input_dim(state.hist.shape[2]), max(int(self.pol.sizes.max()), 1), lane_run)
 
     @classmethod
     def of(cls, configs, state=None):

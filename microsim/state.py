@@ -33,7 +33,7 @@ import numpy as np
 
 from microsim import accumulators as A
 from microsim import rng as _rng
-from microsim.kernels.lane_passes import CHUNK, FLAG_ROWS, LANE_ROWS
+from microsim.kernels.lane_passes import FLAG_ROWS, LANE_ROWS, LANE_RUN
 
 
 class State(NamedTuple):
@@ -85,8 +85,9 @@ class Work(NamedTuple):
     rng_pad: np.ndarray  # (B, 16) uint64 the stream being stepped, at words 8..11, away from its neighbours' lines
     ext_a: np.ndarray    # float64 input: the caller's acceleration for each AV slot, controller "external" [m/s^2]
     eval_sums: np.ndarray  # (B, 9) float64 this step's sums over the evaluated vehicle-steps (lane_passes.evaluation_sums)
-    lane: np.ndarray     # (B, LANE_ROWS, CHUNK) float64 the run of a lane being stepped, in lane order (microsim.kernels.lane_passes)
-    lane_flags: np.ndarray  # (B, FLAG_ROWS, CHUNK) uint8 its flags, in the same order
+    lane: np.ndarray     # (B, LANE_ROWS, LANE_RUN) float64 the run of a lane being stepped, in lane order
+    #                      (microsim.kernels.lane_passes)
+    lane_flags: np.ndarray  # (B, FLAG_ROWS, LANE_RUN) uint8 its flags, in the same order
 
 
 class Data(NamedTuple):
@@ -129,7 +130,7 @@ def empty_state(batch, lanes, capacity, history=0):
     )
 
 
-def make_work(batch, capacity, input_dim=3, mlp_width=1):
+def make_work(batch, capacity, input_dim=3, mlp_width=1, lane_run=LANE_RUN):
     B, N = batch, capacity
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
@@ -139,7 +140,8 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1):
                 prop_nf=i(), prop_a=f(), prop_raw=f(), tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)),
                 mlp_a=np.zeros((B, mlp_width)), mlp_b=np.zeros((B, mlp_width)),
                 rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64), ext_a=f(),
-                eval_sums=np.zeros((B, 9)), lane=np.zeros((B, LANE_ROWS, CHUNK)), lane_flags=np.zeros((B, FLAG_ROWS, CHUNK), np.uint8))
+                eval_sums=np.zeros((B, 9)), lane=np.zeros((B, LANE_ROWS, lane_run)),
+                lane_flags=np.zeros((B, FLAG_ROWS, lane_run), np.uint8))
 
 
 def make_state(configs):

@@ -150,10 +150,11 @@ def check_row(st, b, ref, where):
         assert_array_equal(st.order[b, l, :st.count[b, l]], want, err_msg=f"{where}: order of lane {l}")
 
 
-def run_and_compare(cfgs, st, n_steps):
+def run_and_compare(cfgs, st, n_steps, lane_run=None):
     P = np.stack([pack(c) for c in cfgs])
     B, N = st.x.shape
-    kernel = Stepper(P, st)  # the kernel, called as simulate() calls it
+    # the kernel, called as simulate() calls it; lane_run cuts its lanes into runs of that many vehicles
+    kernel = Stepper(P, st) if lane_run is None else Stepper(P, st, lane_run=lane_run)
     refs = [R.from_state(st, b) for b in range(B)]
     for t in range(n_steps):
         kernel.step(1)
@@ -182,6 +183,16 @@ def test_highway_matches_reference(lanes, look_every_step, seed):
     cfgs = [highway_cfg(r, lanes, seed * 100 + b, look_every_step) for b in range(6)]
     st = random_highway_state(cfgs, r)
     run_and_compare(cfgs, st, 40)
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_lanes_in_runs_of_two_match_reference(seed):
+    """A lane stepped in runs of 2 vehicles: each run's first vehicle follows the previous run's last."""
+    r = np.random.default_rng(3000 + seed)
+    cfgs = [highway_cfg(r, 3, seed * 100 + b, bool(b % 2)) for b in range(4)]
+    run_and_compare(cfgs, random_highway_state(cfgs, r), 40, lane_run=2)
+    cfgs = [ring_cfg(r, 2, seed * 100 + b) for b in range(4)]
+    run_and_compare(cfgs, random_ring_state(cfgs, r), 40, lane_run=2)
 
 
 def test_dense_ring_matches_reference():

@@ -27,7 +27,7 @@ from microsim.kernels.longitudinal import bound_human, cap_accel, clip_accel, fr
 from microsim.modes import RoadKind
 from microsim.rng import normal_r
 
-CHUNK = 512  # [vehicles] a lane is stepped in runs of this many, so that its rows (14 x 4 KB) stay in the core's caches
+LANE_RUN = 512  # [vehicles] a lane is stepped in runs of this many, so that its rows (14 x 4 KB) stay in cache
 # rows of Work.lane: one scenario's scratch, each row one quantity of the lane being stepped, in lane order
 X, V, FREE, CAP, RAW, A_CMD, A_TOT, EPS, X_NEW, V_NEW, A_MET, A_REAL, FUEL1, FUEL2 = range(14)
 LANE_ROWS = 14

@@ -107,6 +107,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     x, v, a_out, is_av, order, count = st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b]
     acc = st.acc[b]
     ln, fl = wk.lane[b], wk.lane_flags[b]
+    run = ln.shape[1]  # vehicles per run of a lane (lane_passes.LANE_RUN unless a test asks for fewer)
     xs, vs, fr, cp, rw, ac, at, eps = ln[LP.X], ln[LP.V], ln[LP.FREE], ln[LP.CAP], ln[LP.RAW], ln[LP.A_CMD], ln[LP.A_TOT], ln[LP.EPS]
     xn, vn, am, ar, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.A_REAL], ln[LP.FUEL1], ln[LP.FUEL2]
     avs, ok, code = fl[LP.AV], fl[LP.OK], fl[LP.CODE]
@@ -134,8 +135,8 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
         last = np.uint32(order[l, n_l - 1])
         x_pre = x_post = x[last] + p.length if ring else 0.0
         v_pre = v_post = v[last] if ring else 0.0
-        for c0 in range(0, n_l, LP.CHUNK):  # in chunks that keep the rows in the first-level cache
-            n = min(LP.CHUNK, n_l - c0)
+        for c0 in range(0, n_l, run):  # in runs short enough for their rows to stay in the core's caches
+            n = min(run, n_l - c0)
             order_l = order[l, c0:]
             LP.gather(order_l, n, x, v, is_av, xs, vs, avs)
             if do_accel:
