@@ -33,7 +33,7 @@ import numpy as np
 
 from microsim import accumulators as A
 from microsim import rng as _rng
-from microsim.kernels.lane_passes import FLAG_ROWS, LANE_ROWS, LANE_RUN
+from microsim.kernels import lane_passes as LP
 
 
 class State(NamedTuple):
@@ -63,14 +63,18 @@ class State(NamedTuple):
 RNG_PAD = 8  # uint64 words before (and after) each scenario's stream copy in Work.rng_pad: 128-byte rows
 
 
+
 class Work(NamedTuple):
-    """Per-step scratch buffers (B, N); never part of a snapshot."""
+    """Per-step scratch buffers (B, N); never part of a snapshot. The first six are column views of
+    slot_rec, so that the values of one slot share a cache line (six separate arrays measured
+    27 against 42 Mvups on `i210`, lane changes knocked out)."""
     a_cmd: np.ndarray    # float64 commanded noise-free acceleration [m/s^2]
     a_tot: np.ndarray    # float64 applied acceleration, with noise [m/s^2]
     a_raw: np.ndarray    # float64 raw command before noise and failsafes (the paper's |accel|) [m/s^2]
     noise: np.ndarray    # float64 this step's noise [m/s^2]
     free: np.ndarray     # float64 IDM free-road term under the local limit [m/s^2]
     cap: np.ndarray      # float64 acceleration cap from the posted limits (+inf: none) [m/s^2]
+    slot_rec: np.ndarray  # (B, N, REC_COLS) float64 the record the six above are columns of (lane_passes.REC_*)
     prop: np.ndarray     # int32 proposing slots, in priority order
     prop_tl: np.ndarray  # int32 target lane of each proposal
     prop_j: np.ndarray   # int32 insertion index in the target lane
@@ -130,18 +134,19 @@ def empty_state(batch, lanes, capacity, history=0):
     )
 
 
-def make_work(batch, capacity, input_dim=3, mlp_width=1, lane_run=LANE_RUN):
+def make_work(batch, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE_RUN):
     B, N = batch, capacity
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
-    rec = np.zeros((B, N, 8))
-    return Work(a_cmd=rec[:, :, 0], a_tot=rec[:, :, 1], a_raw=rec[:, :, 2], noise=rec[:, :, 3], free=rec[:, :, 4],
-                cap=rec[:, :, 5], prop=i(), prop_tl=i(), prop_j=i(),
+    rec = np.zeros((B, N, LP.REC_COLS))  # one 64-byte record per slot; the six fields are column views of it
+    return Work(a_cmd=rec[:, :, LP.REC_A_CMD], a_tot=rec[:, :, LP.REC_A_TOT], a_raw=rec[:, :, LP.REC_A_RAW],
+                noise=rec[:, :, LP.REC_NOISE], free=rec[:, :, LP.REC_FREE], cap=rec[:, :, LP.REC_CAP], slot_rec=rec,
+                prop=i(), prop_tl=i(), prop_j=i(),
                 prop_nf=i(), prop_a=f(), prop_raw=f(), tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)),
                 mlp_a=np.zeros((B, mlp_width)), mlp_b=np.zeros((B, mlp_width)),
                 rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64), ext_a=f(),
-                eval_sums=np.zeros((B, 9)), lane=np.zeros((B, LANE_ROWS, lane_run)),
-                lane_flags=np.zeros((B, FLAG_ROWS, lane_run), np.uint8))
+                eval_sums=np.zeros((B, 9)), lane=np.zeros((B, LP.LANE_ROWS, lane_run)),
+                lane_flags=np.zeros((B, LP.FLAG_ROWS, lane_run), np.uint8))
 
 
 def make_state(configs):

@@ -31,6 +31,10 @@ LANE_RUN = 512  # [vehicles] a lane is stepped in runs of this many, so that its
 # rows of Work.lane: one scenario's scratch, each row one quantity of the lane being stepped, in lane order
 X, V, FREE, CAP, RAW, A_CMD, A_TOT, EPS, X_NEW, V_NEW, A_MET, A_REAL, FUEL1, FUEL2 = range(14)
 LANE_ROWS = 14
+# columns of Work.slot_rec: what the accelerations phase leaves in each slot's record for MOBIL and
+# the move after the lane changes (Work.a_cmd, ... are views of them)
+REC_A_CMD, REC_A_TOT, REC_A_RAW, REC_NOISE, REC_FREE, REC_CAP = range(6)
+REC_COLS = 8  # [-] 64 bytes: one cache line
 # rows of Work.lane_flags
 AV, OK, CODE = range(3)
 FLAG_ROWS = 3
@@ -54,11 +58,20 @@ def scatter(order_l, n, a_l, b_l, c_l, a, b, c):
 
 
 @kernel
-def scatter2(order_l, n, a_l, b_l, a, b):
-    """a, b of the lane's k-th vehicle = a_l[k], b_l[k]."""
+def scatter_record(order_l, n, fr, cp, eps, ac, rw, rec):
+    """What MOBIL and the move after the lane changes read, into each slot's record (Work.slot_rec)."""
     for k in range(n):
         i = np.uint32(order_l[k])
-        a[i], b[i] = a_l[k], b_l[k]
+        rec[i, REC_FREE], rec[i, REC_CAP], rec[i, REC_NOISE] = fr[k], cp[k], eps[k]
+        rec[i, REC_A_CMD], rec[i, REC_A_RAW] = ac[k], rw[k]
+
+
+@kernel
+def gather_record(order_l, n, rec, ac, eps, rw):
+    """The accelerations after the lane changes, from the slots' records into lane order."""
+    for k in range(n):
+        i = np.uint32(order_l[k])
+        ac[k], eps[k], rw[k] = rec[i, REC_A_CMD], rec[i, REC_NOISE], rec[i, REC_A_RAW]
 
 
 @kernel

@@ -154,10 +154,9 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                 else:
                     eps[:n] = 0.0
                 if keep:  # what MOBIL reads, and what the move after the lane changes starts from
-                    LP.scatter(order_l, n, fr, cp, eps, wk.free[b], wk.cap[b], wk.noise[b])
-                    LP.scatter2(order_l, n, ac, rw, wk.a_cmd[b], wk.a_raw[b])
+                    LP.scatter_record(order_l, n, fr, cp, eps, ac, rw, wk.slot_rec[b])
             else:
-                LP.gather(order_l, n, wk.a_cmd[b], wk.noise[b], wk.a_raw[b], ac, eps, rw)
+                LP.gather_record(order_l, n, wk.slot_rec[b], ac, eps, rw)
             has_pre, x_pre, v_pre = True, xs[n - 1], vs[n - 1]  # the next chunk's leader, before its update
             if do_move:
                 LP.applied(p, ac, eps, n, at)
