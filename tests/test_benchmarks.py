@@ -5,7 +5,7 @@ import math
 import numba
 import pytest
 
-from benchmarks import scaling, sim_speed
+from benchmarks import lane_passes, scaling, sim_speed
 
 pytestmark = pytest.mark.slow  # make test-fast skips this file
 
@@ -56,6 +56,19 @@ def test_sim_speed_quick(tmp_path):
     assert w["vehicles_on_road"]["total"] > 0 and w["vehicles_waiting"]["total"] >= 0
     assert len(w["per_cell"]) == 27
     assert d["i210_start"]["matches_uncached_warmup"] is True
+
+
+def test_lane_passes_quick(tmp_path):
+    out = tmp_path / "bench"
+    lane_passes.main(["--quick", "--out", str(out)])
+    d = json.loads((out / "lane_passes.json").read_text())
+    assert (out / "lane_passes.txt").read_text().strip()
+    _machine_ok(d["machine"])
+    names = [r["pass"] for r in d["passes"]]
+    assert len(names) == len(set(names)) >= 15
+    assert all(_positive(r["ns_per_vehicle"]) for r in d["passes"])
+    assert d["sum_ns"] == pytest.approx(sum(r["ns_per_vehicle"] for r in d["passes"]))
+    assert _positive(d["whole_step_ns_per_update"]) and d["run_vehicles"] == 512
 
 
 def test_scaling_quick(tmp_path):
