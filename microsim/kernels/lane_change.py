@@ -50,46 +50,70 @@ def mobil(p, a_c, a_new, d_of, left, has_nl, x_nl, v_nl, xi, vi, has_nf, x_nf, v
     return gain - thr
 
 
-@kernel
-def _advance(order_t, nt, x, j, xq):
-    """Move insertion index j forward past every vehicle strictly ahead of xq (lanes are sorted)."""
-    while j < nt and x[order_t[j]] > xq:
-        j += 1
-    return j
-
-
-# rows of propose's scratch: per candidate (a human who reconsiders), its rank in its lane, its
-# insertion index to the right and to the left, a flag "some side may be worth it"; and a list
-_K, _J_R, _J_L, _LIVE, _LIST = 0, 1, 2, 3, 4
+# rows of propose's integer scratch: per candidate (a human who reconsiders), its rank in its
+# lane, its insertion index to the right and to the left, and flags (bit 0: the gaps to the
+# right are safe, bit 1: to the left, bit 2: some side may be worth it); and a list
+_K, _J_R, _J_L, _FLAGS, _LIST = 0, 1, 2, 3, 4
+_GAP_R, _GAP_L, _HOPEFUL = 1, 2, 4
+_WINDOW = 8  # [vehicles] neighbour-lane positions compared at once when moving an insertion index
 
 
 @kernel
-def _candidates(x, is_av, order, count, l, n_lanes, p_look, buf, r0, r1, r2, r3):
-    """Walk lane l front to back and list the humans who reconsider this step, with their
-    insertion indices into both neighbour lanes (the index only grows along the walk, so it is
-    carried rather than searched; an edge lane's missing neighbour leaves 0).
+def _lane_positions(x, order, count, n_lanes, xs):
+    """xs[l, k] = x of rank k of lane l, then _WINDOW entries of -inf: the walks read positions in
+    lane order from one row rather than through order, and never run past a lane's end."""
+    for l in range(n_lanes):
+        n = count[l]
+        for k in range(n):
+            xs[l, k] = x[order[l, k]]
+        for k in range(n, n + _WINDOW):
+            xs[l, k] = -np.inf
 
-    One uniform per human in lane order, as always, but the draw decides only whether the
-    counter moves on (the entry is written either way), so the walk has no branch on a random
-    outcome to mispredict. Returns (the number of candidates, the stream)."""
-    n = count[l]
-    j_r, j_l, m = 0, 0, 0
-    for k in range(n):
-        i = order[l, k]
-        xi = x[i]
-        if l > 0:
-            j_r = _advance(order[l - 1], count[l - 1], x, j_r, xi)
-        if l + 1 < n_lanes:
-            j_l = _advance(order[l + 1], count[l + 1], x, j_l, xi)
-        if is_av[i]:
+
+@kernel
+def _candidates(is_av, order, count, l, p_look, buf, r0, r1, r2, r3):
+    """List the ranks of lane l's humans who reconsider this step, front first; returns (their
+    number, the stream). One uniform per human in lane order, as always, but the draw only
+    decides whether the counter moves on (the entry is written either way): a branch on it
+    would be mispredicted for about every other human."""
+    m = 0
+    for k in range(count[l]):
+        if is_av[order[l, k]]:
             continue
         look = True
         if p_look < 1.0:
             u, r0, r1, r2, r3 = next_u64_r(r0, r1, r2, r3)
             look = unit(u) < p_look
-        buf[_K, m], buf[_J_R, m], buf[_J_L, m], buf[_LIVE, m] = k, j_r, j_l, 0
+        buf[_K, m], buf[_FLAGS, m] = k, 0
         m += look
     return m, r0, r1, r2, r3
+
+
+@kernel
+def _insertion(xs, count, l, tl, length, buf, m):
+    """Each candidate's insertion index into lane tl (the number of its vehicles strictly ahead)
+    and whether both gaps there are safe (> 0), flag _GAP_R or _GAP_L.
+
+    Down the lane the index only grows, so it is carried from one candidate to the next, and
+    moved by counting how many of the next _WINDOW positions are ahead: lanes are sorted, so
+    those ahead are a prefix and the count is the move unless it is the whole window (then
+    stepped on; the -inf padding ends it). A loop stepping one vehicle at a time ends after a
+    varying number of steps, a mispredicted branch per candidate."""
+    xt, nt = xs[tl], count[tl]
+    side = 0 if tl < l else 1
+    j = 0
+    for q in range(m):
+        xi = xs[l, buf[_K, q]]
+        c = 0
+        for w in range(_WINDOW):
+            c += xt[j + w] > xi
+        j += c
+        if c == _WINDOW:
+            while xt[j] > xi:
+                j += 1
+        ok = ((j == 0) | (xt[max(j - 1, 0)] - length - xi > 0.0)) & ((j >= nt) | (xi - length - xt[j] > 0.0))
+        buf[_J_R + side, q] = j
+        buf[_FLAGS, q] |= ok << side
 
 
 @kernel
@@ -105,23 +129,20 @@ def _mark_hopeful(p, x, v, free, cap, a_cmd, is_av, order, count, l, tl, ring, b
     behind none. Rounding is monotone, so the bound computed with the margin's own operations in
     their order is >= the exact margin; unflagged candidates are never taken.
 
-    Two passes, each without a branch on the data: the gap tests (most sides fail them) compact
-    the list of candidates to the few that get the IDM terms worked out. A loop that branches on
-    these tests mispredicts often, and that, not the arithmetic, was most of the phase's cost."""
+    Only candidates whose gaps are safe (flagged by `_insertion`; most sides fail) are listed
+    and get the IDM terms worked out, in a loop without a branch on the data: a loop that
+    branches on these tests mispredicts often, and that, not the arithmetic, was most of the
+    phase's cost."""
     length, b_safe = p.len, p.lc_bsafe
     n, nt = count[l], count[tl]
     side = 0 if tl < l else 1
     thr = p.lc_thresh + (p.lc_bias if side == 1 else -p.lc_bias)
-    # the neighbours are read at clamped indices whether or not they exist (an empty lane's entry
-    # is -1 and reads the last slot): the values are then ignored, never branched around
     n_gap = 0
     for q in range(m):
-        k, j = buf[_K, q], buf[_J_R + side, q]
-        xi = x[order[l, k]]
-        x_nl, x_nf = x[order[tl, max(j - 1, 0)]], x[order[tl, min(j, nt - 1)]]
-        ok = ((j == 0) | (x_nl - length - xi > 0.0)) & ((j >= nt) | (xi - length - x_nf > 0.0))
         buf[_LIST, n_gap] = q
-        n_gap += ok
+        n_gap += (buf[_FLAGS, q] >> side) & 1
+    # the neighbours are read at clamped indices whether or not they exist (every entry of order
+    # is a slot or -1, the last slot to numba): the values are then ignored, never branched around
     for r in range(n_gap):
         q = buf[_LIST, r]
         k, j = buf[_K, q], buf[_J_R + side, q]
@@ -129,14 +150,15 @@ def _mark_hopeful(p, x, v, free, cap, a_cmd, is_av, order, count, l, tl, ring, b
         xi, vi, a_c = x[i], v[i], a_cmd[i]
         has_of, has_nl, has_nf = k + 1 < n, j > 0, j < nt
         of, nl, nf = order[l, min(k + 1, n - 1)], order[tl, max(j - 1, 0)], order[tl, min(j, nt - 1)]
-        a_of = a_cmd[of]
+        a_of = a_cmd[of]  # loaded whether used or not, so that the choice is a select, not a branch
         d_of_up = bound_human(p, free[of], cap[of]) - (p.a_min if is_av[of] else a_of)
         a_new = bound_human(p, human_raw(p, vi, free[i], has_nl, v[nl], x[nl] - length - xi), cap[i])
         a_nf_new = human_accel_parts(p, v[nf], free[nf], cap[nf], True, vi, xi - length - x[nf])
         a_nf, known = a_cmd[nf], (not is_av[nf]) & (has_nl | (not ring))
         d_nf_up = a_nf_new - (a_nf if known else p.a_min)
         up = ((a_new - a_c) + p.lc_polite * ((d_nf_up if has_nf else 0.0) + (d_of_up if has_of else 0.0))) - thr
-        buf[_LIVE, q] |= (a_new >= -b_safe) & ((not has_nf) | (a_nf_new >= -b_safe)) & (up > 0.0)
+        hopeful = (a_new >= -b_safe) & ((not has_nf) | (a_nf_new >= -b_safe)) & (up > 0.0)
+        buf[_FLAGS, q] |= hopeful * _HOPEFUL
 
 
 @kernel
@@ -190,22 +212,26 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
     worked out again; an AV's (its controller's) and that of a ring lane's front vehicle behind
     no one (it follows a lap ahead) are worked out.
 
-    Lane by lane: list the candidates (`_candidates`), flag those a side might be worth it to
-    (`_mark_hopeful`, a few percent of them), and evaluate only these exactly (`_best_change`),
-    in lane order, front first. The proposals are those of evaluating every candidate, bit for
-    bit. Returns the number of proposals."""
+    Lane by lane: list the candidates (`_candidates`), find where they would land (`_insertion`),
+    flag those a side might be worth it to (`_mark_hopeful`, well under 1 % of them on i210) and
+    evaluate only these exactly (`_best_change`), in lane order, front first. The proposals are
+    those of evaluating every candidate, bit for bit. Returns the number of proposals."""
     p_look = p.lc_freq * p.dt
     ring = int(p.road_kind) == RoadKind.RING
     n_prop = 0
-    buf = np.empty((5, max(count.max(), 1)), np.int32)
+    n_max = count.max()
+    buf = np.empty((5, n_max), np.int32)
+    xs = np.empty((n_lanes, n_max + _WINDOW))
+    _lane_positions(x, order, count, n_lanes, xs)
     r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]
     for l in range(n_lanes):
-        m, r0, r1, r2, r3 = _candidates(x, is_av, order, count, l, n_lanes, p_look, buf, r0, r1, r2, r3)
+        m, r0, r1, r2, r3 = _candidates(is_av, order, count, l, p_look, buf, r0, r1, r2, r3)
         for tl in (l - 1, l + 1):
             if 0 <= tl < n_lanes:
+                _insertion(xs, count, l, tl, p.len, buf, m)
                 _mark_hopeful(p, x, v, free, cap, a_cmd, is_av, order, count, l, tl, ring, buf, m)
         for q in range(m):
-            if not buf[_LIVE, q]:
+            if not buf[_FLAGS, q] & _HOPEFUL:
                 continue
             tl, j, nf, a_new, raw = _best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l,
                                                  buf[_K, q], buf[_J_R, q], buf[_J_L, q], ring)
