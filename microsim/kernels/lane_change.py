@@ -65,7 +65,7 @@ def _lane_positions(x, order, count, n_lanes, xs):
     for l in range(n_lanes):
         n = count[l]
         for k in range(n):
-            xs[l, k] = x[order[l, k]]
+            xs[l, k] = x[np.uint64(order[l, k])]
         for k in range(n, n + _WINDOW):
             xs[l, k] = -np.inf
 
@@ -78,7 +78,7 @@ def _candidates(is_av, order, count, l, p_look, buf, r0, r1, r2, r3):
     would be mispredicted for about every other human."""
     m = 0
     for k in range(count[l]):
-        if is_av[order[l, k]]:
+        if is_av[np.uint64(order[l, k])]:
             continue
         look = True
         if p_look < 1.0:
@@ -99,19 +99,20 @@ def _insertion(xs, count, l, tl, length, buf, m):
     those ahead are a prefix and the count is the move unless it is the whole window (then
     stepped on; the -inf padding ends it). A loop stepping one vehicle at a time ends after a
     varying number of steps, a mispredicted branch per candidate."""
-    xt, nt = xs[tl], count[tl]
+    U = np.uint64  # indices here are never negative: unsigned, they need no wraparound code
+    xl, xt, nt = xs[l], xs[tl], count[tl]
     side = 0 if tl < l else 1
-    j = 0
+    j = U(0)
     for q in range(m):
-        xi = xs[l, buf[_K, q]]
-        c = 0
+        xi = xl[U(buf[_K, q])]
+        c = U(0)
         for w in range(_WINDOW):
-            c += xt[j + w] > xi
+            c += U(xt[j + U(w)] > xi)
         j += c
         if c == _WINDOW:
             while xt[j] > xi:
-                j += 1
-        ok = ((j == 0) | (xt[max(j - 1, 0)] - length - xi > 0.0)) & ((j >= nt) | (xi - length - xt[j] > 0.0))
+                j += U(1)
+        ok = ((j == 0) | (xt[max(j, U(1)) - U(1)] - length - xi > 0.0)) & ((j >= nt) | (xi - length - xt[j] > 0.0))
         buf[_J_R + side, q] = j
         buf[_FLAGS, q] |= ok << side
 
@@ -141,15 +142,20 @@ def _mark_hopeful(p, x, v, free, cap, a_cmd, is_av, order, count, l, tl, ring, b
     for q in range(m):
         buf[_LIST, n_gap] = q
         n_gap += (buf[_FLAGS, q] >> side) & 1
-    # the neighbours are read at clamped indices whether or not they exist (every entry of order
-    # is a slot or -1, the last slot to numba): the values are then ignored, never branched around
+    # Every index below is a valid position or slot, whether or not the neighbour it stands for
+    # exists (a missing one reads a clamped entry, then stands in as the changer's slot): the
+    # values are then ignored, never branched around, and unsigned, need no wraparound code.
+    U = np.uint64
+    o_l, o_t = order[l], order[tl]
     for r in range(n_gap):
-        q = buf[_LIST, r]
-        k, j = buf[_K, q], buf[_J_R + side, q]
-        i = order[l, k]
+        q = U(buf[_LIST, U(r)])
+        k, j = U(buf[_K, q]), U(buf[_J_R + side, q])
+        i = U(o_l[k])
         xi, vi, a_c = x[i], v[i], a_cmd[i]
-        has_of, has_nl, has_nf = k + 1 < n, j > 0, j < nt
-        of, nl, nf = order[l, min(k + 1, n - 1)], order[tl, max(j - 1, 0)], order[tl, min(j, nt - 1)]
+        has_of, has_nl, has_nf = k + U(1) < n, j > U(0), j < nt
+        of = U(o_l[min(k + U(1), U(n - 1))])
+        nl, nf = o_t[max(j, U(1)) - U(1)], o_t[min(j, U(max(nt - 1, 0)))]
+        nl, nf = U(nl) if has_nl else i, U(nf) if has_nf else i
         a_of = a_cmd[of]  # loaded whether used or not, so that the choice is a select, not a branch
         d_of_up = bound_human(p, free[of], cap[of]) - (p.a_min if is_av[of] else a_of)
         a_new = bound_human(p, human_raw(p, vi, free[i], has_nl, v[nl], x[nl] - length - xi), cap[i])
