@@ -84,3 +84,46 @@ def test_no_change_violates_the_safety_criterion(xi, vi, dl, vl, df, vf, a_c, d_
         a_nf_new = min(max(idm_accel(vf, vi, xi - 5.0 - x_nf, 30.0, 1.0, 1.3, 2.0, 4.0, 2.0), -4.5), 2.6)
         assert a_nf_new >= -cfg.lane_change.safe_decel - 1e-12
         assert a_new >= -cfg.lane_change.safe_decel - 1e-12
+
+
+def _every_candidate(p, st, wk, lanes):
+    """Proposals by evaluating every human's both sides exactly (`_best_change` without propose's
+    filter), insertion indices by binary search: what propose must reproduce bit for bit."""
+    from microsim.kernels.lane_change import _best_change
+    from microsim.kernels.lanes import insertion_index
+    x, order, count = st.x[0], st.order[0], st.count[0]
+    out = []
+    for l in range(lanes):
+        for k in range(count[l]):
+            i = order[l, k]
+            if st.is_av[0, i]:
+                continue
+            j_r = insertion_index(order[l - 1], count[l - 1], x, x[i]) if l > 0 else 0
+            j_l = insertion_index(order[l + 1], count[l + 1], x, x[i]) if l + 1 < lanes else 0
+            tl, j, nf, a_new, raw = _best_change(p, x, st.v[0], wk.free[0], wk.cap[0], wk.a_cmd[0], st.is_av[0],
+                                                 order, count, lanes, l, k, j_r, j_l, False)
+            if tl >= 0:
+                out.append((int(i), int(tl), int(j), int(nf), float(a_new), float(raw)))
+    return out
+
+
+@given(seed=st_.integers(0, 2**31 - 1), n=st_.integers(0, 60), av_share=st_.sampled_from([0.0, 0.2]),
+       polite=st_.sampled_from([0.0, 0.2, 1.0]))
+def test_the_filter_drops_no_change(seed, n, av_share, polite):
+    """propose lists, filters with bounds and evaluates only the hopeful: it must propose exactly what
+    evaluating every human would, on dense random roads (ties in x across lanes included)."""
+    lanes = 4
+    cfg = _cfg(**{"road.lanes": lanes, "lane_change.politeness": polite, "lane_change.keep_right_bias": 0.2})
+    g = np.random.default_rng(seed)
+    xs = np.round(g.uniform(600.0, 900.0, n), 0)  # whole metres: equal positions in neighbour lanes happen
+    veh = [(int(g.integers(lanes)), float(xk), float(g.uniform(0.0, 30.0)), bool(g.random() < av_share)) for xk in xs]
+    seen = set()
+    veh = [t for t in veh if (t[0], t[1]) not in seen and not seen.add((t[0], t[1]))]
+    st, wk, P = highway_state(cfg, veh)
+    p = compute_accelerations(st, wk, P, lanes)
+    expected = _every_candidate(p, st, wk, lanes)
+    m = propose(p, st.x[0], st.v[0], wk.free[0], wk.cap[0], wk.a_cmd[0], st.is_av[0], st.order[0], st.count[0],
+                st.rng[0], lanes, wk.prop[0], wk.prop_tl[0], wk.prop_j[0], wk.prop_nf[0], wk.prop_a[0], wk.prop_raw[0])
+    got = [(int(wk.prop[0, q]), int(wk.prop_tl[0, q]), int(wk.prop_j[0, q]), int(wk.prop_nf[0, q]),
+            float(wk.prop_a[0, q]), float(wk.prop_raw[0, q])) for q in range(m)]
+    assert got == expected
