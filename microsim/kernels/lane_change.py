@@ -51,10 +51,10 @@ def mobil(p, a_c, a_new, d_of, left, has_nl, x_nl, v_nl, xi, vi, has_nf, x_nf, v
 
 
 # rows of propose's integer scratch: per candidate (a human who reconsiders), its rank in its
-# lane, its insertion index to the right and to the left, and flags (bit 0: the gaps to the
-# right are safe, bit 1: to the left, bit 2: some side may be worth it); and a list
+# lane, its insertion index to the right and to the left, and flags (bit `side`, 0 = right,
+# 1 = left: the gaps on that side are safe; _HOPEFUL: some side may be worth it); and a list
 _K, _J_R, _J_L, _FLAGS, _LIST = 0, 1, 2, 3, 4
-_GAP_R, _GAP_L, _HOPEFUL = 1, 2, 4
+_HOPEFUL = 4
 _WINDOW = 8  # [vehicles] neighbour-lane positions compared at once when moving an insertion index
 
 
@@ -92,7 +92,7 @@ def _candidates(is_av, order, count, l, p_look, buf, r0, r1, r2, r3):
 @kernel
 def _insertion(xs, count, l, tl, length, buf, m):
     """Each candidate's insertion index into lane tl (the number of its vehicles strictly ahead)
-    and whether both gaps there are safe (> 0), flag _GAP_R or _GAP_L.
+    and whether both gaps there are safe (> 0), flag bit `side`.
 
     Down the lane the index only grows, so it is carried from one candidate to the next, and
     moved by counting how many of the next _WINDOW positions are ahead: lanes are sorted, so
