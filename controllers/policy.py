@@ -58,22 +58,38 @@ def forward(sizes, weights, biases, x, buf_a, buf_b):
     """MLP output for input x (sizes[0],), from one policy's KernelPolicies rows, using two scratch
     buffers of at least max(sizes). Each output is its bias plus the inputs' terms in input order,
     as a dot product would sum them; looping over outputs innermost lets LLVM vectorise without
-    reordering any sum."""
+    reordering any sum, and taking the inputs four at a time in that loop (still in order, in a
+    register) quarters the loads and stores of the outputs (the study's policy: 500 -> 380 ns)."""
     n_layers = sizes.shape[0] - 1
     for q in range(sizes[0]):
         buf_a[q] = x[q]
     # unsigned offsets: no wraparound test on each access, which kept LLVM from vectorising (1.4 -> 0.5 us)
+    one, two, three, four = np.uint64(1), np.uint64(2), np.uint64(3), np.uint64(4)  # unsigned: int64 * uint64 is a float
     w_off, b_off = np.uint64(0), np.uint64(0)
     src, dst = buf_a, buf_b
     for layer in range(n_layers):
         n_in, n_out = np.uint64(sizes[layer]), np.uint64(sizes[layer + 1])
         for o in range(n_out):
             dst[o] = biases[b_off + o]
-        for q in range(n_in):
+        q = np.uint64(0)
+        while q + four <= n_in:
+            x0, x1, x2, x3 = src[q], src[q + one], src[q + two], src[q + three]
+            r0 = w_off + q * n_out
+            r1, r2, r3 = r0 + n_out, r0 + two * n_out, r0 + three * n_out
+            for o in range(n_out):
+                d = dst[o]
+                d += weights[r0 + o] * x0
+                d += weights[r1 + o] * x1
+                d += weights[r2 + o] * x2
+                d += weights[r3 + o] * x3
+                dst[o] = d
+            q += four
+        while q < n_in:
             xq = src[q]
             row = w_off + q * n_out
             for o in range(n_out):
                 dst[o] += weights[row + o] * xq
+            q += one
         if layer < n_layers - 1:
             for o in range(n_out):
                 dst[o] = dst[o] if dst[o] > 0.0 else 0.0
