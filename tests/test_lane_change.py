@@ -5,7 +5,8 @@ from hypothesis import given, strategies as st_
 from builders import compute_accelerations, highway_state
 from controllers.idm import idm_accel
 from microsim import scenarios
-from microsim.kernels.lane_change import mobil, propose
+from microsim.kernels.lane_change import best_change, mobil, propose
+from microsim.kernels.lanes import insertion_index
 from microsim.params import pack, read
 
 
@@ -87,10 +88,8 @@ def test_no_change_violates_the_safety_criterion(xi, vi, dl, vl, df, vf, a_c, d_
 
 
 def _every_candidate(p, st, wk, lanes):
-    """Proposals by evaluating every human's both sides exactly (`_best_change` without propose's
+    """Proposals by evaluating every human's both sides exactly (`best_change` without propose's
     filter), insertion indices by binary search: what propose must reproduce bit for bit."""
-    from microsim.kernels.lane_change import _best_change
-    from microsim.kernels.lanes import insertion_index
     x, order, count = st.x[0], st.order[0], st.count[0]
     out = []
     for l in range(lanes):
@@ -100,7 +99,7 @@ def _every_candidate(p, st, wk, lanes):
                 continue
             j_r = insertion_index(order[l - 1], count[l - 1], x, x[i]) if l > 0 else 0
             j_l = insertion_index(order[l + 1], count[l + 1], x, x[i]) if l + 1 < lanes else 0
-            tl, j, nf, a_new, raw = _best_change(p, x, st.v[0], wk.free[0], wk.cap[0], wk.a_cmd[0], st.is_av[0],
+            tl, j, nf, a_new, raw = best_change(p, x, st.v[0], wk.free[0], wk.cap[0], wk.a_cmd[0], st.is_av[0],
                                                  order, count, lanes, l, k, j_r, j_l, False)
             if tl >= 0:
                 out.append((int(i), int(tl), int(j), int(nf), float(a_new), float(raw)))

@@ -168,7 +168,7 @@ def _mark_hopeful(p, x, v, free, cap, a_cmd, is_av, order, count, l, tl, ring, b
 
 
 @kernel
-def _best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l, k, j_r, j_l, ring):
+def best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l, k, j_r, j_l, ring):
     """The candidate at rank k of lane l: (target lane or -1, insertion index, new follower or
     -1, a_new, its raw value) of its best change by `mobil`, right first (it wins a tie)."""
     length = p.len
@@ -220,7 +220,7 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
 
     Lane by lane: list the candidates (`_candidates`), find where they would land (`_insertion`),
     flag those a side might be worth it to (`_mark_hopeful`, well under 1 % of them on i210) and
-    evaluate only these exactly (`_best_change`), in lane order, front first. The proposals are
+    evaluate only these exactly (`best_change`), in lane order, front first. The proposals are
     those of evaluating every candidate, bit for bit. Returns the number of proposals."""
     p_look = p.lc_freq * p.dt
     ring = int(p.road_kind) == RoadKind.RING
@@ -239,7 +239,7 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
         for q in range(m):
             if not buf[_FLAGS, q] & _HOPEFUL:
                 continue
-            tl, j, nf, a_new, raw = _best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l,
+            tl, j, nf, a_new, raw = best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l,
                                                  buf[_K, q], buf[_J_R, q], buf[_J_L, q], ring)
             if tl >= 0:
                 prop[n_prop], prop_tl[n_prop], prop_j[n_prop] = order[l, buf[_K, q]], tl, j
