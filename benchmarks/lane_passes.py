@@ -20,11 +20,11 @@ from benchmarks.report import finish, log
 from benchmarks.timing import Budget, measure
 from benchmarks.workloads import RING_WARMUP_S, ring_config, ring_start
 from microsim import accumulators as ACC
-from microsim.energy import COEFFS, coeff_tuple, fuel_rates
+from microsim.energy import COEFFS, coeff_tuple, fuel_rates, setup_arrays
 from microsim.kernels import lane_passes as LP
 from microsim.kernels import step as K
 from microsim.params import pack, read
-from microsim.simulate import _MODELS, set_threads
+from microsim.simulate import set_threads
 from microsim.table import render
 
 VEHICLES = 1_000  # [-] the ring's vehicles
@@ -62,8 +62,9 @@ def pass_table(state, cfg, reps, repeats):
     sig = p.noise * np.sqrt(p.dt)
     rs = state.rng[0].copy()
     sums, acc, seg = np.zeros(9), np.zeros(ACC.NACC), state.seg[0].copy()
-    c1_h, c1_av = coeff_tuple(COEFFS, _MODELS[0, 0]), coeff_tuple(COEFFS, _MODELS[0, 1])
-    c2_h, c2_av = coeff_tuple(COEFFS, _MODELS[1, 0]), coeff_tuple(COEFFS, _MODELS[1, 1])
+    models, _ = setup_arrays()  # the fuel models of the two set-ups, for humans and for AVs
+    c1_h, c1_av = coeff_tuple(COEFFS, models[0, 0]), coeff_tuple(COEFFS, models[0, 1])
+    c2_h, c2_av = coeff_tuple(COEFFS, models[1, 0]), coeff_tuple(COEFFS, models[1, 1])
     x, v, a = state.x[0].copy(), state.v[0].copy(), state.a[0].copy()
     # every pass once, in the step's order, so that each later one sees real inputs
     LP.human_accels(p, xs, vs, run, True, x0, v0, fr, rw)
@@ -186,7 +187,7 @@ def _rep_sums(k, p, n, xs, vs, xn, ar, am, rw, avs, f1, f2, sums):
 @nb.njit(cache=True)
 def _rep_segs(k, p, acc, n, o, xs, xn, f1, f2, seg):
     for _ in range(k):
-        K._paper_segments(p, acc, True, n, o, xs, xn, f1, f2, seg)
+        K.paper_segments(p, acc, True, n, o, xs, xn, f1, f2, seg)
 
 
 @nb.njit(cache=True)

@@ -181,7 +181,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                                                           f2_e, sums)
                         n_av += c_av
                         n_appr += c_appr
-                        _paper_segments(p, acc, late, m, order_l[k0:], xs_e, xn_e, f1_e, f2_e, st.seg[b])
+                        paper_segments(p, acc, late, m, order_l[k0:], xs_e, xn_e, f1_e, f2_e, st.seg[b])
                         n_ctrl += m
                 LP.scatter(order_l, n, xn, vn, am, x, v, a_out)
     rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
@@ -214,7 +214,7 @@ SEGMENT_EPS_GAL = 1e-6  # [gal] added to a segment's fuel before dividing (the a
 
 
 @kernel
-def _paper_segments(p, acc, late, m, slots, xs, xn, f1, f2, seg):
+def paper_segments(p, acc, late, m, slots, xs, xn, f1, f2, seg):
     """The paper's mpg (docs/model.md section 7) over m evaluated vehicle-steps (views of the
     lane's rows, and their slots): each vehicle's open segment gathers distance and fuel; every
     SEGMENT_M metres it records SEGMENT_M / (1609.344 * (1e-6 + gallons)) per set-up, kept if
