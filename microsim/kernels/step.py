@@ -270,12 +270,12 @@ def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol
             f = (s - w) // rec.every
             if f < rec.x.shape[1]:
                 record_frame(p, b, st, f, rec.x, rec.v, rec.lane, rec.av)
-        if p.lc_on > 0.0:
-            sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, True, False)
-            lane_changes(p, b, st, wk, n_lanes, rs)
-            sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, False, True)
-        else:
-            sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, True, True)
+        # one call site for sweep: LLVM inlines it once, not three times (the cold compile)
+        split = p.lc_on > 0.0  # lane changes sit between the accelerations and the move
+        for half in range(2 if split else 1):
+            sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, half == 0, half == 1 or not split)
+            if split and half == 0:
+                lane_changes(p, b, st, wk, n_lanes, rs)
         if int(p.road_kind) != RoadKind.RING:
             eval_window = s >= w
             exits(p, b, st, n_lanes, eval_window)
