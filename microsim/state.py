@@ -65,16 +65,15 @@ RNG_PAD = 8  # uint64 words before (and after) each scenario's stream copy in Wo
 
 
 class Work(NamedTuple):
-    """Per-step scratch buffers (B, N); never part of a snapshot. The first six are column views of
+    """Per-step scratch buffers (B, N); never part of a snapshot. The first five are column views of
     slot_rec, so that the values of one slot share a cache line (six separate arrays measured
     27 against 42 Mvups on `i210`, lane changes knocked out)."""
     a_cmd: np.ndarray    # float64 commanded noise-free acceleration [m/s^2]
-    a_tot: np.ndarray    # float64 applied acceleration, with noise [m/s^2]
     a_raw: np.ndarray    # float64 raw command before noise and failsafes (the paper's |accel|) [m/s^2]
     noise: np.ndarray    # float64 this step's noise [m/s^2]
     free: np.ndarray     # float64 IDM free-road term under the local limit [m/s^2]
     cap: np.ndarray      # float64 acceleration cap from the posted limits (+inf: none) [m/s^2]
-    slot_rec: np.ndarray  # (B, N, REC_COLS) float64 the record the six above are columns of (lane_passes.REC_*)
+    slot_rec: np.ndarray  # (B, N, REC_COLS) float64 the record the five above are columns of (lane_passes.REC_*)
     prop: np.ndarray     # int32 proposing slots, in priority order
     prop_tl: np.ndarray  # int32 target lane of each proposal
     prop_j: np.ndarray   # int32 insertion index in the target lane
@@ -138,8 +137,8 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE_RUN):
     B, N = batch, capacity
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
-    rec = np.zeros((B, N, LP.REC_COLS))  # one 64-byte record per slot; the six fields are column views of it
-    return Work(a_cmd=rec[:, :, LP.REC_A_CMD], a_tot=rec[:, :, LP.REC_A_TOT], a_raw=rec[:, :, LP.REC_A_RAW],
+    rec = np.zeros((B, N, LP.REC_COLS))  # one 64-byte record per slot; the five fields are column views of it
+    return Work(a_cmd=rec[:, :, LP.REC_A_CMD], a_raw=rec[:, :, LP.REC_A_RAW],
                 noise=rec[:, :, LP.REC_NOISE], free=rec[:, :, LP.REC_FREE], cap=rec[:, :, LP.REC_CAP], slot_rec=rec,
                 prop=i(), prop_tl=i(), prop_j=i(),
                 prop_nf=i(), prop_a=f(), prop_raw=f(), tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)),

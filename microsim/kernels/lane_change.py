@@ -16,7 +16,7 @@ import numpy as np
 from microsim.jit_cache import kernel
 from microsim import accumulators as ACC
 from microsim.kernels.lanes import rebuild_lane
-from microsim.kernels.longitudinal import bound_human, clip_accel, human_accel_parts, human_raw
+from microsim.kernels.longitudinal import bound_human, human_accel_parts, human_raw
 from microsim.modes import RoadKind
 from microsim.rng import next_u64_r, unit
 
@@ -289,7 +289,6 @@ def lane_changes(p, b, st, wk, n_lanes, rs):
         lane[i] = prop_tl[m]
         wk.a_cmd[b, i] = prop_a[m]
         wk.a_raw[b, i] = prop_raw[m]
-        wk.a_tot[b, i] = clip_accel(p, prop_a[m] + wk.noise[b, i])
     inc = wk.inc[b]
     for l in range(n_lanes):
         n_inc = 0

@@ -33,7 +33,7 @@ X, V, FREE, CAP, RAW, A_CMD, A_TOT, EPS, X_NEW, V_NEW, A_MET, A_REAL, FUEL1, FUE
 LANE_ROWS = 14
 # columns of Work.slot_rec: what the accelerations phase leaves in each slot's record for MOBIL and
 # the move after the lane changes (Work.a_cmd, ... are views of them)
-REC_A_CMD, REC_A_TOT, REC_A_RAW, REC_NOISE, REC_FREE, REC_CAP = range(6)
+REC_A_CMD, REC_A_RAW, REC_NOISE, REC_FREE, REC_CAP = range(5)
 REC_COLS = 8  # [-] 64 bytes: one cache line
 # rows of Work.lane_flags
 AV, OK, CODE = range(3)
