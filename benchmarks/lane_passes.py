@@ -30,7 +30,7 @@ from microsim.table import render
 VEHICLES = 1_000  # [-] the ring's vehicles
 
 
-def _rows(state, p, run):
+def _rows(state, run):
     """The first `run` vehicles of the ring's lane, gathered into lane order, and the lane's scratch."""
     order_l = state.order[0, 0, :run].copy()
     rows = np.zeros((LP.LANE_ROWS, run))
@@ -53,7 +53,7 @@ def _timed(fn, reps, repeats):
 def pass_table(state, cfg, reps, repeats):
     p = read(pack(cfg)[None], 0)
     run = min(LP.LANE_RUN, int(state.count[0, 0]))
-    order_l, R, F = _rows(state, p, run)
+    order_l, R, F = _rows(state, run)
     xs, vs, fr, cp, rw, ac, at, eps = (R[LP.X], R[LP.V], R[LP.FREE], R[LP.CAP], R[LP.RAW], R[LP.A_CMD], R[LP.A_TOT],
                                        R[LP.EPS])
     xn, vn, am, ar, f1, f2 = R[LP.X_NEW], R[LP.V_NEW], R[LP.A_MET], R[LP.A_REAL], R[LP.FUEL1], R[LP.FUEL2]
@@ -61,7 +61,7 @@ def pass_table(state, cfg, reps, repeats):
     x0, v0 = xs[0] + 30.0, vs[0]
     sig = p.noise * np.sqrt(p.dt)
     rs = state.rng[0].copy()
-    sums, acc, seg = np.zeros(9), np.zeros(ACC.NACC), state.seg[0].copy()
+    sums, acc, seg = np.zeros(LP.N_SUMS), np.zeros(ACC.NACC), state.seg[0].copy()
     models, _ = setup_arrays()  # the fuel models of the two set-ups, for humans and for AVs
     c1_h, c1_av = coeff_tuple(COEFFS, models[0, 0]), coeff_tuple(COEFFS, models[0, 1])
     c2_h, c2_av = coeff_tuple(COEFFS, models[1, 0]), coeff_tuple(COEFFS, models[1, 1])

@@ -59,7 +59,7 @@ def forward(sizes, weights, biases, x, buf_a, buf_b):
     buffers of at least max(sizes). Each output is its bias plus the inputs' terms in input order,
     as a dot product would sum them; looping over outputs innermost lets LLVM vectorise without
     reordering any sum, and taking the inputs four at a time in that loop (still in order, in a
-    register) quarters the loads and stores of the outputs (the study's policy: 500 -> 380 ns)."""
+    register) quarters the loads and stores of the outputs (the study's policy: about 500 -> 380-450 ns)."""
     n_layers = sizes.shape[0] - 1
     for q in range(sizes[0]):
         buf_a[q] = x[q]

@@ -111,7 +111,8 @@ class Stepper:
         self.rec = (rec if rec is not None else RecordBuffers.none(B, N)).arrays()
         self.pol = pol if pol is not None else no_policy()
         self.data = data if data is not None else no_data(B)
-        self.work = make_work(B, N, input_dim(state.hist.shape[2]), max(int(self.pol.sizes.max()), 1), lane_run)
+        self.work = make_work(B, state.order.shape[1], N, input_dim(state.hist.shape[2]),
+                              max(int(self.pol.sizes.max()), 1), lane_run)
 
     @classmethod
     def of(cls, configs, state=None):

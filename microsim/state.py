@@ -33,6 +33,7 @@ import numpy as np
 
 from microsim import accumulators as A
 from microsim import rng as _rng
+from microsim.kernels import lane_change as LC
 from microsim.kernels import lane_passes as LP
 
 
@@ -80,6 +81,8 @@ class Work(NamedTuple):
     prop_nf: np.ndarray  # int32 new follower slot of the proposal, -1 = none
     prop_a: np.ndarray   # float64 acceleration in the target lane [m/s^2]
     prop_raw: np.ndarray  # float64 its raw IDM value [m/s^2]
+    lc_rows: np.ndarray  # (B, CANDIDATE_ROWS, N) int32 propose's per-candidate scratch (lane_change)
+    lc_x: np.ndarray     # (B, L, N + WINDOW) float64 propose's lane-ordered positions, padded with -inf [m]
     tmp: np.ndarray      # int32 merge buffer
     inc: np.ndarray      # int32 incoming slots of one lane
     obs_in: np.ndarray   # (B, D) float64 policy input of the AV being evaluated
@@ -87,7 +90,7 @@ class Work(NamedTuple):
     mlp_b: np.ndarray    # (B, W) float64 MLP scratch
     rng_pad: np.ndarray  # (B, 16) uint64 the stream being stepped, at words 8..11, away from its neighbours' lines
     ext_a: np.ndarray    # float64 input: the caller's acceleration for each AV slot, controller "external" [m/s^2]
-    eval_sums: np.ndarray  # (B, 9) float64 this step's sums over the evaluated vehicle-steps (lane_passes.evaluation_sums)
+    eval_sums: np.ndarray  # (B, N_SUMS) float64 this step's sums over the evaluated vehicle-steps (lane_passes.evaluation_sums)
     lane: np.ndarray     # (B, LANE_ROWS, LANE_RUN) float64 the run of a lane being stepped, in lane order
     #                      (microsim.kernels.lane_passes)
     lane_flags: np.ndarray  # (B, FLAG_ROWS, LANE_RUN) uint8 its flags, in the same order
@@ -133,7 +136,7 @@ def empty_state(batch, lanes, capacity, history=0):
     )
 
 
-def make_work(batch, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE_RUN):
+def make_work(batch, lanes, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE_RUN):
     B, N = batch, capacity
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
@@ -141,10 +144,11 @@ def make_work(batch, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE_RUN):
     return Work(a_cmd=rec[:, :, LP.REC_A_CMD], a_raw=rec[:, :, LP.REC_A_RAW],
                 noise=rec[:, :, LP.REC_NOISE], free=rec[:, :, LP.REC_FREE], cap=rec[:, :, LP.REC_CAP], slot_rec=rec,
                 prop=i(), prop_tl=i(), prop_j=i(),
-                prop_nf=i(), prop_a=f(), prop_raw=f(), tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)),
+                prop_nf=i(), prop_a=f(), prop_raw=f(), lc_rows=np.zeros((B, LC.CANDIDATE_ROWS, N), np.int32),
+                lc_x=np.zeros((B, lanes, N + LC.WINDOW)), tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)),
                 mlp_a=np.zeros((B, mlp_width)), mlp_b=np.zeros((B, mlp_width)),
                 rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64), ext_a=f(),
-                eval_sums=np.zeros((B, 9)), lane=np.zeros((B, LP.LANE_ROWS, lane_run)),
+                eval_sums=np.zeros((B, LP.N_SUMS)), lane=np.zeros((B, LP.LANE_ROWS, lane_run)),
                 lane_flags=np.zeros((B, LP.FLAG_ROWS, lane_run), np.uint8))
 
 

@@ -32,7 +32,7 @@ def highway_state(cfg, vehicles, seed=0):
     stack = [int(i) for i in st.free[0, :st.n_free[0]]]
     n = len(vehicles)
     place(st, 0, [(lane, x, v, av, 0.0) for lane, x, v, av in vehicles], stack[::-1], free=stack[:len(stack) - n])
-    return st, make_work(1, st.x.shape[1]), pack(cfg)[None]
+    return st, make_work(1, st.order.shape[1], st.x.shape[1]), pack(cfg)[None]
 
 
 def crafted_state(cfg, lanes, capacity=None, rng_seed=0, perm_seed=0):

@@ -325,7 +325,7 @@ def test_one_sweep_step_equals_the_two_sweeps_of_a_lane_change_step(preset, over
     one, two = (copy_state(start) for _ in range(2))
     for _ in range(50):
         for st, passes in ((one, [(True, True)]), (two, [(True, False), (False, True)])):
-            wk = make_work(1, st.x.shape[1])
+            wk = make_work(1, st.order.shape[1], st.x.shape[1])
             for do_accel, do_move in passes:
                 sweep(p, 0, int(st.step[0]), st, wk, cfg.road.lanes, st.rng[0], policy.empty(), no_data(1), models,
                       COEFFS, do_accel, do_move)

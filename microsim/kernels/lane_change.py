@@ -54,19 +54,20 @@ def mobil(p, a_c, a_new, d_of, left, has_nl, x_nl, v_nl, xi, vi, has_nf, x_nf, v
 # lane, its insertion index to the right and to the left, and flags (bit `side`, 0 = right,
 # 1 = left: the gaps on that side are safe; _HOPEFUL: some side may be worth it); and a list
 _K, _J_R, _J_L, _FLAGS, _LIST = 0, 1, 2, 3, 4
+CANDIDATE_ROWS = 5  # [-] rows of that scratch (Work.lc_rows)
 _HOPEFUL = 4
-_WINDOW = 8  # [vehicles] neighbour-lane positions compared at once when moving an insertion index
+WINDOW = 8  # [vehicles] neighbour-lane positions compared at once when moving an insertion index
 
 
 @kernel
 def _lane_positions(x, order, count, n_lanes, xs):
-    """xs[l, k] = x of rank k of lane l, then _WINDOW entries of -inf: the walks read positions in
+    """xs[l, k] = x of rank k of lane l, then WINDOW entries of -inf: the walks read positions in
     lane order from one row rather than through order, and never run past a lane's end."""
     for l in range(n_lanes):
         n = count[l]
         for k in range(n):
             xs[l, k] = x[np.uint64(order[l, k])]
-        for k in range(n, n + _WINDOW):
+        for k in range(n, n + WINDOW):
             xs[l, k] = -np.inf
 
 
@@ -95,7 +96,7 @@ def _insertion(xs, count, l, tl, length, buf, m):
     and whether both gaps there are safe (> 0), flag bit `side`.
 
     Down the lane the index only grows, so it is carried from one candidate to the next, and
-    moved by counting how many of the next _WINDOW positions are ahead: lanes are sorted, so
+    moved by counting how many of the next WINDOW positions are ahead: lanes are sorted, so
     those ahead are a prefix and the count is the move unless it is the whole window (then
     stepped on; the -inf padding ends it). A loop stepping one vehicle at a time ends after a
     varying number of steps, a mispredicted branch per candidate."""
@@ -106,10 +107,10 @@ def _insertion(xs, count, l, tl, length, buf, m):
     for q in range(m):
         xi = xl[U(buf[_K, q])]
         c = U(0)
-        for w in range(_WINDOW):
+        for w in range(WINDOW):
             c += U(xt[j + U(w)] > xi)
         j += c
-        if c == _WINDOW:
+        if c == WINDOW:
             while xt[j] > xi:
                 j += U(1)
         ok = ((j == 0) | (xt[max(j, U(1)) - U(1)] - length - xi > 0.0)) & ((j >= nt) | (xi - length - xt[j] > 0.0))
@@ -210,7 +211,7 @@ def best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l, k, j
 
 @kernel
 def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, prop_tl, prop_j, prop_nf, prop_a,
-            prop_raw):
+            prop_raw, buf, xs):
     """Generate phase: humans who reconsider this step propose their best safe, worthwhile change.
 
     A human follower's acceleration behind its current leader is its command of this step,
@@ -221,13 +222,11 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
     Lane by lane: list the candidates (`_candidates`), find where they would land (`_insertion`),
     flag those a side might be worth it to (`_mark_hopeful`, well under 1 % of them on i210) and
     evaluate only these exactly (`best_change`), in lane order, front first. The proposals are
-    those of evaluating every candidate, bit for bit. Returns the number of proposals."""
+    those of evaluating every candidate, bit for bit. buf (CANDIDATE_ROWS, N) int32 and xs
+    (lanes, N + WINDOW) are scratch (Work.lc_rows, Work.lc_x). Returns the number of proposals."""
     p_look = p.lc_freq * p.dt
     ring = int(p.road_kind) == RoadKind.RING
     n_prop = 0
-    n_max = count.max()
-    buf = np.empty((5, n_max), np.int32)
-    xs = np.empty((n_lanes, n_max + _WINDOW))
     _lane_positions(x, order, count, n_lanes, xs)
     r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]
     for l in range(n_lanes):
@@ -277,7 +276,8 @@ def lane_changes(p, b, st, wk, n_lanes, rs):
     x, lane = st.x[b], st.lane[b]
     prop, prop_tl, prop_a, prop_raw = wk.prop[b], wk.prop_tl[b], wk.prop_a[b], wk.prop_raw[b]
     n_prop = propose(p, x, st.v[b], wk.free[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b], st.count[b],
-                     rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw)
+                     rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw, wk.lc_rows[b],
+                     wk.lc_x[b])
     if n_prop == 0:
         return
     n_acc, n_refused = resolve(prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw, n_prop)

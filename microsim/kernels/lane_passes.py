@@ -6,8 +6,8 @@ scatters the results back. Two rules make them fast, both measured (benchmarks/R
 
 - A uniform pass is a loop with no call, no branch on the data (selects only), no reduction,
   and at most three arrays written, so LLVM vectorises it: IDM took 4.8 ns a vehicle as a
-  scalar loop, 1.8 ns vectorised. A loop writing four arrays besides reading two was not
-  vectorised, since it needs more run-time alias checks than LLVM allows.
+  scalar loop, 1.8 ns vectorised. The same IDM loop writing four arrays (with the caps) took
+  14.9 ns; more arrays written need more run-time alias checks, the likely cause.
 - A sequential pass has few live values and its calls only on rare paths. In one big loop, a
   call anywhere (the safety bound, the ziggurat's edge, an AV's controller) makes every
   floating-point value live across it go to the stack: the profile showed the step's sums
@@ -35,6 +35,9 @@ LANE_ROWS = 14
 # the move after the lane changes (Work.a_cmd, ... are views of them)
 REC_A_CMD, REC_A_RAW, REC_NOISE, REC_FREE, REC_CAP = range(5)
 REC_COLS = 8  # [-] 64 bytes: one cache line
+# entries of Work.eval_sums: a step's sums over its evaluated vehicle-steps (evaluation_sums)
+SUM_V, SUM_V2, SUM_A, SUM_FUEL1, SUM_FUEL2, SUM_D, SUM_A_REAL, SUM_V_APPR, SUM_RAW = range(9)
+N_SUMS = 9
 # rows of Work.lane_flags
 AV, OK, CODE = range(3)
 FLAG_ROWS = 3
@@ -215,8 +218,8 @@ def evaluation_sums(p, m, xs, vs, xn, ar, am, rw, avs, f1, f2, sums):
     approach zone. The loop holds nothing else, so its nine chains of additions stay in
     registers. Returns (AVs, in the approach zone)."""
     x_appr = p.approach_start
-    s_v, s_v2, s_a, s_f1, s_f2, s_d, s_ar, s_ap, s_r = (sums[0], sums[1], sums[2], sums[3], sums[4], sums[5],
-                                                       sums[6], sums[7], sums[8])
+    s_v, s_v2, s_a, s_f1, s_f2 = sums[SUM_V], sums[SUM_V2], sums[SUM_A], sums[SUM_FUEL1], sums[SUM_FUEL2]
+    s_d, s_ar, s_ap, s_r = sums[SUM_D], sums[SUM_A_REAL], sums[SUM_V_APPR], sums[SUM_RAW]
     n_av, n_appr = 0, 0
     for k in range(m):
         vk, xk = vs[k], xs[k]
@@ -232,6 +235,6 @@ def evaluation_sums(p, m, xs, vs, xn, ar, am, rw, avs, f1, f2, sums):
         s_r += abs(rw[k])
         n_av += avs[k]
         n_appr += appr
-    sums[0], sums[1], sums[2], sums[3], sums[4], sums[5], sums[6], sums[7], sums[8] = (s_v, s_v2, s_a, s_f1, s_f2,
-                                                                                       s_d, s_ar, s_ap, s_r)
+    sums[SUM_V], sums[SUM_V2], sums[SUM_A], sums[SUM_FUEL1], sums[SUM_FUEL2] = s_v, s_v2, s_a, s_f1, s_f2
+    sums[SUM_D], sums[SUM_A_REAL], sums[SUM_V_APPR], sums[SUM_RAW] = s_d, s_ar, s_ap, s_r
     return n_av, n_appr

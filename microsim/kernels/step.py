@@ -40,7 +40,7 @@ def keep_pair(p, s, i):
     return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0) < p.keep
 
 
-@kernel(inline="always")  # a call passing every array measured 15 % off i210 with the expert
+@kernel(inline="always")  # inlined: a call would pass every array (A/B against a call: inconclusive, within noise)
 def av_command(p, s, k, i, xs, vs, has, x_l, v_l, rw, ac, hist, hist_n, obs_in, pol, mlp_a, mlp_b, ext_a, data, b,
                n_data):
     """An AV's local observation, and inside the control range its controller's command, which
@@ -157,7 +157,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                     LP.scatter_record(order_l, n, fr, cp, eps, ac, rw, wk.slot_rec[b])
             else:
                 LP.gather_record(order_l, n, wk.slot_rec[b], ac, eps, rw)
-            has_pre, x_pre, v_pre = True, xs[n - 1], vs[n - 1]  # the next chunk's leader, before its update
+            has_pre, x_pre, v_pre = True, xs[n - 1], vs[n - 1]  # the next run's leader, before its update
             if do_move:
                 LP.applied(p, ac, eps, n, at)
                 LP.capped(p, xs, vs, n, ac, at)
@@ -195,17 +195,17 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
             acc[ACC.VEH_STEPS] += n_ctrl
             acc[ACC.AV_STEPS] += n_av
             acc[ACC.N_APPROACH] += n_appr
-            acc[ACC.SUM_V] += sums[0]
-            acc[ACC.SUM_V2] += sums[1]
-            acc[ACC.SUM_ABS_A] += sums[2]
-            acc[ACC.FUEL_RAV4] += sums[3] * p.dt
-            acc[ACC.FUEL_PAPER] += sums[4] * p.dt
-            acc[ACC.DIST] += sums[5]
-            acc[ACC.SUM_ABS_A_REAL] += sums[6]
-            acc[ACC.SUM_V_APPROACH] += sums[7]
+            acc[ACC.SUM_V] += sums[LP.SUM_V]
+            acc[ACC.SUM_V2] += sums[LP.SUM_V2]
+            acc[ACC.SUM_ABS_A] += sums[LP.SUM_A]
+            acc[ACC.FUEL_RAV4] += sums[LP.SUM_FUEL1] * p.dt
+            acc[ACC.FUEL_PAPER] += sums[LP.SUM_FUEL2] * p.dt
+            acc[ACC.DIST] += sums[LP.SUM_D]
+            acc[ACC.SUM_ABS_A_REAL] += sums[LP.SUM_A_REAL]
+            acc[ACC.SUM_V_APPROACH] += sums[LP.SUM_V_APPR]
             if n_ctrl > 0:  # the paper's |accel|: this step's mean over the evaluated vehicles of |raw command|
                 acc[ACC.EVAL_STEPS] += 1.0
-                acc[ACC.SUM_STEP_A_PAPER] += sums[8] / n_ctrl
+                acc[ACC.SUM_STEP_A_PAPER] += sums[LP.SUM_RAW] / n_ctrl
 
 
 SEGMENT_M = 50.0        # [m] the authors' fuel-economy segment
