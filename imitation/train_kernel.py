@@ -3,7 +3,9 @@ error's backward and Adam, step after step (docs/model.md section 6).
 
 torch's autograd and fused Adam on a stacked model did the same work at 0.28 ms per Adam step and
 member in a group of five (1.08 ms alone), for about a million multiply-adds per member-step.
-Here one call runs every step of an epoch with no Python in between: 0.12 ms
+Here one call runs every step of an epoch with no Python in between: 0.12 ms, and 0.087 ms
+with the activations kept feature-major so that the loops run along the minibatch's rows with
+eight terms at a time (`mac`), which left every result bit for bit as it was
 (benchmarks/RESULTS.md).
 
 Dropout masks are drawn inside the kernel from a keyed hash, not a stream: unit u of row i at
@@ -24,7 +26,7 @@ result equals torch's autograd and Adam to float rounding (tests/test_imitation.
 against torch over a hundred steps). A member's result depends on nothing but its own inputs.
 
 Indices are unsigned: numba's wraparound test on signed indices kept LLVM from vectorising the
-loops over a layer's outputs (as in controllers/policy.py).
+inner loops (as in controllers/policy.py).
 """
 import numpy as np
 
@@ -89,13 +91,61 @@ def _offsets(sizes, B):
 
 
 @kernel
+def mac(out, o, n, x, x0, x_stride, w, w0, w_stride, terms):
+    """out[o + e] += x[x0 + t x_stride + e] * w[w0 + t w_stride] for e < n, the terms t = 0, 1, ...
+    added one after the other, as a plain loop over t would. The terms are taken eight (then
+    four, then one) at a time inside the loop over e, which LLVM vectorises: each out[o + e] is
+    loaded and stored once per eight terms, not once per term."""
+    t, terms = _U(0), _U(terms)
+    while t + _U(8) <= terms:
+        w_0, w_1 = w[w0 + t * w_stride], w[w0 + (t + _U(1)) * w_stride]
+        w_2, w_3 = w[w0 + (t + _U(2)) * w_stride], w[w0 + (t + _U(3)) * w_stride]
+        w_4, w_5 = w[w0 + (t + _U(4)) * w_stride], w[w0 + (t + _U(5)) * w_stride]
+        w_6, w_7 = w[w0 + (t + _U(6)) * w_stride], w[w0 + (t + _U(7)) * w_stride]
+        r = x0 + t * x_stride
+        for e in range(n):
+            d = out[o + e]
+            d += x[r + e] * w_0
+            d += x[r + x_stride + e] * w_1
+            d += x[r + _U(2) * x_stride + e] * w_2
+            d += x[r + _U(3) * x_stride + e] * w_3
+            d += x[r + _U(4) * x_stride + e] * w_4
+            d += x[r + _U(5) * x_stride + e] * w_5
+            d += x[r + _U(6) * x_stride + e] * w_6
+            d += x[r + _U(7) * x_stride + e] * w_7
+            out[o + e] = d
+        t += _U(8)
+    while t + _U(4) <= terms:
+        w_0, w_1 = w[w0 + t * w_stride], w[w0 + (t + _U(1)) * w_stride]
+        w_2, w_3 = w[w0 + (t + _U(2)) * w_stride], w[w0 + (t + _U(3)) * w_stride]
+        r = x0 + t * x_stride
+        for e in range(n):
+            d = out[o + e]
+            d += x[r + e] * w_0
+            d += x[r + x_stride + e] * w_1
+            d += x[r + _U(2) * x_stride + e] * w_2
+            d += x[r + _U(3) * x_stride + e] * w_3
+            out[o + e] = d
+        t += _U(4)
+    while t < terms:
+        w_0, r = w[w0 + t * w_stride], x0 + t * x_stride
+        for e in range(n):
+            out[o + e] += x[r + e] * w_0
+        t += _U(1)
+
+
+@kernel
 def adam_epoch(theta, m, v, t0, obs, act, idx, sizes, lr, p, key):
     """Train one member in place for idx.shape[0] steps; returns the mean of the steps' losses.
 
     theta, m, v: (P,) float32 parameters and Adam moments; t0: Adam steps done before; obs (n * D,)
     float32, the member's observations row-major; act (n,) float32; idx (steps, B) rows of each
     minibatch; sizes: layer widths (D, hidden..., 1); p: the dropout probability; key: the member's
-    mask key (`mask_key`)."""
+    mask key (`mask_key`).
+
+    Activations are kept feature-major, a (width, B) block per layer, so the forward pass and the
+    backward pass into a layer's input run along the minibatch's rows (`mac`); the weights'
+    gradients need the output gradients row-major too (dz beside dzT)."""
     L = sizes.shape[0] - 1
     steps, B = idx.shape[0], _U(idx.shape[1])
     D, P = _U(sizes[0]), _U(theta.shape[0])
@@ -106,12 +156,12 @@ def adam_epoch(theta, m, v, t0, obs, act, idx, sizes, lr, p, key):
         if 0 < l < L:
             H += _U(sizes[l])
     woff, boff, aoff, moff, n_act = _offsets(sizes, B)
-    A = np.zeros(n_act, np.float32)      # each layer's input, then the output, (B, width) blocks
-    dmask = np.zeros(n_act, np.float32)  # d(activation)/d(pre-activation): scale or 0
-    dz = np.zeros(B * widest, np.float32)
-    da = np.zeros(B * widest, np.float32)
+    A = np.zeros(n_act, np.float32)      # each layer's input, then the output: (width, B) blocks
+    dmask = np.zeros(n_act, np.float32)  # d(activation)/d(pre-activation): scale or 0, as A
+    dz = np.zeros(B * widest, np.float32)   # the gradient at a layer's output, (B, width) row-major
+    dzT = np.zeros(B * widest, np.float32)  # the same, (width, B)
+    daT = np.zeros(B * widest, np.float32)  # the gradient at a layer's input, (width, B)
     grad = np.zeros(P, np.float32)
-    wt = np.zeros(widest * widest, np.float32)
     zero = _F(0.0)
     fscale = _F(1.0 / (1.0 - p))
     b1, b2 = ADAM_BETAS
@@ -120,67 +170,53 @@ def adam_epoch(theta, m, v, t0, obs, act, idx, sizes, lr, p, key):
         for i in range(B):
             r = _U(idx[s, i])
             for k in range(D):
-                A[i * D + k] = obs[r * D + k]
+                A[k * B + i] = obs[r * D + k]
         # forward: each output is its bias plus the inputs' terms in input order
         for l in range(L):
             n_in, n_out = _U(sizes[l]), _U(sizes[l + 1])
             wo, bo, ai, az = woff[l], boff[l], aoff[l], aoff[l + 1]
-            for i in range(B):
-                zr, xr = az + i * n_out, ai + i * n_in
-                for j in range(n_out):
-                    A[zr + j] = theta[bo + j]
-                for k in range(n_in):
-                    a = A[xr + k]
-                    row = wo + k * n_out
-                    for j in range(n_out):
-                        A[zr + j] += a * theta[row + j]
+            for j in range(n_out):
+                zr = az + j * B
+                for i in range(B):
+                    A[zr + i] = theta[bo + j]
+                mac(A, zr, B, A, ai, B, theta, wo + j, n_out, n_in)
                 if l < L - 1:
-                    kr = ((_U(t0) + _U(s)) * B + i) * H + moff[l]
-                    for j in range(n_out):
-                        z = A[zr + j]
-                        f = fscale if (z > zero) & kept(key, kr + j, p) else zero
-                        dmask[zr + j] = f
-                        A[zr + j] = z * f
+                    kr = (_U(t0) + _U(s)) * B * H + moff[l] + j  # row i's counter: kr + i H
+                    for i in range(B):
+                        z = A[zr + i]
+                        f = fscale if (z > zero) & kept(key, kr + i * H, p) else zero
+                        dmask[zr + i] = f
+                        A[zr + i] = z * f
         # the minibatch mean of the squared error, and its gradient at the output
         loss = 0.0
         ol = aoff[L]
         for i in range(B):
             e = A[ol + i] - act[_U(idx[s, i])]
             loss += e * e
-            dz[i] = _F(2.0) * e / _F(B)
+            dz[i] = dzT[i] = _F(2.0) * e / _F(B)
         total += loss / float(B)
-        # backward: dW = x^T dz, db = sum dz, dx = dz W^T (through W's transpose, unit stride)
+        # backward: db = sum dz and dW = x^T dz (rows in order), dx = dz W^T
         for l in range(L - 1, -1, -1):
             n_in, n_out = _U(sizes[l]), _U(sizes[l + 1])
             wo, bo, ai = woff[l], boff[l], aoff[l]
             for q in range(wo, bo + n_out):
                 grad[q] = zero
             for i in range(B):
-                dr, xr = i * n_out, ai + i * n_in
                 for j in range(n_out):
-                    grad[bo + j] += dz[dr + j]
-                for k in range(n_in):
-                    a = A[xr + k]
-                    row = wo + k * n_out
-                    for j in range(n_out):
-                        grad[row + j] += a * dz[dr + j]
+                    grad[bo + j] += dz[i * n_out + j]
+            for k in range(n_in):
+                mac(grad, wo + k * n_out, n_out, dz, _U(0), n_out, A, ai + k * B, _U(1), B)
             if l > 0:
                 for k in range(n_in):
-                    for j in range(n_out):
-                        wt[j * n_in + k] = theta[wo + k * n_out + j]
+                    for i in range(B):
+                        daT[k * B + i] = zero
+                    mac(daT, k * B, B, dzT, _U(0), B, theta, wo + k * n_out, _U(1), n_out)
+                for k in range(n_in):
+                    for i in range(B):
+                        dzT[k * B + i] = daT[k * B + i] * dmask[ai + k * B + i]
                 for i in range(B):
-                    dr, xr = i * n_out, i * n_in
                     for k in range(n_in):
-                        da[xr + k] = zero
-                    for j in range(n_out):
-                        d = dz[dr + j]
-                        row = j * n_in
-                        for k in range(n_in):
-                            da[xr + k] += d * wt[row + k]
-                for i in range(B):
-                    xr = i * n_in
-                    for k in range(n_in):
-                        dz[xr + k] = da[xr + k] * dmask[ai + xr + k]
+                        dz[i * n_in + k] = dzT[k * B + i]
         # Adam
         t = t0 + s + 1
         step_size = _F(lr / (1.0 - b1 ** t))

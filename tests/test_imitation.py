@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings, strategies as hst
 
 from controllers import policy
 from microsim import policy_file
@@ -53,6 +54,28 @@ def _masks(key, t0, steps, B, H, p):
         z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
         z = z ^ (z >> np.uint64(31))
     return (z >> np.uint64(11)).astype(np.float64) / 2.0 ** 53 >= p
+
+
+@settings(max_examples=200, deadline=None)
+@given(n=hst.integers(0, 40), terms=hst.integers(0, 21), x_pad=hst.integers(0, 5), w_stride=hst.integers(1, 4),
+       seed=hst.integers(0, 2**31))
+def test_mac_adds_the_terms_in_order(n, terms, x_pad, w_stride, seed):
+    """train_kernel.mac, which takes the terms eight and four at a time, gives bit for bit what
+    adding them one after the other does: the kernel's sums keep the order of a plain loop."""
+    from imitation.train_kernel import mac
+    rng = np.random.default_rng(seed)
+    x_stride = n + x_pad
+    x = (rng.standard_normal(3 + terms * x_stride + n) * 10.0 ** rng.integers(-3, 4)).astype(np.float32)
+    w = rng.standard_normal(2 + terms * w_stride).astype(np.float32)
+    out = rng.standard_normal(n + 4).astype(np.float32)
+    want = out.copy()
+    for e in range(n):
+        d = want[1 + e]
+        for t in range(terms):
+            d = np.float32(d + np.float32(x[3 + t * x_stride + e] * w[2 + t * w_stride]))
+        want[1 + e] = d
+    mac(out, np.uint64(1), np.uint64(n), x, np.uint64(3), np.uint64(x_stride), w, np.uint64(2), np.uint64(w_stride), terms)
+    assert out.tobytes() == want.tobytes()
 
 
 @pytest.mark.parametrize("hidden,dropout", [((32, 32, 32), 0.5), ((16, 8), 0.0), ((24,), 0.2)])
