@@ -185,6 +185,8 @@ def timings_table(timings):
     rows = [[k, timings[k]] for k in PARTS if k in timings] + [["total", timings.get("total", float("nan"))]]
     for k, v in timings.get("train_worker_s", {}).items():
         rows.append([f"train: {k.replace('_', ' ')} (worker-s)", v])
+    if "diagnostics_worker_s" in timings:  # run by the training processes as they finished
+        rows.append(["diagnostics on the training processes (worker-s)", timings["diagnostics_worker_s"]])
     return render(["part", "seconds"], rows, title="where the time went (wall, but for the workers' split)")
 
 

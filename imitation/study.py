@@ -30,6 +30,15 @@ def _train_worker(groups):
     return [g for g, _ in groups]
 
 
+def _diagnostic_task(cases):
+    """Diagnostic cases [(name, configs)] on this process, one thread each: (name, grid average)
+    per case, and the wall seconds they took. The training pool runs these while training ends."""
+    from microsim.simulate import simulate
+    t0 = time.perf_counter()
+    out = [(name, grid_average(simulate(cfgs, threads=1).metrics)) for name, cfgs in cases]
+    return out, time.perf_counter() - t0
+
+
 def training_plan(runs, workers):
     """Split the runs [(variant, seed)] into `workers` contiguous shares of near-equal size, in order
     of observation width, and each share into groups of one width (a group trains and rolls out as
@@ -68,6 +77,8 @@ class Study:
         path = self.out / "timings.json"
         # wall seconds each part took when it actually ran, accumulated over resumed invocations
         self.timings = json.loads(path.read_text()) if path.exists() else {}
+        self._pool = None      # the local training processes, kept until the diagnostics they run are in
+        self._early = []       # futures of the diagnostic cases queued behind the training groups
 
     # ---- bookkeeping -------------------------------------------------------------------------
 
@@ -124,15 +135,23 @@ class Study:
                 import multiprocessing as mp
                 pool = ProcessPoolExecutor(max_workers=self.plan.workers, mp_context=mp.get_context("spawn"))
                 futs = [pool.submit(_train_worker, groups) for groups in jobs]
+                # the shares cannot be equal (whole runs), so a process finishes first: it takes the
+                # diagnostics, which need no policy, while the others still train
+                if len(jobs) > 1 and not (self.out / "diagnostics" / "diagnostics.json").exists():
+                    self._pool = pool
+                    self._early = [pool.submit(_diagnostic_task, pair) for pair in self.diagnostic_pairs()]
             else:  # the engine's map waits for all its tasks, so it waits in a thread while this one reports
                 pool = ThreadPoolExecutor(1)
                 futs = [pool.submit(self.engine.map, _train_worker, [(groups,) for groups in jobs])]
-            with pool:
+            try:
                 while not all(f.done() for f in futs):
                     time.sleep(1.0)
                     self._train_progress(bar, total)
                 for f in futs:
                     f.result()  # re-raise a worker's error
+            finally:
+                if pool is not self._pool:
+                    pool.shutdown()
             self.timings["train_worker_s"] = self._worker_seconds()
         self._train_progress(bar, total)
 
@@ -248,20 +267,35 @@ class Study:
 
     # ---- 5. diagnostics: what drives the differences from the paper -------------------------
 
-    def diagnostics(self):
+    def diagnostic_pairs(self):
         """Baseline and expert over the grid with one thing changed: no lane changes; no human noise;
         SUMO's native limit semantics (`desired`) instead of the paper's hard cap; the approach rule
-        on; the 600 s window of the DAgger rollouts instead of the evaluations' 1200 s."""
-        cases = []
+        on; the 600 s window of the DAgger rollouts instead of the evaluations' 1200 s. One pair
+        [(name, grid configs)] per change: the two methods share their warm-ups."""
         short = min(600.0, self.base.sim.horizon / 2)
-        for name, change in (("no_lane_changes", lambda c: replace(c, lane_change=replace(c.lane_change, enabled=False))),
-                             ("no_noise", lambda c: replace(c, idm=replace(c.idm, noise=0.0))),
-                             ("desired", lambda c: replace(c, road=replace(c.road, limit_model="desired"))),
-                             ("approach", lambda c: replace(c, road=replace(c.road, approach=True))),
-                             ("window_600", lambda c: replace(c, sim=replace(c.sim, horizon=short)))):
-            for method in ("baseline", "expert"):
-                cases.append((f"{method}_{name}", scenarios.grid(change(self.method_configs(self.base, method)[0][1]))))
+        changes = (("no_lane_changes", lambda c: replace(c, lane_change=replace(c.lane_change, enabled=False))),
+                   ("no_noise", lambda c: replace(c, idm=replace(c.idm, noise=0.0))),
+                   ("desired", lambda c: replace(c, road=replace(c.road, limit_model="desired"))),
+                   ("approach", lambda c: replace(c, road=replace(c.road, approach=True))),
+                   ("window_600", lambda c: replace(c, sim=replace(c.sim, horizon=short))))
+        return [[(f"{method}_{name}", scenarios.grid(change(self.method_configs(self.base, method)[0][1])))
+                 for method in ("baseline", "expert")] for name, change in changes]
+
+    def diagnostics(self):
+        """The diagnostic cases' grid averages: from the training processes when they ran them
+        (their wall time then counts in `diagnostics_worker_s`, not in a part), else run here."""
+        if self._early:
+            got = [f.result() for f in self._early]
+            self.timings["diagnostics_worker_s"] = sum(wall for _, wall in got)
+            return {name: avg for pairs, _ in got for name, avg in pairs}
+        cases = [case for pair in self.diagnostic_pairs() for case in pair]
         return {name: grid_average(res.metrics) for (name, _), res in zip(cases, self.simulate([g for _, g in cases]))}
+
+    def close(self):
+        """Stop the training processes kept for the diagnostics (any not started are cancelled)."""
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool, self._early = None, []
 
     # ---- 6. summary, figures, report --------------------------------------------------------
 
@@ -288,6 +322,12 @@ class Study:
         return s
 
     def run(self):
+        try:
+            return self._run()
+        finally:
+            self.close()
+
+    def _run(self):
         bar = None
         epochs = train_config(self.plan, "imitated_history", 0).dagger.epochs
         total = len(VARIANTS) * self.plan.seeds * epochs + 5

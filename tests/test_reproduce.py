@@ -3,8 +3,9 @@ import json
 
 import pytest
 
-from imitation.plan import METHODS
+from imitation.plan import METHODS, Plan
 from imitation.reproduce import reproduce
+from imitation.study import Study
 
 pytestmark = pytest.mark.slow  # make test-fast skips this file
 
@@ -29,6 +30,10 @@ def test_quick_reproduction_end_to_end_and_resume(tmp_path):
     assert t["total"] == pytest.approx(sum(t[k] for k in ("warmups", "train", "grid", "ablation", "robustness",
                                                           "diagnostics", "figures")))
     assert t["train_worker_s"]["rollouts"] > 0 and t["train_worker_s"]["minibatch_steps"] > 0
+    # the diagnostics ran on the training processes as they finished, with the numbers they give here
+    assert t["diagnostics_worker_s"] > 0
+    here = Study(tmp_path / "diagnostics_here", Plan.quick(), progress=False).diagnostics()
+    assert json.loads((out / "diagnostics" / "diagnostics.json").read_text()) == json.loads(json.dumps(here))
     # a second run finds every part done and only redraws the report: no part's file is rewritten,
     # and timings.json, which a part adds its wall time to only when it runs, is unchanged
     parts = [out / n / f"{n}.json" for n in ("grid", "ablation", "robustness", "diagnostics")]
