@@ -30,6 +30,13 @@ def _train_worker(groups):
     return [g for g, _ in groups]
 
 
+def _start_worker():
+    """A training process's start-up, run while the main process compiles the step: torch and
+    the trainer imported, the training kernel compiled or read from its cache."""
+    from imitation.train_kernel import compile_now
+    compile_now()
+
+
 def _diagnostic_task(cases):
     """Diagnostic cases [(name, configs)] on this process, one thread each: (name, grid average)
     per case, and the wall seconds they took. The training pool runs these while training ends."""
@@ -77,7 +84,7 @@ class Study:
         path = self.out / "timings.json"
         # wall seconds each part took when it actually ran, accumulated over resumed invocations
         self.timings = json.loads(path.read_text()) if path.exists() else {}
-        self._pool = None      # the local training processes, kept until the diagnostics they run are in
+        self._pool = None      # the local training processes, from before the warm-ups to the diagnostics
         self._early = []       # futures of the diagnostic cases queued behind the training groups
 
     # ---- bookkeeping -------------------------------------------------------------------------
@@ -122,6 +129,16 @@ class Study:
         warm_states(scenarios.grid(train_config(self.plan, "imitated_history", 0).scenario),
                     threads=self.plan.threads, progress=self.progress)
 
+    def training_pool(self):
+        """The local training processes (`plan.workers` of them), started on first use, each
+        starting up (`_start_worker`) at once: that runs while this process compiles the step."""
+        if self._pool is None:
+            import multiprocessing as mp
+            self._pool = ProcessPoolExecutor(max_workers=self.plan.workers, mp_context=mp.get_context("spawn"))
+            for _ in range(self.plan.workers):
+                self._pool.submit(_start_worker)
+        return self._pool
+
     def train_all(self, bar):
         """Every DAgger run, as groups of one observation width (imitation.dagger.Trainer) on
         `plan.workers` processes of one core each; a group's runs share its simulator batches.
@@ -132,13 +149,11 @@ class Study:
         total = len(VARIANTS) * self.plan.seeds * train_config(self.plan, "imitated_history", 0).dagger.epochs
         if jobs:
             if self.engine.local:
-                import multiprocessing as mp
-                pool = ProcessPoolExecutor(max_workers=self.plan.workers, mp_context=mp.get_context("spawn"))
+                pool = self.training_pool()
                 futs = [pool.submit(_train_worker, groups) for groups in jobs]
                 # the shares cannot be equal (whole runs), so a process finishes first: it takes the
                 # diagnostics, which need no policy, while the others still train
                 if len(jobs) > 1 and not (self.out / "diagnostics" / "diagnostics.json").exists():
-                    self._pool = pool
                     self._early = [pool.submit(_diagnostic_task, pair) for pair in self.diagnostic_pairs()]
             else:  # the engine's map waits for all its tasks, so it waits in a thread while this one reports
                 pool = ThreadPoolExecutor(1)
@@ -292,7 +307,7 @@ class Study:
         return {name: grid_average(res.metrics) for (name, _), res in zip(cases, self.simulate([g for _, g in cases]))}
 
     def close(self):
-        """Stop the training processes kept for the diagnostics (any not started are cancelled)."""
+        """Stop the training processes (diagnostics not started are cancelled)."""
         if self._pool is not None:
             self._pool.shutdown(cancel_futures=True)
             self._pool, self._early = None, []
@@ -337,6 +352,8 @@ class Study:
         trained = all(_is_trained(self.run_dir(v, sd), train_config(self.plan, v, sd))
                       for v in VARIANTS for sd in range(self.plan.seeds))
         if not trained:  # the workers read the warm-ups from the cache; a finished study needs none
+            if self.engine.local and self._jobs():
+                self.training_pool()  # its processes start up while this one compiles
             self._timed("warmups", self.warm_up, False)
         self._timed("train", lambda: self.train_all(bar), trained)
         steps = (("grid", self.grid), ("ablation", self.ablation), ("robustness", self.robustness),

@@ -230,3 +230,11 @@ def adam_epoch(theta, m, v, t0, obs, act, idx, sizes, lr, p, key):
             v[q] = vq
             theta[q] -= step_size * mq / (np.sqrt(vq) / bc2 + eps)
     return total / max(steps, 1)
+
+
+def compile_now():
+    """Compile adam_epoch for the argument types imitation.dagger passes (or read it from the cache)."""
+    sizes = np.array([3, 2, 1], np.int64)
+    theta = np.zeros(3 * 2 + 2 + 2 + 1, np.float32)
+    adam_epoch(theta, theta.copy(), theta.copy(), 0, np.zeros(3, np.float32), np.zeros(1, np.float32),
+               np.zeros((1, 1), np.int64), sizes, 1e-3, 0.5, mask_key(0))
