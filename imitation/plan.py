@@ -26,7 +26,8 @@ class Plan:
     seeds: int = 5
     workers: int = 2                 # processes training DAgger groups side by side
     train_threads: int = 1           # numba threads of each worker's rollouts (torch always runs on 1)
-    threads: int = 2                 # numba threads for the evaluations
+    threads: int = 2                 # numba threads of the warm-ups in the main process (the evaluations run
+                                     # on the `workers` processes, one thread each, or on the engine given)
     train_overrides: tuple = ()      # (key, value) pairs applied to every TrainConfig
     eval_overrides: tuple = (("sim.horizon", EVAL_HORIZON),)  # applied to every evaluation scenario
 

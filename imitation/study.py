@@ -15,7 +15,7 @@ from imitation.evaluate import policy_config
 from imitation.plan import (HUMAN_A, KEYS, LC_FREQUENCY, METHODS, PARTS, PENETRATIONS, ROBUST_METHODS, VARIANTS,
                             train_config, train_overrides)
 from microsim import scenarios, tasks
-from microsim.engine import LocalEngine
+from microsim.engine import LocalEngine, PoolEngine
 from microsim.io import write_json, write_text
 from microsim.metrics import grid_average
 
@@ -33,13 +33,15 @@ def _train_worker(groups):
 def _start_worker():
     """A training process's start-up, run while the main process compiles the step: torch and
     the trainer imported, the training kernel compiled or read from its cache."""
+    import imitation.dagger  # noqa: F401 (torch)
     from imitation.train_kernel import compile_now
     compile_now()
 
 
 def _diagnostic_task(cases):
-    """Diagnostic cases [(name, configs)] on this process, one thread each: (name, grid average)
-    per case, and the wall seconds they took. The training pool runs these while training ends."""
+    """Diagnostic cases [(name, configs)] one after the other on this process and one numba thread:
+    [(name, grid average)] and the wall seconds they took. The training pool runs these while
+    training ends."""
     from microsim.simulate import simulate
     t0 = time.perf_counter()
     out = [(name, grid_average(simulate(cfgs, threads=1).metrics)) for name, cfgs in cases]
@@ -84,8 +86,8 @@ class Study:
         path = self.out / "timings.json"
         # wall seconds each part took when it actually ran, accumulated over resumed invocations
         self.timings = json.loads(path.read_text()) if path.exists() else {}
-        self._pool = None      # the local training processes, from before the warm-ups to the diagnostics
-        self._early = []       # futures of the diagnostic cases queued behind the training groups
+        self._pool = None      # the local processes that train and evaluate (training_pool), until run() ends
+        self._diagnostic_futures = []       # futures of the diagnostic cases queued behind the training groups
 
     # ---- bookkeeping -------------------------------------------------------------------------
 
@@ -129,14 +131,16 @@ class Study:
         warm_states(scenarios.grid(train_config(self.plan, "imitated_history", 0).scenario),
                     threads=self.plan.threads, progress=self.progress)
 
-    def training_pool(self):
-        """The local training processes (`plan.workers` of them), started on first use, each
-        starting up (`_start_worker`) at once: that runs while this process compiles the step."""
+    def training_pool(self, start_training=False):
+        """The local processes (`plan.workers` of them) that train and then run the evaluations,
+        made on first use; `start_training` has each start up for training at once
+        (`_start_worker`), which runs while this process compiles the step."""
         if self._pool is None:
             import multiprocessing as mp
             self._pool = ProcessPoolExecutor(max_workers=self.plan.workers, mp_context=mp.get_context("spawn"))
-            for _ in range(self.plan.workers):
-                self._pool.submit(_start_worker)
+            if start_training:
+                for _ in range(self.plan.workers):
+                    self._pool.submit(_start_worker)
         return self._pool
 
     def train_all(self, bar):
@@ -151,10 +155,10 @@ class Study:
             if self.engine.local:
                 pool = self.training_pool()
                 futs = [pool.submit(_train_worker, groups) for groups in jobs]
-                # the shares cannot be equal (whole runs), so a process finishes first: it takes the
-                # diagnostics, which need no policy, while the others still train
+                # the shares are whole runs of unequal cost, so one process finishes first: it takes
+                # the diagnostics, which need no policy, while the others still train
                 if len(jobs) > 1 and not (self.out / "diagnostics" / "diagnostics.json").exists():
-                    self._early = [pool.submit(_diagnostic_task, pair) for pair in self.diagnostic_pairs()]
+                    self._diagnostic_futures = [pool.submit(_diagnostic_task, pair) for pair in self.diagnostic_pairs()]
             else:  # the engine's map waits for all its tasks, so it waits in a thread while this one reports
                 pool = ThreadPoolExecutor(1)
                 futs = [pool.submit(self.engine.map, _train_worker, [(groups,) for groups in jobs])]
@@ -210,8 +214,11 @@ class Study:
         return [(f"{method}_s{s}", policy_config(cfg, p)) for s, p in enumerate(self.policies(method))]
 
     def simulate(self, batches, record=False):
-        """Each batch (a list of configs) as tasks of the study's engine; [BatchResult] in order."""
-        return tasks.run(self.engine, batches, record=record, spread=True)
+        """Each batch (a list of configs) as tasks of the study's engine, or locally of the training
+        processes (microsim.engine.PoolEngine, behind any diagnostics still queued there);
+        [BatchResult] in order."""
+        engine = PoolEngine(self.training_pool(), self.plan.workers) if self.engine.local else self.engine
+        return tasks.run(engine, batches, record=record, spread=True)
 
     def grid(self):
         """Every method over the 27 cells; the cells of all seeds of a method run as one batch."""
@@ -299,10 +306,11 @@ class Study:
     def diagnostics(self):
         """The diagnostic cases' grid averages: from the training processes when they ran them
         (their wall time then counts in `diagnostics_worker_s`, not in a part), else run here."""
-        if self._early:
-            got = [f.result() for f in self._early]
+        if self._diagnostic_futures:
+            got = [f.result() for f in self._diagnostic_futures]
             self.timings["diagnostics_worker_s"] = sum(wall for _, wall in got)
-            return {name: avg for pairs, _ in got for name, avg in pairs}
+            return {name: avg for averages, _ in got for name, avg in averages}
+        self.timings.pop("diagnostics_worker_s", None)  # from an earlier run whose diagnostics were deleted
         cases = [case for pair in self.diagnostic_pairs() for case in pair]
         return {name: grid_average(res.metrics) for (name, _), res in zip(cases, self.simulate([g for _, g in cases]))}
 
@@ -310,7 +318,7 @@ class Study:
         """Stop the training processes (diagnostics not started are cancelled)."""
         if self._pool is not None:
             self._pool.shutdown(cancel_futures=True)
-            self._pool, self._early = None, []
+            self._pool, self._diagnostic_futures = None, []
 
     # ---- 6. summary, figures, report --------------------------------------------------------
 
@@ -353,7 +361,7 @@ class Study:
                       for v in VARIANTS for sd in range(self.plan.seeds))
         if not trained:  # the workers read the warm-ups from the cache; a finished study needs none
             if self.engine.local and self._jobs():
-                self.training_pool()  # its processes start up while this one compiles
+                self.training_pool(start_training=True)  # its processes start up while this one compiles
             self._timed("warmups", self.warm_up, False)
         self._timed("train", lambda: self.train_all(bar), trained)
         steps = (("grid", self.grid), ("ablation", self.ablation), ("robustness", self.robustness),

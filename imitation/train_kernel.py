@@ -93,44 +93,45 @@ def _offsets(sizes, B):
 @kernel
 def mac(out, o, n, x, x0, x_stride, w, w0, w_stride, terms):
     """out[o + e] += x[x0 + t x_stride + e] * w[w0 + t w_stride] for e < n, the terms t = 0, 1, ...
-    added one after the other, as a plain loop over t would. The terms are taken eight (then
+    added one after the other, as a plain loop over t would (x is the operand along the rows
+    vectorised over, w the coefficient of each term, c0 .. c7 below). The terms are taken eight (then
     four, then one) at a time inside the loop over e, which LLVM vectorises: each out[o + e] is
     loaded and stored once per eight terms, not once per term."""
     t, terms = _U(0), _U(terms)
     while t + _U(8) <= terms:
-        w_0, w_1 = w[w0 + t * w_stride], w[w0 + (t + _U(1)) * w_stride]
-        w_2, w_3 = w[w0 + (t + _U(2)) * w_stride], w[w0 + (t + _U(3)) * w_stride]
-        w_4, w_5 = w[w0 + (t + _U(4)) * w_stride], w[w0 + (t + _U(5)) * w_stride]
-        w_6, w_7 = w[w0 + (t + _U(6)) * w_stride], w[w0 + (t + _U(7)) * w_stride]
+        c0, c1 = w[w0 + t * w_stride], w[w0 + (t + _U(1)) * w_stride]
+        c2, c3 = w[w0 + (t + _U(2)) * w_stride], w[w0 + (t + _U(3)) * w_stride]
+        c4, c5 = w[w0 + (t + _U(4)) * w_stride], w[w0 + (t + _U(5)) * w_stride]
+        c6, c7 = w[w0 + (t + _U(6)) * w_stride], w[w0 + (t + _U(7)) * w_stride]
         r = x0 + t * x_stride
         for e in range(n):
             d = out[o + e]
-            d += x[r + e] * w_0
-            d += x[r + x_stride + e] * w_1
-            d += x[r + _U(2) * x_stride + e] * w_2
-            d += x[r + _U(3) * x_stride + e] * w_3
-            d += x[r + _U(4) * x_stride + e] * w_4
-            d += x[r + _U(5) * x_stride + e] * w_5
-            d += x[r + _U(6) * x_stride + e] * w_6
-            d += x[r + _U(7) * x_stride + e] * w_7
+            d += x[r + e] * c0
+            d += x[r + x_stride + e] * c1
+            d += x[r + _U(2) * x_stride + e] * c2
+            d += x[r + _U(3) * x_stride + e] * c3
+            d += x[r + _U(4) * x_stride + e] * c4
+            d += x[r + _U(5) * x_stride + e] * c5
+            d += x[r + _U(6) * x_stride + e] * c6
+            d += x[r + _U(7) * x_stride + e] * c7
             out[o + e] = d
         t += _U(8)
     while t + _U(4) <= terms:
-        w_0, w_1 = w[w0 + t * w_stride], w[w0 + (t + _U(1)) * w_stride]
-        w_2, w_3 = w[w0 + (t + _U(2)) * w_stride], w[w0 + (t + _U(3)) * w_stride]
+        c0, c1 = w[w0 + t * w_stride], w[w0 + (t + _U(1)) * w_stride]
+        c2, c3 = w[w0 + (t + _U(2)) * w_stride], w[w0 + (t + _U(3)) * w_stride]
         r = x0 + t * x_stride
         for e in range(n):
             d = out[o + e]
-            d += x[r + e] * w_0
-            d += x[r + x_stride + e] * w_1
-            d += x[r + _U(2) * x_stride + e] * w_2
-            d += x[r + _U(3) * x_stride + e] * w_3
+            d += x[r + e] * c0
+            d += x[r + x_stride + e] * c1
+            d += x[r + _U(2) * x_stride + e] * c2
+            d += x[r + _U(3) * x_stride + e] * c3
             out[o + e] = d
         t += _U(4)
     while t < terms:
-        w_0, r = w[w0 + t * w_stride], x0 + t * x_stride
+        c0, r = w[w0 + t * w_stride], x0 + t * x_stride
         for e in range(n):
-            out[o + e] += x[r + e] * w_0
+            out[o + e] += x[r + e] * c0
         t += _U(1)
 
 
@@ -204,7 +205,7 @@ def adam_epoch(theta, m, v, t0, obs, act, idx, sizes, lr, p, key):
             for i in range(B):
                 for j in range(n_out):
                     grad[bo + j] += dz[i * n_out + j]
-            for k in range(n_in):
+            for k in range(n_in):  # W's row k: the rows' dz (along j) times their inputs x_ik, i in order
                 mac(grad, wo + k * n_out, n_out, dz, _U(0), n_out, A, ai + k * B, _U(1), B)
             if l > 0:
                 for k in range(n_in):

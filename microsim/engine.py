@@ -62,6 +62,42 @@ class LocalEngine:
         self.close()
 
 
+class PoolEngine:
+    """Tasks on a `concurrent.futures` process pool of `workers` processes, one numba thread each.
+    The pool belongs to its owner (`close` leaves it running): the local study runs its
+    evaluations on its training processes, so tasks queue behind the training and no core is
+    shared by two of them (imitation/study.py)."""
+    local = False
+    threads = 1
+
+    def __init__(self, pool, workers):
+        self.pool, self.workers = pool, workers
+
+    def put(self, obj):
+        return obj
+
+    def map(self, fn, tasks, done=None):
+        from concurrent.futures import as_completed
+        futures = [self.pool.submit(fn, *task) for task in tasks]
+        index = {f: i for i, f in enumerate(futures)}
+        for f in as_completed(futures):
+            if done is not None:
+                done(index[f], f.result())
+        return [f.result() for f in futures]
+
+    def close(self):
+        pass
+
+    def describe(self):
+        return f"process pool ({self.workers} processes of 1 numba thread)"
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 class RayEngine:
     """Tasks as Ray tasks of `cpus_per_task` CPUs each (numba runs that many threads in them).
 

@@ -78,6 +78,33 @@ def test_mac_adds_the_terms_in_order(n, terms, x_pad, w_stride, seed):
     assert out.tobytes() == want.tobytes()
 
 
+# sha256 (first 16 hex digits) of theta, m, v and the loss after the steps, as the row-major kernel
+# before the feature-major one (a0c8e0a) made them: its sums' order is the one kept since
+TRAIN_GOLDEN = [(([18, 32, 32, 32, 1], 128, 0.5, 40, 1), "3642fa9ef310b802"),
+                (([3, 16, 8, 1], 7, 0.2, 60, 2), "100ed929474aabaf"),
+                (([6, 5, 1], 33, 0.0, 30, 3), "3c63f2b1884dc7f9")]
+
+
+@pytest.mark.parametrize("case,want", TRAIN_GOLDEN)
+def test_train_kernel_bit_for_bit_as_before(case, want):
+    """The training kernel's results, bit for bit, against those of the kernel it replaced."""
+    import hashlib
+    from imitation.train_kernel import adam_epoch, mask_key
+    sizes, B, p, steps, seed = case
+    sizes = np.array(sizes, np.int64)
+    n_par = int(sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:])))
+    rng = np.random.default_rng(seed)
+    n, D = 500, int(sizes[0])
+    obs = rng.standard_normal(n * D).astype(np.float32)
+    act = rng.standard_normal(n).astype(np.float32)
+    theta = (rng.standard_normal(n_par) * 0.3).astype(np.float32)
+    idx = rng.integers(0, n, (steps, B))
+    m, v = np.zeros_like(theta), np.zeros_like(theta)
+    loss = adam_epoch(theta, m, v, 7, obs, act, idx, sizes, 1e-3, p, mask_key(seed))
+    got = hashlib.sha256(theta.tobytes() + m.tobytes() + v.tobytes() + np.float64(loss).tobytes()).hexdigest()[:16]
+    assert got == want
+
+
 @pytest.mark.parametrize("hidden,dropout", [((32, 32, 32), 0.5), ((16, 8), 0.0), ((24,), 0.2)])
 def test_train_kernel_matches_torch_autograd_and_adam(hidden, dropout):
     """imitation.train_kernel against the reference it replaced: torch's autograd through the same

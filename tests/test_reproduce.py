@@ -6,6 +6,7 @@ import pytest
 from imitation.plan import METHODS, Plan
 from imitation.reproduce import reproduce
 from imitation.study import Study
+from microsim.io import write_json
 
 pytestmark = pytest.mark.slow  # make test-fast skips this file
 
@@ -33,7 +34,8 @@ def test_quick_reproduction_end_to_end_and_resume(tmp_path):
     # the diagnostics ran on the training processes as they finished, with the numbers they give here
     assert t["diagnostics_worker_s"] > 0
     here = Study(tmp_path / "diagnostics_here", Plan.quick(), progress=False).diagnostics()
-    assert json.loads((out / "diagnostics" / "diagnostics.json").read_text()) == json.loads(json.dumps(here))
+    write_json(tmp_path / "here.json", here)  # as the study writes them (a NaN becomes null)
+    assert (out / "diagnostics" / "diagnostics.json").read_text() == (tmp_path / "here.json").read_text()
     # a second run finds every part done and only redraws the report: no part's file is rewritten,
     # and timings.json, which a part adds its wall time to only when it runs, is unchanged
     parts = [out / n / f"{n}.json" for n in ("grid", "ablation", "robustness", "diagnostics")]

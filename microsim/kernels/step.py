@@ -300,7 +300,7 @@ def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec, pol, data):
         # and two threads drawing from neighbouring scenarios would fight over them
         rs = wk.rng_pad[b, RNG_PAD:RNG_PAD + 4]
         _copy_words(st.rng[b], rs)
-        # b is int64 where numba types this body and uint64 in the parallel loop it lowers: without
-        # the cast, the whole step compiled twice (the cold compile 42 -> 31 s); unsigned as it runs
+        # b is int64 where numba types this body but uint64 in the parallel loop it then lowers, and
+        # run_scenario compiled once for each (the cold compile 42 s; 32 s with the one cast here)
         run_scenario(P, np.uint64(b), st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, rs)
         _copy_words(rs, st.rng[b])
