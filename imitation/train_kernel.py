@@ -94,9 +94,9 @@ def _offsets(sizes, B):
 def mac(out, o, n, x, x0, x_stride, w, w0, w_stride, terms):
     """out[o + e] += x[x0 + t x_stride + e] * w[w0 + t w_stride] for e < n, the terms t = 0, 1, ...
     added one after the other, as a plain loop over t would (x is the operand along the rows
-    vectorised over, w the coefficient of each term, c0 .. c7 below). The terms are taken eight (then
-    four, then one) at a time inside the loop over e, which LLVM vectorises: each out[o + e] is
-    loaded and stored once per eight terms, not once per term."""
+    vectorised over, w the coefficient of each term, c0 .. c7 below). The terms are taken eight at
+    a time (the rest one by one) inside the loop over e, which LLVM vectorises: each out[o + e]
+    is loaded and stored once per eight terms, not once per term."""
     t, terms = _U(0), _U(terms)
     while t + _U(8) <= terms:
         c0, c1 = w[w0 + t * w_stride], w[w0 + (t + _U(1)) * w_stride]
@@ -116,18 +116,6 @@ def mac(out, o, n, x, x0, x_stride, w, w0, w_stride, terms):
             d += x[r + _U(7) * x_stride + e] * c7
             out[o + e] = d
         t += _U(8)
-    while t + _U(4) <= terms:
-        c0, c1 = w[w0 + t * w_stride], w[w0 + (t + _U(1)) * w_stride]
-        c2, c3 = w[w0 + (t + _U(2)) * w_stride], w[w0 + (t + _U(3)) * w_stride]
-        r = x0 + t * x_stride
-        for e in range(n):
-            d = out[o + e]
-            d += x[r + e] * c0
-            d += x[r + x_stride + e] * c1
-            d += x[r + _U(2) * x_stride + e] * c2
-            d += x[r + _U(3) * x_stride + e] * c3
-            out[o + e] = d
-        t += _U(4)
     while t < terms:
         c0, r = w[w0 + t * w_stride], x0 + t * x_stride
         for e in range(n):
