@@ -254,6 +254,8 @@ def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
             rec_lane[b, f, i] = -1
 
 
+# not inline="always": inlined into run_batch's prange body it compiled 4 s faster but ran wrong
+# (numba 0.68's parfor lowering; the i210 grid counted no vehicle-updates), benchmarks/RESULTS.md
 @kernel
 def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, rs):
     """Advance scenario b by n_steps. The step loop is in here, not around a call per step: the
