@@ -33,7 +33,11 @@ def test_quick_reproduction_end_to_end_and_resume(tmp_path):
     assert t["train_worker_s"]["rollouts"] > 0 and t["train_worker_s"]["minibatch_steps"] > 0
     # the diagnostics ran on the training processes as they finished, with the numbers they give here
     assert t["diagnostics_worker_s"] > 0
-    here = Study(tmp_path / "diagnostics_here", Plan.quick(), progress=False).diagnostics()
+    study = Study(tmp_path / "diagnostics_here", Plan.quick(), progress=False)
+    try:
+        here = study.diagnostics()  # on processes of its own (the local study's PoolEngine)
+    finally:
+        study.close()
     write_json(tmp_path / "here.json", here)  # as the study writes them (a NaN becomes null)
     assert (out / "diagnostics" / "diagnostics.json").read_text() == (tmp_path / "here.json").read_text()
     # a second run finds every part done and only redraws the report: no part's file is rewritten,
