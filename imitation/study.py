@@ -169,7 +169,7 @@ class Study:
                 for f in futs:
                     f.result()  # re-raise a worker's error
             finally:
-                if pool is not self._pool:
+                if not self.engine.local:  # the local pool stays for the evaluations (close())
                     pool.shutdown()
             self.timings["train_worker_s"] = self._worker_seconds()
         self._train_progress(bar, total)

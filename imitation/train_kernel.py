@@ -3,7 +3,7 @@ error's backward and Adam, step after step (docs/model.md section 6).
 
 torch's autograd and fused Adam on a stacked model did the same work at 0.28 ms per Adam step and
 member in a group of five (1.08 ms alone), for about a million multiply-adds per member-step.
-Here one call runs every step of an epoch with no Python in between: 0.12 ms, and 0.087 ms
+Here one call runs every step of an epoch with no Python in between: 0.12 ms, and 0.09 ms
 with the activations kept feature-major so that the loops run along the minibatch's rows with
 eight terms at a time (`mac`), which left every result bit for bit as it was
 (benchmarks/RESULTS.md).
