@@ -56,7 +56,7 @@ def pass_table(state, cfg, reps, repeats):
     order_l, R, F = _rows(state, run)
     xs, vs, fr, cp, rw, ac, at, eps = (R[LP.X], R[LP.V], R[LP.FREE], R[LP.CAP], R[LP.RAW], R[LP.A_CMD], R[LP.A_TOT],
                                        R[LP.EPS])
-    xn, vn, am, ar, f1, f2 = R[LP.X_NEW], R[LP.V_NEW], R[LP.A_MET], R[LP.A_REAL], R[LP.FUEL1], R[LP.FUEL2]
+    xn, vn, am, f1, f2 = R[LP.X_NEW], R[LP.V_NEW], R[LP.A_MET], R[LP.FUEL1], R[LP.FUEL2]
     avs, ok, code = F[LP.AV], F[LP.OK], F[LP.CODE]
     x0, v0 = xs[0] + 30.0, vs[0]
     sig = p.noise * np.sqrt(p.dt)
@@ -77,7 +77,7 @@ def pass_table(state, cfg, reps, repeats):
     LP.bound_holds(p, xn, vn, run, True, x0, v0, ok)
     LP.settle(p, xs, vs, at, ac, ok, run, True, x0, v0, xn, vn, am, code)
     passes = {
-        "gather x, v, AV flag": lambda k: _rep_gather(k, order_l, run, x, v, state.is_av[0], xs, vs, avs),
+        "load x, v, AV flag (gather or copy)": lambda k: _rep_gather(k, order_l, run, x, v, state.is_av[0], xs, vs, avs),
         "IDM (free term, interaction)": lambda k: _rep_idm(k, p, xs, vs, run, x0, v0, fr, rw),
         "approach caps": lambda k: _rep_caps(k, p, xs, vs, run, cp),
         "bounds": lambda k: _rep_bounded(k, p, rw, cp, run, ac),
@@ -88,10 +88,9 @@ def pass_table(state, cfg, reps, repeats):
         "safety-bound test": lambda k: _rep_holds(k, p, xn, vn, run, x0, v0, ok),
         "settle": lambda k: _rep_settle(k, p, xs, vs, at, ac, ok, run, x0, v0, xn, vn, am, code),
         "fuel rates": lambda k: _rep_fuel(k, c1_h, c1_av, c2_h, c2_av, vs, am, avs, run, f1, f2),
-        "realised |accel|": lambda k: _rep_real(k, p, vs, vn, run, ar),
-        "metric sums": lambda k: _rep_sums(k, p, run, xs, vs, xn, ar, am, rw, avs, f1, f2, sums),
+        "metric sums, realised |accel|": lambda k: _rep_sums(k, p, run, xs, vs, xn, vn, am, rw, avs, f1, f2, sums),
         "paper's segments": lambda k: _rep_segs(k, p, acc, run, order_l, xs, xn, f1, f2, seg),
-        "scatter x, v, a": lambda k: _rep_scatter(k, order_l, run, xn, vn, am, x, v, a),
+        "store x, v, a (scatter or copy)": lambda k: _rep_scatter(k, order_l, run, xn, vn, am, x, v, a),
     }
     rows = []
     for name, fn in passes.items():
@@ -103,7 +102,7 @@ def pass_table(state, cfg, reps, repeats):
 @nb.njit(cache=True)
 def _rep_gather(k, o, n, x, v, av, xs, vs, avs):
     for _ in range(k):
-        LP.gather(o, n, x, v, av, xs, vs, avs)
+        LP.load(o, n, x, v, av, xs, vs, avs)
 
 
 @nb.njit(cache=True)
@@ -173,15 +172,9 @@ def _rep_fuel(k, c1_h, c1_av, c2_h, c2_av, vs, am, avs, n, f1, f2):
 
 
 @nb.njit(cache=True)
-def _rep_real(k, p, vs, vn, n, ar):
+def _rep_sums(k, p, n, xs, vs, xn, vn, am, rw, avs, f1, f2, sums):
     for _ in range(k):
-        LP.realised(p, vs, vn, n, ar)
-
-
-@nb.njit(cache=True)
-def _rep_sums(k, p, n, xs, vs, xn, ar, am, rw, avs, f1, f2, sums):
-    for _ in range(k):
-        LP.evaluation_sums(p, n, xs, vs, xn, ar, am, rw, avs, f1, f2, sums)
+        LP.evaluation_sums(p, n, xs, vs, xn, vn, am, rw, avs, f1, f2, sums)
 
 
 @nb.njit(cache=True)
@@ -193,7 +186,7 @@ def _rep_segs(k, p, acc, n, o, xs, xn, f1, f2, seg):
 @nb.njit(cache=True)
 def _rep_scatter(k, o, n, xn, vn, am, x, v, a):
     for _ in range(k):
-        LP.scatter(o, n, xn, vn, am, x, v, a)
+        LP.store(LP.is_run(o, n), o, n, xn, vn, am, x, v, a)
 
 
 def main(argv=None):

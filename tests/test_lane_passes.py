@@ -3,7 +3,9 @@
 - `moves` + `bound_holds` + `settle` against `safe_step` called vehicle after vehicle, each behind
   its leader's final state, on dense random lanes where the bound binds often and in chains.
 - The run length: the same scenarios stepped with lanes cut into runs of 2 (or 3) vehicles and
-  of 512 end with every State array bit for bit equal.
+  of 512 end with every State array bit for bit equal (the metric sums, added in vector lanes
+  within a run, equal to rounding).
+- `load` and `store` (copies where a run's slots are consecutive) against `gather` and `scatter`.
 """
 import numpy as np
 import pytest
@@ -100,4 +102,31 @@ def test_short_runs_change_nothing(case, chunk):
     a, b = _run(cfgs, steps, chunk), _run(cfgs, steps, LP.LANE_RUN)
     assert b.count.max() > chunk  # lanes do span several runs
     for name in a._fields:
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        if name == "acc":  # the metric sums: added in vector lanes within a run (evaluation_sums), so by rounding
+            np.testing.assert_allclose(a.acc, b.acc, rtol=1e-12, atol=0.0, err_msg=name)
+        else:
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+@settings(max_examples=100, deadline=None)
+@given(n=hst.integers(1, 40), start=hst.integers(0, 20), shuffle=hst.booleans(), seed=hst.integers(0, 2**31))
+def test_load_and_store_are_gather_and_scatter(n, start, shuffle, seed):
+    """Consecutive slots (a ring's lanes) take the copies, any other order the gathers: both the same."""
+    r = np.random.default_rng(seed)
+    order_l = np.arange(start, start + n, dtype=np.int32)
+    if shuffle and n > 1:
+        order_l = r.permutation(order_l).astype(np.int32)
+    consecutive = bool(np.all(np.diff(order_l) == 1))
+    N = start + n + 3
+    x, v, av = r.normal(size=N), r.normal(size=N), r.integers(0, 2, N).astype(np.bool_)
+    rows = np.zeros((2, 3, n))
+    flags = np.zeros((2, n), np.bool_)
+    assert LP.load(order_l, n, x, v, av, rows[0, 0], rows[0, 1], flags[0]) == consecutive
+    LP.gather(order_l, n, x, v, av, rows[1, 0], rows[1, 1], flags[1])
+    np.testing.assert_array_equal(rows[0], rows[1])
+    np.testing.assert_array_equal(flags[0], flags[1])
+    out = [np.zeros((3, N)), np.zeros((3, N))]
+    new = r.normal(size=(3, n))
+    LP.store(consecutive, order_l, n, new[0], new[1], new[2], out[0][0], out[0][1], out[0][2])
+    LP.scatter(order_l, n, new[0], new[1], new[2], out[1][0], out[1][1], out[1][2])
+    np.testing.assert_array_equal(out[0], out[1])

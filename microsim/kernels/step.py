@@ -109,7 +109,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     ln, fl = wk.lane[b], wk.lane_flags[b]
     run = ln.shape[1]  # vehicles per run of a lane (lane_passes.LANE_RUN unless a test asks for fewer)
     xs, vs, fr, cp, rw, ac, at, eps = ln[LP.X], ln[LP.V], ln[LP.FREE], ln[LP.CAP], ln[LP.RAW], ln[LP.A_CMD], ln[LP.A_TOT], ln[LP.EPS]
-    xn, vn, am, ar, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.A_REAL], ln[LP.FUEL1], ln[LP.FUEL2]
+    xn, vn, am, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.FUEL1], ln[LP.FUEL2]
     avs, ok, code = fl[LP.AV], fl[LP.OK], fl[LP.CODE]
     ring = int(p.road_kind) == RoadKind.RING
     sig = p.noise * np.sqrt(p.dt)
@@ -138,7 +138,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
         for c0 in range(0, n_l, run):  # in runs short enough for their rows to stay in the core's caches
             n = min(run, n_l - c0)
             order_l = order[l, c0:]
-            LP.gather(order_l, n, x, v, is_av, xs, vs, avs)
+            run_slots = LP.load(order_l, n, x, v, is_av, xs, vs, avs)
             if do_accel:
                 LP.human_accels(p, xs, vs, n, has_pre, x_pre, v_pre, fr, rw)
                 LP.approach_caps(p, xs, vs, n, cp)
@@ -176,14 +176,13 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                         xs_e, vs_e, xn_e, am_e, f1_e, f2_e, avs_e = (xs[k0:], vs[k0:], xn[k0:], am[k0:], f1[k0:],
                                                                      f2[k0:], avs[k0:])
                         fuel_rates(c1_h, c1_av, c2_h, c2_av, vs_e, am_e, avs_e, m, f1_e, f2_e)
-                        LP.realised(p, vs_e, vn[k0:], m, ar[k0:])
-                        c_av, c_appr = LP.evaluation_sums(p, m, xs_e, vs_e, xn_e, ar[k0:], am_e, rw[k0:], avs_e, f1_e,
+                        c_av, c_appr = LP.evaluation_sums(p, m, xs_e, vs_e, xn_e, vn[k0:], am_e, rw[k0:], avs_e, f1_e,
                                                           f2_e, sums)
                         n_av += c_av
                         n_appr += c_appr
                         paper_segments(p, acc, late, m, order_l[k0:], xs_e, xn_e, f1_e, f2_e, st.seg[b])
                         n_ctrl += m
-                LP.scatter(order_l, n, xn, vn, am, x, v, a_out)
+                LP.store(run_slots, order_l, n, xn, vn, am, x, v, a_out)
     rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     data.n[b] = n_data
     if do_move:
