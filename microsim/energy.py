@@ -69,14 +69,30 @@ def fuel_rates(c1_human, c1_av, c2_human, c2_av, v, a, is_av, n, out1, out2):
     """out1[k], out2[k] = fuel rates [g/s] of the first n vehicle-steps of (v, a) under the two
     fuel set-ups: humans under c1_human and c2_human, AVs (is_av[k]) under c1_av and c2_av
     (coeff_tuples). The humans' loop has no reduction and no choice of coefficients in it, so
-    LLVM vectorises it; the AVs are then redone."""
+    LLVM vectorises it; the AVs are then redone, found one by one (`next_av`): a loop over all
+    n with `if is_av[k]` in it is vectorised too, both set-ups' polynomials worked out for every
+    vehicle under a mask, and took 1.25 ns a vehicle with no AV at all (the whole pass 2.4)."""
     for k in range(n):
         out1[k] = fuel_rate_kernel(c1_human, v[k], a[k])
         out2[k] = fuel_rate_kernel(c2_human, v[k], a[k])
+    left = 0
     for k in range(n):
-        if is_av[k]:
-            out1[k] = fuel_rate_kernel(c1_av, v[k], a[k])
-            out2[k] = fuel_rate_kernel(c2_av, v[k], a[k])
+        left += is_av[k]  # vectorised: a run with no AV (a ring's, most of i210's) skips the search
+    k = 0
+    while left > 0:
+        k = next_av(is_av, k, n)
+        out1[k] = fuel_rate_kernel(c1_av, v[k], a[k])
+        out2[k] = fuel_rate_kernel(c2_av, v[k], a[k])
+        k += 1
+        left -= 1
+
+
+@kernel
+def next_av(is_av, k, n):
+    """The first k' >= k with is_av[k'], or n: an early-exit loop, which LLVM leaves scalar."""
+    while k < n and not is_av[k]:
+        k += 1
+    return k
 
 
 @kernel
