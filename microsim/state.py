@@ -91,9 +91,11 @@ class Work(NamedTuple):
     rng_pad: np.ndarray  # (B, 16) uint64 the stream being stepped, at words 8..11, away from its neighbours' lines
     ext_a: np.ndarray    # float64 input: the caller's acceleration for each AV slot, controller "external" [m/s^2]
     eval_sums: np.ndarray  # (B, N_SUMS) float64 this step's sums over the evaluated vehicle-steps (lane_passes.evaluation_sums)
-    lane: np.ndarray     # (B, LANE_ROWS, LANE_RUN) float64 the run of a lane being stepped, in lane order
-    #                      (microsim.kernels.lane_passes)
-    lane_flags: np.ndarray  # (B, FLAG_ROWS, LANE_RUN) uint8 its flags, in the same order
+    lane: np.ndarray     # (B, K, LANE_ROWS, LANE_RUN) float64 the run of a lane being stepped, in lane order
+    #                      (microsim.kernels.lane_passes): K = lanes + 1 on a multi-lane road, where a lane
+    #                      that fits in one run keeps rows [l] from the accelerations to the move, else 1
+    lane_flags: np.ndarray  # (B, K, FLAG_ROWS, LANE_RUN) uint8 its flags, in the same order
+    lane_moved: np.ndarray  # (B, L) uint8 1 where this step's lane changes rebuilt the lane (lane_change)
 
 
 class Data(NamedTuple):
@@ -141,6 +143,7 @@ def make_work(batch, lanes, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
     rec = np.zeros((B, N, LP.REC_COLS))  # one 64-byte record per slot; the five fields are column views of it
+    K = lanes + 1 if lanes > 1 else 1  # rows for each lane of a multi-lane road, and one shared (sweep)
     return Work(a_cmd=rec[:, :, LP.REC_A_CMD], a_raw=rec[:, :, LP.REC_A_RAW],
                 noise=rec[:, :, LP.REC_NOISE], free=rec[:, :, LP.REC_FREE], cap=rec[:, :, LP.REC_CAP], slot_rec=rec,
                 prop=i(), prop_tl=i(), prop_j=i(),
@@ -148,8 +151,8 @@ def make_work(batch, lanes, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE
                 lc_x=np.zeros((B, lanes, N + LC.WINDOW)), tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)),
                 mlp_a=np.zeros((B, mlp_width)), mlp_b=np.zeros((B, mlp_width)),
                 rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64), ext_a=f(),
-                eval_sums=np.zeros((B, LP.N_SUMS)), lane=np.zeros((B, LP.LANE_ROWS, lane_run)),
-                lane_flags=np.zeros((B, LP.FLAG_ROWS, lane_run), np.uint8))
+                eval_sums=np.zeros((B, LP.N_SUMS)), lane=np.zeros((B, K, LP.LANE_ROWS, lane_run)),
+                lane_flags=np.zeros((B, K, LP.FLAG_ROWS, lane_run), np.uint8), lane_moved=np.zeros((B, lanes), np.uint8))
 
 
 def make_state(configs):

@@ -4,7 +4,9 @@
   its leader's final state, on dense random lanes where the bound binds often and in chains.
 - The run length: the same scenarios stepped with lanes cut into runs of 2 (or 3) vehicles and
   of 512 end with every State array bit for bit equal (the metric sums, added in vector lanes
-  within a run, equal to rounding).
+  within a run, equal to rounding). With runs of 512 the highway's lanes fit in one run, keep
+  their rows from the accelerations to the move and reuse them where the lane changes left a
+  lane as it was; with runs of 2 they never do.
 - `load` and `store` (copies where a run's slots are consecutive) against `gather` and `scatter`.
 """
 import numpy as np

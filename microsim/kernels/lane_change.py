@@ -272,8 +272,11 @@ def resolve(prop, prop_tl, prop_j, prop_nf, prop_a, prop_raw, n_prop):
 
 @kernel
 def lane_changes(p, b, st, wk, n_lanes, rs):
-    """Generate proposals for humans who reconsider this step, then apply them without conflicts."""
+    """Generate proposals for humans who reconsider this step, then apply them without conflicts.
+    wk.lane_moved[b, l] = 1 for each lane rebuilt (every lane whose order or accelerations changed)."""
     x, lane = st.x[b], st.lane[b]
+    moved = wk.lane_moved[b]
+    moved[:] = 0
     prop, prop_tl, prop_a, prop_raw = wk.prop[b], wk.prop_tl[b], wk.prop_a[b], wk.prop_raw[b]
     n_prop = propose(p, x, st.v[b], wk.free[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b], st.count[b],
                      rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw, wk.lc_rows[b],
@@ -300,4 +303,5 @@ def lane_changes(p, b, st, wk, n_lanes, rs):
             if abs(prop_tl[m] - l) <= 1:
                 touched = True
         if touched:
+            moved[l] = 1
             st.count[b, l] = rebuild_lane(st.order[b, l], st.count[b, l], l, lane, x, inc, n_inc, wk.tmp[b])

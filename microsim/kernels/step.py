@@ -106,11 +106,8 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     the lane's last one a lap ahead, not yet updated, which is conservative."""
     x, v, a_out, is_av, order, count = st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b]
     acc = st.acc[b]
-    ln, fl = wk.lane[b], wk.lane_flags[b]
-    run = ln.shape[1]  # vehicles per run of a lane (lane_passes.LANE_RUN unless a test asks for fewer)
-    xs, vs, fr, cp, rw, ac, at, eps = ln[LP.X], ln[LP.V], ln[LP.FREE], ln[LP.CAP], ln[LP.RAW], ln[LP.A_CMD], ln[LP.A_TOT], ln[LP.EPS]
-    xn, vn, am, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.FUEL1], ln[LP.FUEL2]
-    avs, ok, code = fl[LP.AV], fl[LP.OK], fl[LP.CODE]
+    run = wk.lane.shape[3]  # vehicles per run of a lane (lane_passes.LANE_RUN unless a test asks for fewer)
+    shared = wk.lane.shape[1] - 1  # the rows of lanes that do not keep their own
     ring = int(p.road_kind) == RoadKind.RING
     sig = p.noise * np.sqrt(p.dt)
     keep = do_accel and not do_move  # lane changes come between: phase 4 runs later and reads the accelerations back
@@ -129,6 +126,16 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
         if n_l == 0:
             continue
         n_upd += n_l
+        # with lane changes between the phases, a lane that fits in one run keeps its own rows from
+        # the accelerations to the move; if the lane changes left it as it was (most lanes, most
+        # steps), the move reuses them rather than gathering its vehicles and their records again
+        own = do_accel != do_move and n_l <= run and l < shared
+        kept = own and do_move and not wk.lane_moved[b, l]
+        ln, fl = wk.lane[b, l if own else shared], wk.lane_flags[b, l if own else shared]
+        xs, vs, fr, cp, rw, ac, at, eps = (ln[LP.X], ln[LP.V], ln[LP.FREE], ln[LP.CAP], ln[LP.RAW], ln[LP.A_CMD],
+                                           ln[LP.A_TOT], ln[LP.EPS])
+        xn, vn, am, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.FUEL1], ln[LP.FUEL2]
+        avs, ok, code = fl[LP.AV], fl[LP.OK], fl[LP.CODE]
         # the lane's first vehicle's leader: on a ring the lane's last vehicle a lap ahead, before its
         # update, both for its command (pre) and for the safety bound (post); on an open road none
         has_pre = has_post = ring
@@ -138,7 +145,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
         for c0 in range(0, n_l, run):  # in runs short enough for their rows to stay in the core's caches
             n = min(run, n_l - c0)
             order_l = order[l, c0:]
-            run_slots = LP.load(order_l, n, x, v, is_av, xs, vs, avs)
+            run_slots = LP.is_run(order_l, n) if kept else LP.load(order_l, n, x, v, is_av, xs, vs, avs)
             if do_accel:
                 LP.human_accels(p, xs, vs, n, has_pre, x_pre, v_pre, fr, rw)
                 LP.approach_caps(p, xs, vs, n, cp)
@@ -155,7 +162,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                     eps[:n] = 0.0
                 if keep:  # what MOBIL reads, and what the move after the lane changes starts from
                     LP.scatter_record(order_l, n, fr, cp, eps, ac, rw, wk.slot_rec[b])
-            else:
+            elif not kept:
                 LP.gather_record(order_l, n, wk.slot_rec[b], ac, eps, rw)
             has_pre, x_pre, v_pre = True, xs[n - 1], vs[n - 1]  # the next run's leader, before its update
             if do_move:
