@@ -99,8 +99,8 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     Phase 4: under road.limit_model = cap, the hard speed cap on the noisy and on the noise-free
     acceleration; then the safety bound and the ballistic update, and the counters, summed in
     locals and added to st.acc once; for the vehicles evaluated (those in the control range, a
-    run of each lane), the fuel rates, the sums of the metrics in lane order (the order of the
-    integration) and the paper's fuel-economy segments, lane by lane.
+    run of each lane), the fuel rates, the sums of the metrics (in vector lanes within a run:
+    lane_passes.evaluation_sums) and the paper's fuel-economy segments, lane by lane.
 
     Each vehicle's leader is the one before it in the lane; on a ring the front vehicle follows
     the lane's last one a lap ahead, not yet updated, which is conservative."""
