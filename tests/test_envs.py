@@ -311,9 +311,10 @@ def test_pettingzoo_runs_on_until_an_av_is_controlled():
 # ---- Stable-Baselines3 --------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_sb3_ppo_runs_on_the_ring_through_the_adapter():
+def test_sb3_ppo_runs_on_the_ring_through_the_adapter(tmp_path):
     sb3 = pytest.importorskip("stable_baselines3")
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.logger import configure
 
     from microsim.envs import to_sb3_vec_env
 
@@ -328,6 +329,7 @@ def test_sb3_ppo_runs_on_the_ring_through_the_adapter():
     venv = to_sb3_vec_env(MixedAutonomyVectorEnv("ring", num_envs=4, overrides={**RING, "av.penetration": 0.1}))
     venv.seed(0)
     model = sb3.PPO("MlpPolicy", venv, n_steps=16, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.set_logger(configure(str(tmp_path), []))  # SB3's default logger leaves a folder in the system's temp dir
     ends = Ends()
     ends.ends = []
     model.learn(total_timesteps=2 * 16 * 4, callback=ends)
