@@ -180,7 +180,7 @@ def _rep_sums(k, p, n, xs, vs, xn, vn, am, rw, avs, f1, f2, sums):
 @nb.njit(cache=True)
 def _rep_segs(k, p, acc, n, o, xs, xn, f1, f2, seg):
     for _ in range(k):
-        K.paper_segments(p, acc, True, n, o, xs, xn, f1, f2, seg)
+        K.paper_segments(p, acc, True, n, o, LP.is_run(o, n), xs, xn, f1, f2, seg)
 
 
 @nb.njit(cache=True)

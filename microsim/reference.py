@@ -142,7 +142,7 @@ def from_state(st, b):
         free=[int(s) for s in st.free[b, :int(st.n_free[b])]], rng=st.rng[b].copy(), step=int(st.step[b]),
         next_arrival=st.next_arrival[b].astype(np.float64).copy(), waiting=st.waiting[b].astype(np.int64).copy(),
         av_credit=st.av_credit[b].astype(np.float64).copy(), acc=st.acc[b].astype(np.float64).copy(),
-        seg=st.seg[b].astype(np.float64).copy(),
+        seg=st.seg[b].T.astype(np.float64).copy(),  # (N, 3) here: a row per slot
     )
 
 

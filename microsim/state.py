@@ -20,8 +20,10 @@ Fields (B scenarios, L lanes, N vehicle slots per scenario):
     acc          (B, NACC) float64  metric accumulators, see microsim.accumulators
     hist         (B, N, H, 3) float64  each AV's last H scaled observations, a ring (controllers.observations)
     hist_n       (B, N)    int64    observations pushed into each slot's ring since it became an AV
-    seg          (B, N, 3) float64  the vehicle's open fuel-economy segment (the paper's mpg): distance
-                                    since its last record [m], fuel under set-ups rav4 and paper-code [g]
+    seg          (B, 3, N) float64  the vehicle's open fuel-economy segment (the paper's mpg), a row each:
+                                    distance since its last record [m], fuel under set-ups rav4 and
+                                    paper-code [g] (rows, not a record per slot: a ring's run of slots
+                                    then grows them in a loop that vectorises)
     vid          (B, N)    int64    the vehicle's id, never reused within a run: its creation order on a
                                     ring, the count of insertions before it on an open road [-]
     placed       (B,)      bool     the end-of-warm-up AV placement has run (at the start of the first
@@ -133,7 +135,7 @@ def empty_state(batch, lanes, capacity, history=0):
         rng=np.zeros((B, 4), np.uint64), step=np.zeros(B, np.int64),
         next_arrival=np.zeros((B, L)), waiting=np.zeros((B, L), np.int64), av_credit=np.zeros((B, L)),
         acc=np.zeros((B, A.NACC)),
-        hist=np.zeros((B, N, history, 3)), hist_n=np.zeros((B, N), np.int64), seg=np.zeros((B, N, 3)),
+        hist=np.zeros((B, N, history, 3)), hist_n=np.zeros((B, N), np.int64), seg=np.zeros((B, 3, N)),
         vid=np.zeros((B, N), np.int64), placed=np.zeros(B, np.bool_),
     )
 

@@ -8,6 +8,7 @@
   their rows from the accelerations to the move and reuse them where the lane changes left a
   lane as it was; with runs of 2 they never do.
 - `load` and `store` (copies where a run's slots are consecutive) against `gather` and `scatter`.
+- `paper_segments` on consecutive slots (vectorised) against its slot-by-slot path.
 """
 import numpy as np
 import pytest
@@ -132,3 +133,28 @@ def test_load_and_store_are_gather_and_scatter(n, start, shuffle, seed):
     LP.store(consecutive, order_l, n, new[0], new[1], new[2], out[0][0], out[0][1], out[0][2])
     LP.scatter(order_l, n, new[0], new[1], new[2], out[1][0], out[1][1], out[1][2])
     np.testing.assert_array_equal(out[0], out[1])
+
+
+@settings(max_examples=100, deadline=None)
+@given(m=hst.integers(1, 60), start=hst.integers(0, 10), late=hst.booleans(), seed=hst.integers(0, 2**31))
+def test_segments_of_consecutive_slots_as_slot_by_slot(m, start, late, seed):
+    """paper_segments' vectorised path (a run in consecutive slots) grows, records and clears the
+    same segments, and adds the same values in the same order, as its slot-by-slot path."""
+    from microsim import accumulators as ACC
+    from microsim.kernels.step import paper_segments
+    r = np.random.default_rng(seed)
+    slots = np.arange(start, start + m, dtype=np.int32)
+    xs = r.uniform(0.0, 1000.0, m)
+    xn = xs + r.uniform(0.0, 15.0, m)
+    f1, f2 = r.uniform(0.0, 5.0, m), r.uniform(0.0, 5.0, m)
+    seg0 = np.zeros((3, start + m + 2))
+    seg0[0] = r.uniform(0.0, 50.0, seg0.shape[1])  # some complete their 50 m this step, some do not
+    seg0[1:] = r.uniform(0.0, 20.0, (2, seg0.shape[1]))
+    out = []
+    for run_slots in (True, False):
+        seg, acc = seg0.copy(), np.zeros(ACC.NACC)
+        paper_segments(P, acc, late, m, slots, run_slots, xs, xn, f1, f2, seg)
+        out.append((seg, acc))
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])
+    assert (out[0][0][0, start:start + m] == 0.0).any() or not (seg0[0, start:start + m] + xn - xs >= 50.0).any()

@@ -97,7 +97,7 @@ def inflow(p, b, st, n_lanes, t_next, eval_window, rs):
                 is_av = True
         st.is_av[b, i] = is_av
         st.hist_n[b, i] = 0
-        st.seg[b, i, 0], st.seg[b, i, 1], st.seg[b, i, 2] = 0.0, 0.0, 0.0  # the slot's last fuel segment was dropped
+        st.seg[b, 0, i], st.seg[b, 1, i], st.seg[b, 2, i] = 0.0, 0.0, 0.0  # the slot's last fuel segment was dropped
         st.order[b, l, st.count[b, l]] = i
         st.count[b, l] += 1
         st.waiting[b, l] -= 1

@@ -187,7 +187,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                                                           f2_e, sums)
                         n_av += c_av
                         n_appr += c_appr
-                        paper_segments(p, acc, late, m, order_l[k0:], xs_e, xn_e, f1_e, f2_e, st.seg[b])
+                        paper_segments(p, acc, late, m, order_l[k0:], run_slots, xs_e, xn_e, f1_e, f2_e, st.seg[b])
                         n_ctrl += m
                 LP.store(run_slots, order_l, n, xn, vn, am, x, v, a_out)
     rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
@@ -220,31 +220,59 @@ SEGMENT_EPS_GAL = 1e-6  # [gal] added to a segment's fuel before dividing (the a
 
 
 @kernel
-def paper_segments(p, acc, late, m, slots, xs, xn, f1, f2, seg):
+def paper_segments(p, acc, late, m, slots, run_slots, xs, xn, f1, f2, seg):
     """The paper's mpg (docs/model.md section 7) over m evaluated vehicle-steps (views of the
     lane's rows, and their slots): each vehicle's open segment gathers distance and fuel; every
     SEGMENT_M metres it records SEGMENT_M / (1609.344 * (1e-6 + gallons)) per set-up, kept if
     below SEGMENT_MPG_MAX and taken in the window's second half (late), and starts again. A
     vehicle's open segment is dropped when it leaves the control range (it never accumulates
-    again) and cleared when its slot is reused."""
+    again) and cleared when its slot is reused.
+
+    seg is (3, N): distance, grams under each set-up, a row each. Where the run's slots are
+    consecutive (run_slots: a ring's lanes), the segments grow in a loop that vectorises and the
+    few that completed are then recorded and cleared in lane order; else slot by slot."""
     dt = p.dt
+    d_s, g1_s, g2_s = seg[0], seg[1], seg[2]
+    if run_slots:
+        i0 = np.uint32(slots[0])
+        n_full = 0
+        for k in range(m):
+            i = i0 + np.uint32(k)
+            d = d_s[i] + (xn[k] - xs[k])
+            d_s[i], g1_s[i], g2_s[i] = d, g1_s[i] + f1[k] * dt, g2_s[i] + f2[k] * dt
+            n_full += d >= SEGMENT_M
+        k = 0
+        while n_full > 0:
+            i = i0 + np.uint32(k)
+            if d_s[i] >= SEGMENT_M:
+                record_segment(p, acc, late, g1_s[i], g2_s[i])
+                d_s[i], g1_s[i], g2_s[i] = 0.0, 0.0, 0.0
+                n_full -= 1
+            k += 1
+        return
     for k in range(m):
         i = np.uint32(slots[k])  # no row view per vehicle: ring 1,000 34.1 -> 37.9 Mvups
-        d = seg[i, 0] + (xn[k] - xs[k])
-        g1 = seg[i, 1] + f1[k] * dt
-        g2 = seg[i, 2] + f2[k] * dt
+        d = d_s[i] + (xn[k] - xs[k])
+        g1 = g1_s[i] + f1[k] * dt
+        g2 = g2_s[i] + f2[k] * dt
         if d >= SEGMENT_M:
-            if late:
-                m_rav4 = SEGMENT_M / (METERS_PER_MILE * (SEGMENT_EPS_GAL + g1 * p.gal_rav4))
-                m_pap = SEGMENT_M / (METERS_PER_MILE * (SEGMENT_EPS_GAL + g2 * p.gal_paper))
-                if m_rav4 < SEGMENT_MPG_MAX:
-                    acc[ACC.SEG_MPG_RAV4] += m_rav4
-                    acc[ACC.SEG_N_RAV4] += 1.0
-                if m_pap < SEGMENT_MPG_MAX:
-                    acc[ACC.SEG_MPG_PAPER] += m_pap
-                    acc[ACC.SEG_N_PAPER] += 1.0
+            record_segment(p, acc, late, g1, g2)
             d, g1, g2 = 0.0, 0.0, 0.0
-        seg[i, 0], seg[i, 1], seg[i, 2] = d, g1, g2
+        d_s[i], g1_s[i], g2_s[i] = d, g1, g2
+
+
+@kernel
+def record_segment(p, acc, late, g1, g2):
+    """A completed segment of SEGMENT_M metres that burnt g1 and g2 grams under the two set-ups."""
+    if late:
+        m_rav4 = SEGMENT_M / (METERS_PER_MILE * (SEGMENT_EPS_GAL + g1 * p.gal_rav4))
+        m_pap = SEGMENT_M / (METERS_PER_MILE * (SEGMENT_EPS_GAL + g2 * p.gal_paper))
+        if m_rav4 < SEGMENT_MPG_MAX:
+            acc[ACC.SEG_MPG_RAV4] += m_rav4
+            acc[ACC.SEG_N_RAV4] += 1.0
+        if m_pap < SEGMENT_MPG_MAX:
+            acc[ACC.SEG_MPG_PAPER] += m_pap
+            acc[ACC.SEG_N_PAPER] += 1.0
 
 
 @kernel
