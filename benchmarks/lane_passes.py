@@ -56,7 +56,7 @@ def pass_table(state, cfg, reps, repeats):
     order_l, R, F = _rows(state, run)
     xs, vs, fr, cp, rw, ac, at, eps = (R[LP.X], R[LP.V], R[LP.FREE], R[LP.CAP], R[LP.RAW], R[LP.A_CMD], R[LP.A_TOT],
                                        R[LP.EPS])
-    xn, vn, am, f1, f2 = R[LP.X_NEW], R[LP.V_NEW], R[LP.A_MET], R[LP.FUEL1], R[LP.FUEL2]
+    xn, vn, am, ar, f1, f2 = R[LP.X_NEW], R[LP.V_NEW], R[LP.A_MET], R[LP.A_REAL], R[LP.FUEL1], R[LP.FUEL2]
     avs, ok, code = F[LP.AV], F[LP.OK], F[LP.CODE]
     x0, v0 = xs[0] + 30.0, vs[0]
     sig = p.noise * np.sqrt(p.dt)
@@ -88,7 +88,8 @@ def pass_table(state, cfg, reps, repeats):
         "safety-bound test": lambda k: _rep_holds(k, p, xn, vn, run, x0, v0, ok),
         "settle": lambda k: _rep_settle(k, p, xs, vs, at, ac, ok, run, x0, v0, xn, vn, am, code),
         "fuel rates": lambda k: _rep_fuel(k, c1_h, c1_av, c2_h, c2_av, vs, am, avs, run, f1, f2),
-        "metric sums, realised |accel|": lambda k: _rep_sums(k, p, run, xs, vs, xn, vn, am, rw, avs, f1, f2, sums),
+        "realised |accel|": lambda k: _rep_real(k, p, vs, vn, run, ar),
+        "metric sums": lambda k: _rep_sums(k, p, run, xs, vs, xn, ar, am, rw, avs, f1, f2, sums),
         "paper's segments": lambda k: _rep_segs(k, p, acc, run, order_l, xs, xn, f1, f2, seg),
         "store x, v, a (scatter or copy)": lambda k: _rep_scatter(k, order_l, run, xn, vn, am, x, v, a),
     }
@@ -172,9 +173,15 @@ def _rep_fuel(k, c1_h, c1_av, c2_h, c2_av, vs, am, avs, n, f1, f2):
 
 
 @nb.njit(cache=True)
-def _rep_sums(k, p, n, xs, vs, xn, vn, am, rw, avs, f1, f2, sums):
+def _rep_real(k, p, vs, vn, n, ar):
     for _ in range(k):
-        LP.evaluation_sums(p, n, xs, vs, xn, vn, am, rw, avs, f1, f2, sums)
+        LP.realised(p, vs, vn, n, ar)
+
+
+@nb.njit(cache=True)
+def _rep_sums(k, p, n, xs, vs, xn, ar, am, rw, avs, f1, f2, sums):
+    for _ in range(k):
+        LP.evaluation_sums(p, n, xs, vs, xn, ar, am, rw, avs, f1, f2, sums)
 
 
 @nb.njit(cache=True)

@@ -77,7 +77,7 @@ def fuel_rates(c1_human, c1_av, c2_human, c2_av, v, a, is_av, n, out1, out2):
         out2[k] = fuel_rate_kernel(c2_human, v[k], a[k])
     left = 0
     for k in range(n):
-        left += is_av[k]  # vectorised: a run with no AV (a ring's, most of i210's) skips the search
+        left += is_av[k] != 0  # vectorised: a run with no AV skips the search
     k = 0
     while left > 0:
         k = next_av(is_av, k, n)

@@ -65,7 +65,7 @@ def test_lane_passes_quick(tmp_path):
     assert (out / "lane_passes.txt").read_text().strip()
     _machine_ok(d["machine"])
     names = [r["pass"] for r in d["passes"]]
-    assert len(names) == len(set(names)) >= 14
+    assert len(names) == len(set(names)) >= 15
     assert all(_positive(r["ns_per_vehicle"]) for r in d["passes"])
     assert d["sum_ns"] == pytest.approx(sum(r["ns_per_vehicle"] for r in d["passes"]))
     assert _positive(d["whole_step_ns_per_update"]) and d["run_vehicles"] == 512

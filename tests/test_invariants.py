@@ -230,6 +230,10 @@ def _permuted(st, pi):
             b = np.empty_like(a)
             b[:, pi] = a
             new[f] = b
+        elif f == "seg":  # (B, 3, N): a row per quantity
+            b = np.empty_like(a)
+            b[:, :, pi] = a
+            new[f] = b
         else:
             new[f] = a.copy()
     new["order"] = np.where(st.order >= 0, pi[np.maximum(st.order, 0)], -1).astype(st.order.dtype)
@@ -252,6 +256,8 @@ def test_slot_permutation_invariance():
     act = expect.active[0]
     for f in ("x", "v", "a", "lane", "is_av"):
         assert_array_equal(getattr(other.st, f)[0][act], getattr(expect, f)[0][act], err_msg=f)
+    assert_array_equal(other.st.seg[0][:, act], expect.seg[0][:, act], err_msg="seg")
+    assert expect.seg[0][0, act].any()  # open segments were compared, not zeros
     for f in ("active", "count", "acc", "waiting", "next_arrival", "av_credit", "rng", "step"):
         assert_array_equal(getattr(other.st, f), getattr(expect, f), err_msg=f)
     for l in range(cfg.road.lanes):

@@ -3,8 +3,7 @@
 - `moves` + `bound_holds` + `settle` against `safe_step` called vehicle after vehicle, each behind
   its leader's final state, on dense random lanes where the bound binds often and in chains.
 - The run length: the same scenarios stepped with lanes cut into runs of 2 (or 3) vehicles and
-  of 512 end with every State array bit for bit equal (the metric sums, added in vector lanes
-  within a run, equal to rounding). With runs of 512 the highway's lanes fit in one run, keep
+  of 512 end with every State array bit for bit equal. With runs of 512 the highway's lanes fit in one run, keep
   their rows from the accelerations to the move and reuse them where the lane changes left a
   lane as it was; with runs of 2 they never do.
 - `load` and `store` (copies where a run's slots are consecutive) against `gather` and `scatter`.
@@ -105,10 +104,7 @@ def test_short_runs_change_nothing(case, chunk):
     a, b = _run(cfgs, steps, chunk), _run(cfgs, steps, LP.LANE_RUN)
     assert b.count.max() > chunk  # lanes do span several runs
     for name in a._fields:
-        if name == "acc":  # the metric sums: added in vector lanes within a run (evaluation_sums), so by rounding
-            np.testing.assert_allclose(a.acc, b.acc, rtol=1e-12, atol=0.0, err_msg=name)
-        else:
-            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
 @settings(max_examples=100, deadline=None)

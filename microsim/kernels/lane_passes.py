@@ -1,8 +1,11 @@
 """The passes of a step over one lane's vehicles, held contiguous in lane order (front first).
 
-The step (microsim/kernels/step.py) gathers a lane's positions, speeds and AV flags from their
-slots into the rows of `Work.lane` and `Work.lane_flags`, runs the passes below over them, and
-scatters the results back. Two rules make them fast, both measured (benchmarks/RESULTS.md):
+The step (microsim/kernels/step.py) loads a lane's positions, speeds and AV flags from their
+slots into the rows of `Work.lane` and `Work.lane_flags` (`load`: gathers, or copies where the
+slots are consecutive, as a ring's are), runs the passes below over them, and stores the results
+back (`store`). With lane changes between the accelerations and the move, a lane that fits in one
+run keeps rows of its own across them. Two rules make the passes fast, both measured
+(benchmarks/RESULTS.md):
 
 - A uniform pass is a loop with no call, no branch on the data (selects only), no reduction,
   and at most three arrays written, so LLVM vectorises it: IDM took 4.8 ns a vehicle as a
@@ -27,10 +30,11 @@ from microsim.kernels.longitudinal import bound_human, cap_accel, clip_accel, fr
 from microsim.modes import RoadKind
 from microsim.rng import normal_r
 
-LANE_RUN = 512  # [vehicles] a lane is stepped in runs of this many, so that its rows (13 x 4 KB) stay in cache
-# rows of Work.lane: one scenario's scratch, each row one quantity of the lane being stepped, in lane order
-X, V, FREE, CAP, RAW, A_CMD, A_TOT, EPS, X_NEW, V_NEW, A_MET, FUEL1, FUEL2 = range(13)
-LANE_ROWS = 13
+LANE_RUN = 512  # [vehicles] a lane is stepped in runs of this many, so that its rows (14 x 4 KB) stay in cache
+# rows of Work.lane[b, r] (a set of rows per lane of a multi-lane road, and one shared): each row one
+# quantity of the lane being stepped, in lane order
+X, V, FREE, CAP, RAW, A_CMD, A_TOT, EPS, X_NEW, V_NEW, A_MET, A_REAL, FUEL1, FUEL2 = range(14)
+LANE_ROWS = 14
 # columns of Work.slot_rec: what the accelerations phase leaves in each slot's record for MOBIL and
 # the move after the lane changes (Work.a_cmd, ... are views of them)
 REC_A_CMD, REC_A_RAW, REC_NOISE, REC_FREE, REC_CAP = range(5)
@@ -236,20 +240,23 @@ def control_range(p, xs, n):
     return k0, k1
 
 
-@kernel(fastmath={"reassoc"})
-def evaluation_sums(p, m, xs, vs, xn, vn, am, rw, avs, f1, f2, sums):
-    """Add m evaluated vehicle-steps (views of the lane's rows) to the step's running sums:
-    speed, its square, |metric acceleration|, the two fuel rates, distance, realised
-    |acceleration| (v' - v)/dt, approach-zone speed, |raw command|; and count the AVs and those
-    in the approach zone. Returns (AVs, in the approach zone).
+@kernel
+def realised(p, vs, vn, n, ar):
+    """The realised |acceleration| over the step of every vehicle (a division: vectorised here,
+    it would hold up the sums' loop)."""
+    dt = p.dt
+    for k in range(n):
+        ar[k] = abs((vn[k] - vs[k]) / dt)
 
-    The sums are metrics only (nothing in the dynamics reads them), so they are added in the
-    order LLVM vectorises them in (fastmath "reassoc", this loop only): partial sums in vector
-    lanes, combined at the end of the run. That order is fixed by m and the compiled code, so the
-    results stay identical whatever the threads and the batch; against adding in lane order they
-    differ by rounding, about 1e-16 relative (a step's sum of about 500 terms). In lane order the
-    nine chains of dependent additions took 1.55 ns a vehicle, vectorised ~0.5 (benchmarks/RESULTS.md)."""
-    x_appr, dt = p.approach_start, p.dt
+
+@kernel
+def evaluation_sums(p, m, xs, vs, xn, ar, am, rw, avs, f1, f2, sums):
+    """Add m evaluated vehicle-steps (views of the lane's rows) to the step's running sums, in
+    lane order: speed, its square, |metric acceleration|, the two fuel rates, distance, realised
+    |acceleration|, approach-zone speed, |raw command|; and count the AVs and those in the
+    approach zone. The loop holds nothing else, so its nine chains of additions stay in
+    registers. Returns (AVs, in the approach zone)."""
+    x_appr = p.approach_start
     s_v, s_v2, s_a, s_f1, s_f2 = sums[SUM_V], sums[SUM_V2], sums[SUM_A], sums[SUM_FUEL1], sums[SUM_FUEL2]
     s_d, s_ar, s_ap, s_r = sums[SUM_D], sums[SUM_A_REAL], sums[SUM_V_APPR], sums[SUM_RAW]
     n_av, n_appr = 0, 0
@@ -262,7 +269,7 @@ def evaluation_sums(p, m, xs, vs, xn, vn, am, rw, avs, f1, f2, sums):
         s_f1 += f1[k]
         s_f2 += f2[k]
         s_d += xn[k] - xk
-        s_ar += abs((vn[k] - vk) / dt)
+        s_ar += ar[k]
         s_ap += vk if appr else 0.0  # adding +0.0 leaves a sum of speeds unchanged, bit for bit
         s_r += abs(rw[k])
         n_av += avs[k]

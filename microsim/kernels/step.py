@@ -84,9 +84,11 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     """One pass over every lane, front to back, doing phase 2 (do_accel), phase 4 (do_move) or
     both in one go, which is how a step runs when no lane changes sit between them.
 
-    A lane's positions, speeds and AV flags are gathered into lane order (Work.lane) and the
-    step runs as passes over them (microsim.kernels.lane_passes): the uniform work vectorised,
-    the sequential work (the noise, the AVs, the safety bound) in small loops of its own.
+    A lane's positions, speeds and AV flags are loaded into lane order (Work.lane: gathered, or
+    copied where its slots are consecutive) and the step runs as passes over them
+    (microsim.kernels.lane_passes): the uniform work vectorised, the sequential work (the noise,
+    the AVs, the safety bound) in small loops of its own. Between split phases a lane that fits
+    in one run keeps its own rows, and the move reuses them unless the lane changes rebuilt it.
 
     Phase 2: commanded noise-free accelerations (IDM under the approach rule and the vehicle
     bounds for humans and for AVs outside the control range, the controller's inside: av_command),
@@ -99,8 +101,8 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     Phase 4: under road.limit_model = cap, the hard speed cap on the noisy and on the noise-free
     acceleration; then the safety bound and the ballistic update, and the counters, summed in
     locals and added to st.acc once; for the vehicles evaluated (those in the control range, a
-    run of each lane), the fuel rates, the sums of the metrics (in vector lanes within a run:
-    lane_passes.evaluation_sums) and the paper's fuel-economy segments, lane by lane.
+    run of each lane), the fuel rates, the sums of the metrics in lane order (the order of the
+    integration) and the paper's fuel-economy segments, lane by lane.
 
     Each vehicle's leader is the one before it in the lane; on a ring the front vehicle follows
     the lane's last one a lap ahead, not yet updated, which is conservative."""
@@ -134,7 +136,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
         ln, fl = wk.lane[b, l if own else shared], wk.lane_flags[b, l if own else shared]
         xs, vs, fr, cp, rw, ac, at, eps = (ln[LP.X], ln[LP.V], ln[LP.FREE], ln[LP.CAP], ln[LP.RAW], ln[LP.A_CMD],
                                            ln[LP.A_TOT], ln[LP.EPS])
-        xn, vn, am, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.FUEL1], ln[LP.FUEL2]
+        xn, vn, am, ar, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.A_REAL], ln[LP.FUEL1], ln[LP.FUEL2]
         avs, ok, code = fl[LP.AV], fl[LP.OK], fl[LP.CODE]
         # the lane's first vehicle's leader: on a ring the lane's last vehicle a lap ahead, before its
         # update, both for its command (pre) and for the safety bound (post); on an open road none
@@ -183,7 +185,8 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
                         xs_e, vs_e, xn_e, am_e, f1_e, f2_e, avs_e = (xs[k0:], vs[k0:], xn[k0:], am[k0:], f1[k0:],
                                                                      f2[k0:], avs[k0:])
                         fuel_rates(c1_h, c1_av, c2_h, c2_av, vs_e, am_e, avs_e, m, f1_e, f2_e)
-                        c_av, c_appr = LP.evaluation_sums(p, m, xs_e, vs_e, xn_e, vn[k0:], am_e, rw[k0:], avs_e, f1_e,
+                        LP.realised(p, vs_e, vn[k0:], m, ar[k0:])
+                        c_av, c_appr = LP.evaluation_sums(p, m, xs_e, vs_e, xn_e, ar[k0:], am_e, rw[k0:], avs_e, f1_e,
                                                           f2_e, sums)
                         n_av += c_av
                         n_appr += c_appr
