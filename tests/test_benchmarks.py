@@ -5,7 +5,7 @@ import math
 import numba
 import pytest
 
-from benchmarks import lane_passes, scaling, sim_speed
+from benchmarks import lane_passes, scaling, sim_speed, state_hashes
 
 pytestmark = pytest.mark.slow  # make test-fast skips this file
 
@@ -56,6 +56,22 @@ def test_sim_speed_quick(tmp_path):
     assert w["vehicles_on_road"]["total"] > 0 and w["vehicles_waiting"]["total"] >= 0
     assert len(w["per_cell"]) == 27
     assert d["i210_start"]["matches_uncached_warmup"] is True
+
+
+def test_state_hashes_tell_a_change_apart(tmp_path):
+    """The same code hashes the same; a hash file that differs in one array is reported, exit 1."""
+    assert state_hashes.main(["--quick", "--out", str(tmp_path / "a")]) == 0
+    first = tmp_path / "a" / "state_hashes.json"
+    assert state_hashes.main(["--quick", "--out", str(tmp_path / "b"), "--against", str(first)]) == 0
+    d = json.loads(first.read_text())
+    assert set(d) == set(state_hashes.CASES) and all("x" in h and "metrics" in h for h in d.values())
+    d["ring"]["x"] = "0" * 16
+    first.write_text(json.dumps(d))
+    assert state_hashes.main(["--quick", "--out", str(tmp_path / "c"), "--against", str(first)]) == 1
+    assert state_hashes.differences(d, json.loads((tmp_path / "c" / "state_hashes.json").read_text())) == [("ring", "x")]
+    with pytest.raises(SystemExit) as e:
+        state_hashes.main(["--quick", "--out", str(tmp_path / "d"), "--against", str(tmp_path / "missing.json")])
+    assert e.value.code == 2
 
 
 def test_lane_passes_quick(tmp_path):
