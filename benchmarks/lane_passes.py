@@ -77,7 +77,7 @@ def pass_table(state, cfg, reps, repeats):
     LP.bound_holds(p, xn, vn, run, True, x0, v0, ok)
     LP.settle(p, xs, vs, at, ac, ok, run, True, x0, v0, xn, vn, am, code)
     passes = {
-        "load x, v, AV flag (gather or copy)": lambda k: _rep_gather(k, order_l, run, x, v, state.is_av[0], xs, vs, avs),
+        "load x, v, AV flag (gather or copy)": lambda k: _rep_load(k, order_l, run, x, v, state.is_av[0], xs, vs, avs),
         "IDM (free term, interaction)": lambda k: _rep_idm(k, p, xs, vs, run, x0, v0, fr, rw),
         "approach caps": lambda k: _rep_caps(k, p, xs, vs, run, cp),
         "bounds": lambda k: _rep_bounded(k, p, rw, cp, run, ac),
@@ -91,7 +91,7 @@ def pass_table(state, cfg, reps, repeats):
         "realised |accel|": lambda k: _rep_real(k, p, vs, vn, run, ar),
         "metric sums": lambda k: _rep_sums(k, p, run, xs, vs, xn, ar, am, rw, avs, f1, f2, sums),
         "paper's segments": lambda k: _rep_segs(k, p, acc, run, order_l, xs, xn, f1, f2, seg),
-        "store x, v, a (scatter or copy)": lambda k: _rep_scatter(k, order_l, run, xn, vn, am, x, v, a),
+        "store x, v, a (scatter or copy)": lambda k: _rep_store(k, order_l, run, xn, vn, am, x, v, a),
     }
     rows = []
     for name, fn in passes.items():
@@ -101,7 +101,7 @@ def pass_table(state, cfg, reps, repeats):
 
 
 @nb.njit(cache=True)
-def _rep_gather(k, o, n, x, v, av, xs, vs, avs):
+def _rep_load(k, o, n, x, v, av, xs, vs, avs):
     for _ in range(k):
         LP.load(o, n, x, v, av, xs, vs, avs)
 
@@ -191,7 +191,7 @@ def _rep_segs(k, p, acc, n, o, xs, xn, f1, f2, seg):
 
 
 @nb.njit(cache=True)
-def _rep_scatter(k, o, n, xn, vn, am, x, v, a):
+def _rep_store(k, o, n, xn, vn, am, x, v, a):
     for _ in range(k):
         LP.store(LP.is_run(o, n), o, n, xn, vn, am, x, v, a)
 

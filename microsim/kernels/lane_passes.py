@@ -78,7 +78,7 @@ def is_run(order_l, n):
 @kernel
 def load(order_l, n, a, b, c, a_l, b_l, c_l):
     """gather, as unit-stride copies that vectorise when the vehicles sit in consecutive slots
-    (ring 1,000: 0.9 -> 0.2 ns a vehicle). Returns whether they do, for `store`."""
+    (ring 1,000, benchmarks.lane_passes: 0.93 -> 0.45-0.66 ns a vehicle). Returns whether they do, for `store`."""
     if not is_run(order_l, n):
         gather(order_l, n, a, b, c, a_l, b_l, c_l)
         return False
