@@ -3,9 +3,10 @@ import json
 import math
 
 import numba
+import numpy as np
 import pytest
 
-from benchmarks import lane_passes, scaling, sim_speed, state_hashes
+from benchmarks import ab, bandwidth, lane_passes, scaling, sim_speed, state_hashes
 
 pytestmark = pytest.mark.slow  # make test-fast skips this file
 
@@ -150,3 +151,42 @@ def test_sweep_speed_quick(tmp_path):
     assert d["rows_identical"] is True and d["runs"] == 12 and d["ray_workers"] >= 1
     assert [e["engine"] for e in d["engines"]] == ["local", "ray, cold workers", "ray, warm workers"]
     assert all(_positive(e["wall_s"]) and _positive(e["runs_per_s"]) for e in d["engines"])
+
+
+def test_ab_alternates_the_versions_and_compares_within_rounds(tmp_path, monkeypatch):
+    """Rounds run A then B, each with its own environment and numba cache; the table's ratio is best against best."""
+    calls = []
+
+    def fake(root, env, cases, repeats, cache):
+        calls.append((env, tuple(cases), repeats, cache.name))
+        return {c: [10.0 * len(calls)] * repeats for c in cases}
+    monkeypatch.setattr(ab, "_run_version", fake)
+    args = ["--out", str(tmp_path), "--cases", "ring1k,i210", "--rounds", "2", "--repeats", "2", "--env-b", "X=1"]
+    assert ab.main(args) == 0
+    assert [c[3] for c in calls] == ["A", "B", "A", "B"]
+    assert [c[0] for c in calls] == [{}, {"X": "1"}] * 2 and all(c[1:3] == (("ring1k", "i210"), 2) for c in calls)
+    d = json.loads((tmp_path / "ab.json").read_text())
+    assert len(d["runs"]) == 8 and d["env_b"] == {"X": "1"}
+    assert "1.333" in (tmp_path / "ab.txt").read_text()  # B's best 40 against A's best 30
+    for bad in (["--cases", "ring2k"], ["--env-a", "X"], ["--rounds", "0"], ["--a", str(tmp_path)]):
+        with pytest.raises(SystemExit) as e:
+            ab.main(["--out", str(tmp_path)] + bad)
+        assert e.value.code == 2, bad
+
+
+def test_ab_worker_times_the_evaluation_loop():
+    """The worker's rate is vehicle-updates over wall seconds of the loop, once per repeat."""
+    got = ab.rates("ring1k", 2)
+    assert len(got) == 2 and all(_positive(r) for r in got)
+
+
+def test_bandwidth_quick(tmp_path):
+    """A rate for every size and thread count, and the update really ran (the rows changed)."""
+    assert bandwidth.main(["--quick", "--out", str(tmp_path)]) == 0
+    d = json.loads((tmp_path / "bandwidth.json").read_text())
+    assert {(r["mb_per_thread"], r["threads"]) for r in d["rows"]} == {
+        (mb, t) for mb in bandwidth.QUICK_SIZES_MB for t in (1, 2)}
+    assert all(_positive(r["bytes_per_s"]) for r in d["rows"])
+    rows = np.ones((2, 4))
+    bandwidth._update(rows, 2)
+    assert np.allclose(rows, (1.0 * 0.999 + 1.0) * 0.999 + 1.0)
