@@ -44,6 +44,7 @@ bench: $(VENV)/.installed
 	$(PY) -m benchmarks.sim_speed --out $(OUT)/bench
 	$(PY) -m benchmarks.scaling --out $(OUT)/bench
 	$(PY) -m benchmarks.lane_passes --out $(OUT)/bench
+	$(PY) -m benchmarks.bandwidth --out $(OUT)/bench
 	@echo "SUMO race: pip install -e '.[bench]' then python -m benchmarks.vs_sumo --out $(OUT)/bench"
 
 clean:
