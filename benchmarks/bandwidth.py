@@ -1,12 +1,12 @@
-"""The machine's memory bandwidth for a read-modify-write stream, on 1 and 2 threads, by working-set size.
+"""What a read-modify-write stream moves per second on this machine, by working-set size and thread count.
 
     python -m benchmarks.bandwidth [--out DIR] [--quick] [--repeats N] [--threads 1 2]
 
-Each thread updates its own array (x = 0.999 x + 1, every byte read and written once a pass) of
-a given size, in a compiled prange loop; the rate counts the bytes read and written. It bounds
-what a batch on several threads can gain once the step's arrays outgrow the caches: compare a
-step's bytes per vehicle-update (benchmarks.scaling: bytes per slot) times its rate with it.
-Writes DIR/bandwidth.json and .txt.
+Each thread updates its own array in place (x = 0.999 x + 1: every byte read and written once a
+pass) in a compiled prange loop, and the rate counts the bytes read and written. Sizes that fit
+in a core's caches give the caches' rate, larger ones the memory's. Set beside a step's bytes
+read and written per vehicle-update times its rate, it tells whether more threads on a batch
+can be held back by the memory. Writes DIR/bandwidth.json and .txt.
 """
 import time
 
@@ -14,18 +14,20 @@ import numba as nb
 import numpy as np
 
 from benchmarks.cli import parser
-from benchmarks.machine import machine_info
+from benchmarks.machine import machine_info, thread_counts
 from benchmarks.report import finish, log
+from benchmarks.timing import best_call_time
 from microsim.simulate import set_threads
 from microsim.table import render
 
-SIZES_MB = (1, 6, 12, 24, 48, 200)  # [MiB] per thread
-QUICK_SIZES_MB = (1, 4)
-BYTES_PER_PASS = 2e9  # [B] read and written per timed call, whatever the size (about 0.05 s)
+SIZES_MIB = (1, 6, 12, 24, 48, 200)  # [MiB] each thread's array
+QUICK_SIZES_MIB = (1, 4)             # [MiB]
+BYTES_PER_CALL = 2e9                 # [B] read and written by one timed call, whatever the size (quick: /20)
+MIB = 2**20                          # [B]
 
 
 @nb.njit(parallel=True, cache=True)
-def _update(rows, passes):
+def update(rows, passes):
     """Every thread's row updated in place `passes` times."""
     for t in nb.prange(rows.shape[0]):
         x = rows[t]
@@ -34,19 +36,14 @@ def _update(rows, passes):
                 x[k] = x[k] * 0.999 + 1.0
 
 
-def rate(size_mb, threads, repeats, bytes_per_call=BYTES_PER_PASS):
-    """Best read + write bytes per second of `threads` rows of size_mb MiB each."""
+def rate(size_mib, threads, repeats, bytes_per_call=BYTES_PER_CALL):
+    """Bytes read and written per second (best of `repeats`) by `threads` rows of size_mib MiB each."""
     set_threads(threads)
-    n = int(size_mb * 2**20) // 8
+    n = int(size_mib * MIB) // 8
     rows = np.ones((threads, n))
-    passes = max(1, int(bytes_per_call / (2 * 8 * n * threads)))
-    _update(rows, 1)
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        _update(rows, passes)
-        best = min(best, time.perf_counter() - t0)
-    return 2 * 8 * n * threads * passes / best
+    moved = 2 * 8 * n * threads  # [B] a pass: every element read and written
+    passes = max(1, int(bytes_per_call / moved))
+    return moved * passes / best_call_time(lambda k: update(rows, k * passes), 1, repeats)
 
 
 def main(argv=None):
@@ -55,27 +52,26 @@ def main(argv=None):
     repeats = args.repeats if args.repeats is not None else (1 if args.quick else 3)
     if repeats < 1:
         ap.error(f"--repeats={repeats}: must be at least 1")
-    bad = [t for t in args.threads if t < 1 or t > nb.config.NUMBA_NUM_THREADS]
-    if bad:
-        ap.error(f"--threads={bad[0]}: must be between 1 and {nb.config.NUMBA_NUM_THREADS} (this machine's cores)")
-    sizes = QUICK_SIZES_MB if args.quick else SIZES_MB
+    if min(args.threads) < 1:
+        ap.error(f"--threads={min(args.threads)}: must be at least 1")
+    threads = thread_counts(args.threads)
+    if threads != list(args.threads):
+        log(f"threads: {threads} (at most NUMBA_NUM_THREADS = {nb.config.NUMBA_NUM_THREADS}, each once)")
+    sizes = QUICK_SIZES_MIB if args.quick else SIZES_MIB
     t0 = time.perf_counter()
     rows, table = [], []
-    for mb in sizes:
-        cells = [mb]
-        for t in args.threads:
-            r = rate(mb, t, repeats, BYTES_PER_PASS / (20 if args.quick else 1))
-            rows.append({"mb_per_thread": mb, "threads": t, "bytes_per_s": r})
-            log(f"{mb:4d} MiB a thread, {t} thread(s): {r / 1e9:6.1f} GB/s")
-            cells.append(f"{r / 1e9:.1f}")
-        if len(args.threads) > 1:
-            cells.append(f"{rows[-1]['bytes_per_s'] / rows[-len(args.threads)]['bytes_per_s']:.2f}")
-        table.append(cells)
-    header = ["MiB a thread"] + [f"GB/s t={t}" for t in args.threads]
-    if len(args.threads) > 1:
-        header.append(f"t={args.threads[-1]}/t={args.threads[0]}")
-    text = render(header, table, title="Read-modify-write stream, each thread its own array (read + write bytes)")
-    data = {"benchmark": "bandwidth", "quick": args.quick, "machine": machine_info(args.threads), "rows": rows}
+    for mib in sizes:
+        got = []
+        for t in threads:
+            r = rate(mib, t, repeats, BYTES_PER_CALL / (20 if args.quick else 1))
+            rows.append({"mib_per_thread": mib, "threads": t, "bytes_per_s": r})
+            log(f"{mib:4d} MiB a thread, {t} thread(s): {r / 1e9:6.1f} GB/s")
+            got.append(r)
+        table.append([mib] + [f"{r / 1e9:.1f}" for r in got] + ([f"{got[-1] / got[0]:.2f}"] if len(got) > 1 else []))
+    header = ["MiB a thread"] + [f"GB/s t={t}" for t in threads] + (
+        [f"t={threads[-1]} / t={threads[0]}"] if len(threads) > 1 else [])
+    text = render(header, table, title="Read-modify-write stream, each thread its own array (bytes read + written)")
+    data = {"benchmark": "bandwidth", "quick": args.quick, "machine": machine_info(threads), "rows": rows}
     finish(args.out, "bandwidth", data, [text], t0)
     return 0
 

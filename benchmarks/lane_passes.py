@@ -17,7 +17,7 @@ import numpy as np
 from benchmarks.cli import parser
 from benchmarks.machine import machine_info
 from benchmarks.report import finish, log
-from benchmarks.timing import Budget, measure
+from benchmarks.timing import Budget, best_call_time, measure
 from benchmarks.workloads import RING_WARMUP_S, ring_config, ring_start
 from microsim import accumulators as ACC
 from microsim.energy import COEFFS, coeff_tuple, fuel_rates, setup_arrays
@@ -37,17 +37,6 @@ def _rows(state, run):
     flags = np.zeros((LP.FLAG_ROWS, run), np.uint8)
     LP.gather(order_l, run, state.x[0], state.v[0], state.is_av[0], rows[LP.X], rows[LP.V], flags[LP.AV])
     return order_l, rows, flags
-
-
-def _timed(fn, reps, repeats):
-    """Best wall time of fn(reps) over `repeats` calls, per repetition [s]."""
-    fn(1)
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn(reps)
-        best = min(best, (time.perf_counter() - t0) / reps)
-    return best
 
 
 def pass_table(state, cfg, reps, repeats):
@@ -95,7 +84,7 @@ def pass_table(state, cfg, reps, repeats):
     }
     rows = []
     for name, fn in passes.items():
-        t = _timed(fn, reps, repeats)
+        t = best_call_time(fn, reps, repeats)
         rows.append({"pass": name, "ns_per_vehicle": t / run * 1e9})
     return run, rows
 

@@ -42,9 +42,10 @@ def load_average():
         return None
 
 
-def git_revision():
-    """(commit, has uncommitted changes) of the working tree, or (None, None) outside git."""
-    root = Path(__file__).resolve().parent.parent
+def git_revision(root=None):
+    """(commit, has uncommitted changes) of the working tree at root (default this checkout), or
+    (None, None) outside git."""
+    root = Path(__file__).resolve().parent.parent if root is None else Path(root)
     try:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,

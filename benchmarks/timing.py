@@ -19,6 +19,17 @@ def best_of(repeats, run, wall):
     return min(results, key=wall), results
 
 
+def best_call_time(fn, reps, repeats):
+    """Best wall time of fn(reps) over `repeats` calls after one untimed fn(1), per repetition [s]."""
+    fn(1)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(reps)
+        best = min(best, (time.perf_counter() - t0) / reps)
+    return best
+
+
 @dataclass(frozen=True)
 class Budget:
     """How much work one measurement may take.

@@ -1,12 +1,15 @@
 """Smoke tests of the benchmark scripts: `--quick` runs write the JSON, tables and figures they promise."""
 import json
 import math
+import subprocess
+from pathlib import Path
 
 import numba
 import numpy as np
 import pytest
 
-from benchmarks import ab, bandwidth, lane_passes, scaling, sim_speed, state_hashes
+from benchmarks import ab, ab_worker, bandwidth, lane_passes, scaling, sim_speed, state_hashes
+from benchmarks.machine import thread_counts
 
 pytestmark = pytest.mark.slow  # make test-fast skips this file
 
@@ -154,39 +157,94 @@ def test_sweep_speed_quick(tmp_path):
 
 
 def test_ab_alternates_the_versions_and_compares_within_rounds(tmp_path, monkeypatch):
-    """Rounds run A then B, each with its own environment and numba cache; the table's ratio is best against best."""
+    """Rounds run A then B, each with its own environment and caches; each round's bests are
+    compared, and the medians are over every run of a version."""
     calls = []
+    factor = {("A", 1): 10.0, ("B", 1): 12.0, ("A", 2): 20.0, ("B", 2): 30.0}
 
     def fake(root, env, cases, repeats, cache):
-        calls.append((env, tuple(cases), repeats, cache.name))
-        return {c: [10.0 * len(calls)] * repeats for c in cases}
-    monkeypatch.setattr(ab, "_run_version", fake)
-    args = ["--out", str(tmp_path), "--cases", "ring1k,i210", "--rounds", "2", "--repeats", "2", "--env-b", "X=1"]
+        r = 1 + len(calls) // 2
+        calls.append((root, env, tuple(cases), repeats, cache.name))
+        return {c: [factor[cache.name, r] * m for m in (1.0, 5.0, 3.0)[:repeats]] for c in cases}
+    monkeypatch.setattr(ab, "run_version", fake)
+    root = Path(__file__).resolve().parent.parent
+    args = ["--out", str(tmp_path), "--a", str(root), "--b", str(root), "--cases", "ring1k,i210", "--rounds", "2",
+            "--repeats", "3", "--env-b", "X=1"]
     assert ab.main(args) == 0
-    assert [c[3] for c in calls] == ["A", "B", "A", "B"]
-    assert [c[0] for c in calls] == [{}, {"X": "1"}] * 2 and all(c[1:3] == (("ring1k", "i210"), 2) for c in calls)
+    assert [c[4] for c in calls] == ["A", "B", "A", "B"] and all(c[0] == root for c in calls)
+    assert [c[1] for c in calls] == [{}, {"X": "1"}] * 2 and all(c[2:4] == (("ring1k", "i210"), 3) for c in calls)
     d = json.loads((tmp_path / "ab.json").read_text())
-    assert len(d["runs"]) == 8 and d["env_b"] == {"X": "1"}
-    assert "1.333" in (tmp_path / "ab.txt").read_text()  # B's best 40 against A's best 30
-    for bad in (["--cases", "ring2k"], ["--env-a", "X"], ["--rounds", "0"], ["--a", str(tmp_path)]):
-        with pytest.raises(SystemExit) as e:
-            ab.main(["--out", str(tmp_path)] + bad)
-        assert e.value.code == 2, bad
+    assert len(d["runs"]) == 8 and d["versions"]["B"]["env"] == {"X": "1"} and d["cases"] == ["ring1k", "i210"]
+    row = d["summary"][0]
+    assert row["best_a"] == [50.0, 100.0] and row["best_b"] == [60.0, 150.0]
+    assert row["ratio_by_round"] == pytest.approx([1.2, 1.5]) and row["ratio_median"] == pytest.approx(1.35)
+    assert row["median_a"] == 40.0 and row["median_b"] == 48.0  # of 10, 50, 30, 20, 100, 60 and 12, 60, 36, 30, 150, 90
+    assert "1.200 / 1.500" in (tmp_path / "ab.txt").read_text()
 
 
-def test_ab_worker_times_the_evaluation_loop():
-    """The worker's rate is vehicle-updates over wall seconds of the loop, once per repeat."""
-    got = ab.rates("ring1k", 2)
-    assert len(got) == 2 and all(_positive(r) for r in got)
+@pytest.mark.parametrize("bad, named", [(["--cases", "ring2k"], "--cases="), (["--cases", "ring1k,ring1k"], "--cases="),
+                                        (["--env-a", "X"], "--env-a="), (["--env-b", "PYTHONPATH=/x"], "--env-b="),
+                                        (["--rounds", "0"], "--rounds="), (["--repeats", "0"], "--repeats="),
+                                        (["--a", "/"], "--a=")])
+def test_ab_refuses_bad_flags(tmp_path, capsys, bad, named):
+    with pytest.raises(SystemExit) as e:
+        ab.main(["--out", str(tmp_path)] + bad)
+    assert e.value.code == 2 and named in capsys.readouterr().err
+
+
+def test_ab_runs_each_version_at_its_checkout_with_its_own_caches(tmp_path, monkeypatch):
+    seen = {}
+
+    def fake_run(cmd, cwd, env):
+        seen.update(cmd=cmd, cwd=cwd, env=env)
+        spec = json.loads(Path(cmd[3]).read_text())
+        Path(cmd[4]).write_text(json.dumps({c: [1.0] * spec["repeats"] for c in spec["cases"]}))
+        return subprocess.CompletedProcess(cmd, 0)
+    monkeypatch.setattr(ab.subprocess, "run", fake_run)
+    monkeypatch.setenv("MICROSIM_JIT_CACHE", "/elsewhere")
+    root = Path("/some/checkout")
+    got = ab.run_version(root, {"Y": "2"}, ["ring1k", "i210"], 2, tmp_path / "A")
+    assert got == {"ring1k": [1.0, 1.0], "i210": [1.0, 1.0]}
+    assert seen["cmd"][1:3] == [str(ab.WORKER), str(root)] and seen["cwd"] == root
+    env = seen["env"]
+    assert env["PYTHONPATH"] == str(root) and env["Y"] == "2" and "MICROSIM_JIT_CACHE" not in env
+    assert env["NUMBA_CACHE_DIR"].startswith(str(tmp_path / "A")) and env["MICROSIM_CACHE"].startswith(str(tmp_path / "A"))
+    monkeypatch.setattr(ab.subprocess, "run", lambda cmd, cwd, env: subprocess.CompletedProcess(cmd, 1))
+    with pytest.raises(SystemExit, match="failed"):
+        ab.run_version(root, {}, ["ring1k"], 1, tmp_path / "B")
+
+
+def test_ab_worker_times_each_repeat_after_a_warm_run(tmp_path):
+    calls = []
+
+    class Result:
+        def __init__(self, k):
+            self.metrics, self.wall_s = [{"vehicle_updates": 3e6 * k}], 0.5
+
+    def fake_simulate(cfg, threads, use_cache):
+        calls.append((cfg, threads, use_cache))
+        return Result(len(calls))
+    assert ab_worker.rates(fake_simulate, "cfg", 2) == [12.0, 18.0]  # runs 2 and 3; run 1 only warms
+    assert calls == [("cfg", 1, True)] * 3
+    spec, out = tmp_path / "spec.json", tmp_path / "out.json"
+    spec.write_text(json.dumps({"repeats": 1, "cases": {}}))
+    assert ab_worker.main([str(tmp_path), str(spec), str(out)]) == 2  # microsim is not imported from tmp_path
+    assert not out.exists()
 
 
 def test_bandwidth_quick(tmp_path):
     """A rate for every size and thread count, and the update really ran (the rows changed)."""
     assert bandwidth.main(["--quick", "--out", str(tmp_path)]) == 0
     d = json.loads((tmp_path / "bandwidth.json").read_text())
-    assert {(r["mb_per_thread"], r["threads"]) for r in d["rows"]} == {
-        (mb, t) for mb in bandwidth.QUICK_SIZES_MB for t in (1, 2)}
+    assert {(r["mib_per_thread"], r["threads"]) for r in d["rows"]} == {
+        (mib, t) for mib in bandwidth.QUICK_SIZES_MIB for t in thread_counts([1, 2])}
     assert all(_positive(r["bytes_per_s"]) for r in d["rows"])
     rows = np.ones((2, 4))
-    bandwidth._update(rows, 2)
+    bandwidth.update(rows, 2)
     assert np.allclose(rows, (1.0 * 0.999 + 1.0) * 0.999 + 1.0)
+
+
+def test_bandwidth_counts_the_bytes_read_and_written(monkeypatch):
+    monkeypatch.setattr(bandwidth, "best_call_time", lambda fn, reps, repeats: 0.5)
+    moved = 2 * 8 * (bandwidth.MIB // 8) * 2  # [B] a pass of two threads' 1 MiB rows, read and written
+    assert bandwidth.rate(1, 2, 1, bytes_per_call=4.5 * moved) == 4 * moved / 0.5  # four whole passes a call
