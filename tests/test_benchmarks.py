@@ -208,7 +208,7 @@ def test_ab_runs_each_version_at_its_checkout_with_its_own_caches(tmp_path, monk
     assert seen["cmd"][1:3] == [str(ab.WORKER), str(root)] and seen["cwd"] == root
     env = seen["env"]
     assert env["PYTHONPATH"] == str(root) and env["Y"] == "2" and "MICROSIM_JIT_CACHE" not in env
-    assert env["NUMBA_CACHE_DIR"].startswith(str(tmp_path / "A")) and env["MICROSIM_CACHE"].startswith(str(tmp_path / "A"))
+    assert all(env[k].startswith(str(tmp_path / "A")) for k in ("NUMBA_CACHE_DIR", "MICROSIM_CACHE"))
     monkeypatch.setattr(ab.subprocess, "run", lambda cmd, cwd, env: subprocess.CompletedProcess(cmd, 1))
     with pytest.raises(SystemExit, match="failed"):
         ab.run_version(root, {}, ["ring1k"], 1, tmp_path / "B")
