@@ -86,7 +86,7 @@ def summary(runs, cases, tags=("A", "B")):
 
 
 def main(argv=None):
-    ap = parser(__doc__.splitlines()[0], quick_help="one round, one repeat, ring1k only (a smoke test)",
+    ap = parser(__doc__.splitlines()[0], quick_help="one round, one repeat, ring1k unless --cases (a smoke test)",
                 repeats_help="timed runs per case and round (default 5, quick 1)", threads=False)
     ap.add_argument("--a", type=Path, default=Path("."), help="checkout A's root (default .)")
     ap.add_argument("--b", type=Path, default=Path("."), help="checkout B's root (default .)")
