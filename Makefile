@@ -2,8 +2,8 @@
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
-# torch is pinned to the CPU build that lies on this machine's disk; installing it first keeps
-# pip from pulling a multi-GB CUDA build for the bare `torch` requirement.
+# torch (the [imitation] extra, which the demo and the tests need) is pinned to the CPU build that
+# lies on this machine's disk; installing it first keeps pip from pulling a multi-GB CUDA build.
 TORCH  := torch==2.13.0
 OUT    ?= out
 
@@ -13,7 +13,7 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q $(TORCH)
-	$(PY) -m pip install -q -e .
+	$(PY) -m pip install -q -e '.[imitation]'
 	touch $@
 
 $(VENV)/.installed-test: $(VENV)/.installed

@@ -25,7 +25,7 @@ from benchmarks.cli import parser
 from benchmarks.machine import git_revision, machine_info
 from benchmarks.report import finish, log
 from benchmarks.workloads import RING_SPACING, RING_WARMUP_S
-from microsim.table import render
+from microsim.output.table import render
 
 RING_1K_HORIZON_S = 600.0    # [s] timed after the warm-up: 1,500 steps of 1,000 vehicles
 RING_100K_HORIZON_S = 10.0   # [s] 25 steps of 100,000 vehicles

@@ -18,7 +18,7 @@ from benchmarks.machine import machine_info, thread_counts
 from benchmarks.report import finish, log
 from benchmarks.timing import best_call_time
 from microsim.simulate import set_threads
-from microsim.table import render
+from microsim.output.table import render
 
 SIZES_MIB = (1, 6, 12, 24, 48, 200)  # [MiB] each thread's array
 QUICK_SIZES_MIB = (1, 4)             # [MiB]

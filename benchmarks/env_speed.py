@@ -30,7 +30,7 @@ from microsim.accumulators import VEH_UPDATES
 from microsim.envs import MixedAutonomyVectorEnv
 from microsim.simulate import Stepper, set_threads
 from microsim.state import copy_state
-from microsim.table import render
+from microsim.output.table import render
 
 PILOT = 20          # untimed env steps before each timed run [-]
 TARGET = 0.5        # env vups / raw vups the i210 x 27 row must reach [-]

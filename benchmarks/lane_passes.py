@@ -25,7 +25,7 @@ from microsim.kernels import lane_passes as LP
 from microsim.kernels import step as K
 from microsim.params import pack, read
 from microsim.simulate import set_threads
-from microsim.table import render
+from microsim.output.table import render
 
 VEHICLES = 1_000  # [-] the ring's vehicles
 

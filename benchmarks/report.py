@@ -4,7 +4,7 @@ from pathlib import Path
 
 from benchmarks.machine import load_average
 from microsim.io import write_json, write_text
-from microsim.table import fmt
+from microsim.output.table import fmt
 
 DEFAULT_OUT = Path("out") / "bench"
 
@@ -20,7 +20,7 @@ def fmt_rate(v):
 
 
 def fmt_value(v, digits=2, missing="-"):
-    """A benchmark table cell: microsim.table.fmt with "-" for NaN."""
+    """A benchmark table cell: microsim.output.table.fmt with "-" for NaN."""
     return fmt(v, digits, missing, nan="-")
 
 

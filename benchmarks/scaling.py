@@ -27,16 +27,16 @@ from benchmarks.report import finish, fmt_rate, log
 from benchmarks.timing import Budget, measure, public, warm_up
 from benchmarks.workloads import (RING_WARMUP_S, filled_highway_state, highway_config, ring_config,
                                   ring_start, state_bytes)
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from microsim import scenarios
-from microsim.config import apply_overrides
+from microsim.overrides import apply_overrides
 from microsim.energy import COEFFS, setup_arrays
 from microsim.kernels import step as K
 from microsim.modes import RoadKind
 from microsim.params import pack, read
 from microsim.simulate import Stepper, set_threads, simulate, warm_states
 from microsim.state import copy_state, make_state
-from microsim.table import render
+from microsim.output.table import render
 
 FULL = dict(
     ring_vehicles=(10, 22, 100, 300, 1_000, 3_000, 10_000, 30_000, 100_000),
@@ -187,12 +187,12 @@ class _Phases:
             s = int(st.step[b])
             ev = s >= int(p.warmup_steps)
             t1 = pc()
-            K.sweep(p, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, True, False)
+            K.advance_lanes(p, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, True, False)
             t2 = pc()
             if p.lc_on > 0.0:
                 K.lane_changes(p, b, st, wk, L, st.rng[b])
             t3 = pc()
-            K.sweep(p, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, False, True)
+            K.advance_lanes(p, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, False, True)
             t4 = pc()
             t5 = t6 = t4
             if int(p.road_kind) != RoadKind.RING:

@@ -26,10 +26,10 @@ from benchmarks.timing import Budget, measure, public, warm_up
 from benchmarks.workloads import RING_SPACING, RING_WARMUP_S, ring_config, ring_start
 from microsim import scenarios
 from microsim.accumulators import VEH_UPDATES
-from microsim.config import apply_overrides
+from microsim.overrides import apply_overrides
 from microsim.simulate import set_threads, warm_states
 from microsim.state import copy_state
-from microsim.table import render
+from microsim.output.table import render
 
 FULL = dict(vehicles=(22, 1_000, 100_000), batches=(1, 2, 4, 8, 16, 32, 64),
             budget=Budget(max_work=2e8, min_steps=300, target_s=1.5, repeats=3),

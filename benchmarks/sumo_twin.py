@@ -132,10 +132,10 @@ from controllers.follower_stopper import NO_LEADER_GAP, command_speed
 from controllers.idm import idm_accel, idm_free_accel
 from microsim.jit_cache import kernel
 from microsim import energy, scenarios
-from microsim.config import known_keys
+from microsim.overrides import known_keys
 from microsim.io import write_json, write_text
 from microsim.simulate import simulate
-from microsim.table import render
+from microsim.output.table import render
 
 PRESET = "i210"
 DEFAULT_CELLS = ((2100.0, 5.0), (2100.0, 6.0), (2100.0, 7.0))  # (inflow [veh/h/lane], end speed [m/s])

@@ -27,10 +27,11 @@ from pathlib import Path
 from benchmarks.cli import parser
 from benchmarks.machine import machine_info
 from benchmarks.report import finish, log
-from microsim import scenarios, tasks
-from microsim.engine import LocalEngine, RayEngine
-from microsim.sweep import sweep
-from microsim.table import render
+from microsim import scenarios
+from microsim.batch import tasks
+from microsim.batch.engine import LocalEngine, RayEngine
+from microsim.batch.sweep import sweep
+from microsim.output.table import render
 
 FULL = dict(vary=["av.penetration=0.025,0.05,0.075,0.1",
                   "road.end_speed=" + ",".join(f"{u:g}" for u in scenarios.GRID_END_SPEEDS),
@@ -61,7 +62,7 @@ def main(argv=None):
         log("warm-ups (untimed, cached)")
         probe = sweep("i210", [v.split(",")[0] for v in spec["vary"]], spec["sets"], ["expert"], 1, d / "pilot",
                       LocalEngine(args.threads), progress=False, quiet=True)  # pilot: numba's cache load
-        from microsim.sweep import parse_vary, plan
+        from microsim.batch.sweep import parse_vary, plan
         runs = plan("i210", parse_vary(spec["vary"]), spec["sets"], ["expert"])
         tasks.warm(LocalEngine(args.threads), [r.config for r in runs])
         log(f"local engine: {len(runs)} runs on {args.threads} threads")

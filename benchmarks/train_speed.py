@@ -22,7 +22,7 @@ from benchmarks.machine import machine_info
 from benchmarks.report import finish
 from imitation import config as tconfig
 from imitation.dagger import Trainer
-from microsim.table import render
+from microsim.output.table import render
 
 QUICK = {"dagger.steps_per_epoch": 50, "dagger.initial_rollouts": 2, "dagger.rollouts_per_epoch": 2,
          "scenario.sim.warmup": 300.0, "scenario.sim.horizon": 60.0}

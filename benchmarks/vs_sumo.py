@@ -75,7 +75,7 @@ from microsim import scenarios
 from microsim.accumulators import VEH_UPDATES
 from microsim.config import ScenarioConfig
 from microsim.simulate import set_threads, simulate
-from microsim.table import render
+from microsim.output.table import render
 
 PRESET = "i210"
 MAX_DEPART_DELAY = 60.0   # [s] SUMO drops a vehicle that waited this long to enter; bounds the backlog

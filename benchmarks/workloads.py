@@ -4,7 +4,7 @@ import functools
 import numpy as np
 
 from microsim import scenarios
-from microsim.config import apply_overrides
+from microsim.overrides import apply_overrides
 from microsim.simulate import reseed, warm_states
 from microsim.snapshot import concat
 from microsim.state import make_state

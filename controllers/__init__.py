@@ -1,6 +1,7 @@
-"""Longitudinal driving models as pure math: scalar @njit functions and frozen parameter holders."""
-from controllers.validation import ConfigError
-from controllers.idm import IDMParams
-from controllers.follower_stopper import FollowerStopperParams, command_speed
+"""Longitudinal driving models as pure math: scalar numba functions and their constants.
 
-__all__ = ["ConfigError", "IDMParams", "FollowerStopperParams", "command_speed"]
+The configs that carry their parameters, with the validation of every value, live in
+microsim/config.py (`IDMParams`, `FollowerStopperParams`)."""
+from controllers.follower_stopper import command_speed
+
+__all__ = ["command_speed"]

@@ -1,33 +1,15 @@
 """Follower Stopper (Stern et al. 2018) with the paper's gap recovery, docs/model.md section 5."""
-from dataclasses import dataclass
-
 from controllers.kernel import kernel
-from controllers.validation import ConfigError, check_range
 
 NO_LEADER_GAP = 100.0  # [m] gap the authors use when there is no leader (with v_lead = v)
 
 
-@dataclass(frozen=True)
-class FollowerStopperParams:
-    dx10: float = 4.5     # band-1 base distance [m]
-    dx20: float = 5.25    # band-2 base distance [m]
-    dx30: float = 6.0     # band-3 base distance [m]
-    d1: float = 1.5       # band-1 deceleration [m/s^2]
-    d2: float = 1.0       # band-2 deceleration [m/s^2]
-    d3: float = 0.5       # band-3 deceleration [m/s^2]
-    a_max: float = 1.0    # bound of the lower-level control [m/s^2]
-    c: float = 0.001      # gap-recovery gain; 0 gives the original controller [1/(m s)]
-
-    def __post_init__(self):
-        for name in ("dx10", "dx20", "dx30"):
-            check_range(name, getattr(self, name), 0.0, 100.0)
-        if not self.dx10 < self.dx20 < self.dx30:
-            bad = "dx10" if not self.dx10 < self.dx20 else "dx20"
-            raise ConfigError(f"{bad}={getattr(self, bad)!r} breaks dx10 < dx20 < dx30 "
-                              f"(got {self.dx10}, {self.dx20}, {self.dx30})", bad)
-        for name in ("d1", "d2", "d3", "a_max"):
-            check_range(name, getattr(self, name), 0.0, 20.0, lo_open=True)
-        check_range("c", self.c, 0.0, 1.0)
+# the paper's band constants (Stern et al. 2018 as the authors set them), the defaults of the
+# av.fs.* keys (microsim/config.py FollowerStopperParams)
+DX10, DX20, DX30 = 4.5, 5.25, 6.0  # band base distances [m]
+D1, D2, D3 = 1.5, 1.0, 0.5         # band decelerations [m/s^2]
+A_MAX = 1.0                        # bound of the lower-level control [m/s^2]
+GAP_RECOVERY = 0.001               # the paper's gap-recovery gain c; 0 gives the original controller [1/(m s)]
 
 
 @kernel
@@ -55,9 +37,6 @@ def track_speed(v_cmd, v, dt, a_max):
     return min(max((v_cmd - v) / dt, -a_max), a_max)
 
 
-_DEFAULT = FollowerStopperParams()
-
-
 def command_speed(gap, v, v_lead, u, c=0.0):
     """The Follower Stopper's v_cmd [m/s] for plain floats, with docs/model.md section 5 defaults.
 
@@ -69,6 +48,4 @@ def command_speed(gap, v, v_lead, u, c=0.0):
     u : float    desired speed U [m/s]
     c : float    gap-recovery gain (0 = original Follower Stopper, 0.001 = the paper's expert)
     """
-    p = _DEFAULT
-    return fs_command_speed(float(gap), float(v), float(v_lead), float(u), float(c),
-                            p.dx10, p.dx20, p.dx30, p.d1, p.d2, p.d3)
+    return fs_command_speed(float(gap), float(v), float(v_lead), float(u), float(c), DX10, DX20, DX30, D1, D2, D3)

@@ -1,31 +1,9 @@
 """Intelligent Driver Model (Treiber, Hennecke, Helbing 2000), docs/model.md section 1."""
-from dataclasses import dataclass
 import math
 
 from controllers.kernel import kernel
-from controllers.validation import check_range
 
 GAP_FLOOR = 0.01  # [m] smallest gap the IDM formula sees; keeps (s*/s)^2 finite at contact
-
-
-@dataclass(frozen=True)
-class IDMParams:
-    v0: float = 30.0      # desired speed [m/s]
-    T: float = 1.0        # desired time headway [s]
-    a: float = 1.3        # maximum acceleration [m/s^2]
-    b: float = 2.0        # comfortable deceleration [m/s^2]
-    delta: float = 4.0    # acceleration exponent [-]
-    s0: float = 2.0       # jam distance [m]
-    noise: float = 0.3    # sigma of the acceleration noise; added as sqrt(dt)*N(0, noise) [m/s^2 * s^-1/2]
-
-    def __post_init__(self):
-        check_range("v0", self.v0, 0.0, 100.0, lo_open=True)
-        check_range("T", self.T, 0.0, 10.0, lo_open=True)
-        check_range("a", self.a, 0.0, 10.0, lo_open=True)
-        check_range("b", self.b, 0.0, 10.0, lo_open=True)
-        check_range("delta", self.delta, 0.0, 20.0, lo_open=True)
-        check_range("s0", self.s0, 0.0, 50.0)
-        check_range("noise", self.noise, 0.0, 5.0)
 
 
 @kernel
@@ -66,12 +44,13 @@ def idm_accel(v, v_lead, gap, v0, T, a, b, delta, s0):
     return idm_free_accel(v, v0, a, delta) - idm_interaction(v, v_lead, gap, T, a, b, s0)
 
 
-def equilibrium_gap(v, p: IDMParams):
-    """s_e(v) = (s0 + v*T) / sqrt(1 - (v/v0)^delta) [m], the gap at which IDM holds speed v."""
+def equilibrium_gap(v, p):
+    """s_e(v) = (s0 + v*T) / sqrt(1 - (v/v0)^delta) [m], the gap at which IDM holds speed v; p has
+    IDM's fields (microsim.config.IDMParams)."""
     return (p.s0 + v * p.T) / math.sqrt(1.0 - (v / p.v0) ** p.delta)
 
 
-def equilibrium_speed(gap, p: IDMParams, tol=1e-12):
+def equilibrium_speed(gap, p, tol=1e-12):
     """The speed v with s_e(v) = gap, by bisection on [0, v0) [m/s]."""
     if gap <= p.s0:
         return 0.0

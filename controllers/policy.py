@@ -8,7 +8,6 @@ from typing import NamedTuple
 import numpy as np
 
 from controllers.kernel import kernel
-from controllers.validation import ConfigError
 
 class PolicyArrays(NamedTuple):
     """One policy as its file holds it."""
@@ -31,14 +30,9 @@ def empty():
     return KernelPolicies(np.zeros(2, np.int64), np.zeros((1, 0)), np.zeros((1, 0)))
 
 
-def for_kernel(policies, names=None):
-    """Stack PolicyArrays of one architecture into KernelPolicies; `names` label them in errors."""
+def for_kernel(policies):
+    """Stack PolicyArrays of one architecture (the caller checks that their sizes agree) into KernelPolicies."""
     sizes = policies[0].sizes
-    for k, pa in enumerate(policies):
-        if not np.array_equal(pa.sizes, sizes):
-            what = names[k] if names else f"policy {k}"
-            raise ConfigError(f"av.policy={what!r} has layer sizes {pa.sizes.tolist()}, but the batch's first "
-                              f"policy has {sizes.tolist()}; one batch runs one architecture")
     w = np.empty((len(policies), sum(int(sizes[k] * sizes[k + 1]) for k in range(len(sizes) - 1))))
     for k, pa in enumerate(policies):
         off = 0

@@ -7,7 +7,7 @@ tolerance within which it holds, the test that applies it, and the formats of it
 from functools import partial
 from typing import Callable, NamedTuple
 
-from microsim.table import relative_change
+from microsim.output.table import relative_change
 
 PAPER = {  # docs/model.md section 7, grid averages
     ("baseline", "mpg"): 29.6, ("expert", "mpg"): 34.5, ("imitated_history", "mpg"): 34.4,

@@ -1,4 +1,4 @@
-"""Command line: `imitation train`, `imitation evaluate` (docs/architecture.md contract).
+"""Command line: `imitation train`, `evaluate`, `demo`, `reproduce`, `gap-recovery` (docs/architecture.md contract).
 
 Bad input gets one line on stderr naming the key, the value and what is allowed, and exit status 2.
 """
@@ -6,13 +6,14 @@ import json
 import sys
 from pathlib import Path
 
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from imitation import config as tconfig
-from imitation.dataset import CheckpointError, DatasetError
-from microsim import command, engine
-from microsim.runs import build_config, run_one
-from microsim.config import parse_set_args
-from microsim.table import render
+from microsim.cli import tool
+from microsim.batch import engine
+from microsim.batch.runs import build_config, run_one
+from microsim.overrides import flatten, parse_set_args
+from microsim.io import write_json
+from microsim.output.table import render
 
 
 def _train_config(args):
@@ -24,21 +25,11 @@ def _train_config(args):
             raise ConfigError(f"--config {args.config!r} is not a readable JSON file: {e}") from None
         if not isinstance(data, dict):
             raise ConfigError(f"--config {args.config!r} must hold a JSON object of dotted keys or nested groups")
-        ov.update(_flatten(data))
+        ov.update(flatten(data))
     ov.update(parse_set_args(args.set))
     if args.seed is not None:
         ov["seed"] = args.seed
     return tconfig.build(ov)
-
-
-def _flatten(d, prefix=""):
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
 
 
 def cmd_train(args):
@@ -109,9 +100,20 @@ def cmd_reproduce(args):
     print(f"wall time {s['timings_s']['total']:.0f} s; report -> {out}/REPRODUCTION.md, figures -> {out}/figures")
 
 
+def cmd_gap_recovery(args):
+    from imitation.gap_recovery import figure
+    out = Path(args.out)
+    summary = figure(out / "gap_recovery.png")
+    write_json(out / "gap_recovery.json", {str(c): v for c, v in summary.items()})
+    rows = [[f"c = {c:g}", v["max_gap_m"], v["gap_end_m"], v["lag_end_m"]] for c, v in summary.items()]
+    print(render(["controller", "max gap [m]", "final gap [m]", "final lag [m]"], rows,
+                 title="Follower Stopper after a gap-opening error (paper Figure 3)"))
+    print(f"-> {out}/gap_recovery.png")
+
+
 def main(argv=None):
-    command.prepare_process()
-    ap, sub = command.parser("imitation", "Imitation learning of the non-local expert (DAgger)")
+    tool.prepare_process()
+    ap, sub = tool.parser("imitation", "Imitation learning of the non-local expert (DAgger)")
     t = sub.add_parser("train", help="train a local MLP policy by DAgger")
     t.add_argument("--config", help="JSON file of training settings (dotted keys or nested groups)")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -139,7 +141,10 @@ def main(argv=None):
     r.add_argument("--out", help="output folder (default results/, or out/reproduce_quick with --quick)")
     engine.add_arguments(r)
     r.set_defaults(fn=cmd_reproduce)
-    return command.run(ap, argv, (CheckpointError, DatasetError))
+    g = sub.add_parser("gap-recovery", help="paper Figure 3: the Follower Stopper with and without gap recovery")
+    g.add_argument("--out", default="out/gap_recovery")
+    g.set_defaults(fn=cmd_gap_recovery)
+    return tool.run(ap, argv)
 
 
 if __name__ == "__main__":

@@ -5,9 +5,10 @@
 """
 from dataclasses import dataclass, field, replace
 
-from controllers.validation import ConfigError, check_choice, check_range
+from microsim.errors import ConfigError, check_choice, check_range
 from microsim import scenarios
-from microsim.config import ScenarioConfig, apply_overrides
+from microsim.config import ScenarioConfig
+from microsim.overrides import apply_overrides
 
 
 @dataclass(frozen=True)

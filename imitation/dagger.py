@@ -28,15 +28,17 @@ import numpy as np
 import torch
 
 from controllers.observations import input_dim
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from imitation import config as tconfig
-from imitation.dataset import CheckpointError, Dataset, read_chunk, write_chunk
+from imitation.dataset import Dataset, read_chunk, write_chunk
+from microsim.errors import CheckpointError
 from imitation.model import MLP, export, make_model
 from imitation.train_kernel import adam_epoch, mask_key, pack, unpack
-from microsim import scenarios, snapshot, tasks
-from microsim.config import to_dict
+from microsim import scenarios, snapshot
+from microsim.batch import tasks
+from microsim.overrides import to_dict
 from microsim.io import atomic, write_json
-from microsim.engine import LocalEngine
+from microsim.batch.engine import LocalEngine
 from microsim.simulate import reseed, warm_states
 from microsim.state import copy_state, scenarios_of
 
@@ -116,7 +118,7 @@ class Trainer:
         self.adam_t = 0         # Adam steps done, as torch's optimizer counts them
         self.epoch = 0          # epochs completed by every member
         self._warm = None
-        # where an epoch's rollout batch runs (microsim.engine); default: here, as one batch
+        # where an epoch's rollout batch runs (microsim.batch.engine); default: here, as one batch
         self.engine = engine if engine is not None else LocalEngine(_threads(cfgs[0]))
 
     # ---- rollouts ---------------------------------------------------------------------------
@@ -315,7 +317,7 @@ def _diff(a, b, prefix=""):
 
 def train(cfg=None, out="out/train", resume=False, progress=True, stop_after=None, engine=None):
     """Run (or resume) one DAgger run; returns a summary dict. Refuses to overwrite an existing run.
-    The rollouts run on `engine` (microsim.engine; default: this process)."""
+    The rollouts run on `engine` (microsim.batch.engine; default: this process)."""
     cfg = cfg or tconfig.TrainConfig()
     return train_group([cfg], [out], out, resume, progress, stop_after, engine)[0]
 

@@ -1,15 +1,8 @@
 """The aggregated DAgger dataset: in memory for sampling, appended to disk one chunk per epoch."""
 import numpy as np
 
+from microsim.errors import DatasetError
 from microsim.io import write_npz
-
-
-class CheckpointError(ValueError):
-    """A training checkpoint is corrupt or belongs to another configuration."""
-
-
-class DatasetError(ValueError):
-    """A data chunk on disk is missing or corrupt."""
 
 
 class Dataset:

@@ -3,7 +3,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from microsim import policy_file, scenarios
-from microsim.runs import run_methods_grid, run_one
+from microsim.batch.runs import run_methods_grid, run_one
 
 
 def policy_config(cfg, path):

@@ -4,10 +4,11 @@ import numpy as np
 
 from imitation.claims import CLAIMS, verdict
 from imitation.plan import EVAL_HORIZON, HUMAN_A, LC_FREQUENCY, METHODS, PARTS, PENETRATIONS, ROBUST_METHODS
-from microsim import plots, scenarios
+from microsim import scenarios
+from microsim.output import plots
 from microsim.io import atomic
-from microsim.runs import ACCEL, ACCEL_PAPER, MPG, MPG_PAPER, OUTFLOW, compare_heatmap, grid_values, marks
-from microsim.table import relative_change, render
+from microsim.batch.runs import ACCEL, ACCEL_PAPER, MPG, MPG_PAPER, OUTFLOW, compare_heatmap, grid_values, marks
+from microsim.output.table import relative_change, render
 
 ZERO_BASE = 1e-3  # [m/s^2] a baseline |accel| up to this (a noise-free baseline) shows changes as absolute, not in %
 
@@ -199,7 +200,7 @@ def timespace(traj, cfg, path, title):
 
 def figures(out, grid, robust):
     """Figures 1, 3, 4 and 6 into out/figures; Figure 1 copies two of the ablation's diagrams."""
-    from microsim.gap_recovery import figure
+    from imitation.gap_recovery import figure
     fig = out / "figures"
     figure(fig / "fig3_gap_recovery.png")
     for method in ("baseline", "expert"):

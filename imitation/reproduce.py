@@ -19,6 +19,6 @@ from imitation.study import Study
 
 def reproduce(out="results", quick=False, progress=True, engine=None):
     """Run (or continue) the whole study in `out`; returns the summary (summary.json). `engine`
-    (microsim.engine; default: this process and its training processes) runs the batches."""
+    (microsim.batch.engine; default: this process and its training processes) runs the batches."""
     plan = Plan.quick() if quick else Plan()
     return Study(out, plan, progress, engine).run()

@@ -14,8 +14,9 @@ from imitation import report
 from imitation.evaluate import policy_config
 from imitation.plan import (HUMAN_A, KEYS, LC_FREQUENCY, METHODS, PARTS, PENETRATIONS, ROBUST_METHODS, VARIANTS,
                             train_config, train_overrides)
-from microsim import scenarios, tasks
-from microsim.engine import LocalEngine, PoolEngine
+from microsim import scenarios
+from microsim.batch import tasks
+from microsim.batch.engine import LocalEngine, PoolEngine
 from microsim.io import write_json, write_text
 from microsim.metrics import grid_average
 
@@ -215,7 +216,7 @@ class Study:
 
     def simulate(self, batches, record=False):
         """Each batch (a list of configs) as tasks of the study's engine, or locally of the training
-        processes (microsim.engine.PoolEngine, behind any diagnostics still queued there);
+        processes (microsim.batch.engine.PoolEngine, behind any diagnostics still queued there);
         [BatchResult] in order."""
         engine = PoolEngine(self.training_pool(), self.plan.workers) if self.engine.local else self.engine
         return tasks.run(engine, batches, record=record, spread=True)

@@ -1,5 +1,5 @@
 """microsim: a batched, numba-compiled microsimulator for mixed-autonomy highway traffic."""
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from microsim import energy, metrics, scenarios
 from microsim.config import ScenarioConfig
 from microsim.simulate import Result, simulate

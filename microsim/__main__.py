@@ -1,5 +1,5 @@
 import sys
 
-from microsim.cli import main  # its main sets the process up before anything starts threads
+from microsim.cli.main import main  # its main sets the process up before anything starts threads
 
 sys.exit(main())

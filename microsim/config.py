@@ -1,10 +1,13 @@
-"""Frozen, validated, composed scenario configs and dotted-path overrides (`--set idm.a=1.0`)."""
-from dataclasses import dataclass, field, fields, is_dataclass, replace
+"""The scenario schema: every config dataclass, frozen and validated on construction.
+
+The generic dotted-path engine that reads, sets and flattens any of these trees (`--set idm.a=1.0`)
+is microsim/overrides.py; the presets that fill them are microsim/scenarios.py.
+"""
+from dataclasses import dataclass, field, replace
 import math
 
-from controllers.follower_stopper import FollowerStopperParams
-from controllers.idm import IDMParams
-from controllers.validation import ConfigError, check_choice, check_range
+from controllers import follower_stopper as FS
+from microsim.errors import ConfigError, check_choice, check_range
 from microsim.modes import Controller, Headways, LimitModel, RoadKind
 
 ROAD_KINDS = RoadKind.names()
@@ -15,6 +18,51 @@ LIMIT_MODELS = LimitModel.names()
 # a ring's initial bumper gaps must survive the rounding of its placement, (n - 1 - k) * spacing,
 # which can cost more than an ulp (a spacing an ulp above the length started overlapped) [m]
 RING_CLEARANCE = 1e-6
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """The humans' Intelligent Driver Model (controllers/idm.py; the paper's Table 1), docs/model.md section 1."""
+    v0: float = 30.0      # desired speed [m/s]
+    T: float = 1.0        # desired time headway [s]
+    a: float = 1.3        # maximum acceleration [m/s^2]
+    b: float = 2.0        # comfortable deceleration [m/s^2]
+    delta: float = 4.0    # acceleration exponent [-]
+    s0: float = 2.0       # jam distance [m]
+    noise: float = 0.3    # sigma of the acceleration noise; added as sqrt(dt)*N(0, noise) [m/s^2 * s^-1/2]
+
+    def __post_init__(self):
+        check_range("v0", self.v0, 0.0, 100.0, lo_open=True)
+        check_range("T", self.T, 0.0, 10.0, lo_open=True)
+        check_range("a", self.a, 0.0, 10.0, lo_open=True)
+        check_range("b", self.b, 0.0, 10.0, lo_open=True)
+        check_range("delta", self.delta, 0.0, 20.0, lo_open=True)
+        check_range("s0", self.s0, 0.0, 50.0)
+        check_range("noise", self.noise, 0.0, 5.0)
+
+
+@dataclass(frozen=True)
+class FollowerStopperParams:
+    """The Follower Stopper's bands and gain (controllers/follower_stopper.py), docs/model.md section 5."""
+    dx10: float = FS.DX10  # band-1 base distance [m]
+    dx20: float = FS.DX20  # band-2 base distance [m]
+    dx30: float = FS.DX30  # band-3 base distance [m]
+    d1: float = FS.D1      # band-1 deceleration [m/s^2]
+    d2: float = FS.D2      # band-2 deceleration [m/s^2]
+    d3: float = FS.D3      # band-3 deceleration [m/s^2]
+    a_max: float = FS.A_MAX  # bound of the lower-level control [m/s^2]
+    c: float = FS.GAP_RECOVERY  # gap-recovery gain; 0 gives the original controller [1/(m s)]
+
+    def __post_init__(self):
+        for name in ("dx10", "dx20", "dx30"):
+            check_range(name, getattr(self, name), 0.0, 100.0)
+        if not self.dx10 < self.dx20 < self.dx30:
+            bad = "dx10" if not self.dx10 < self.dx20 else "dx20"
+            raise ConfigError(f"{bad}={getattr(self, bad)!r} breaks dx10 < dx20 < dx30 "
+                              f"(got {self.dx10}, {self.dx20}, {self.dx30})", bad)
+        for name in ("d1", "d2", "d3", "a_max"):
+            check_range(name, getattr(self, name), 0.0, 20.0, lo_open=True)
+        check_range("c", self.c, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -223,131 +271,3 @@ class ScenarioConfig:
         """The same scenario with its AVs run by `controller` ("idm" is the all-human baseline); a
         policy file only for the "policy" controller."""
         return replace(self, av=replace(self.av, controller=controller, policy=policy if controller == "policy" else ""))
-
-
-# ---- dotted-path access ---------------------------------------------------------------------
-
-def to_dict(cfg):
-    """Nested plain dict of every resolved value."""
-    out = {}
-    for f in fields(cfg):
-        v = getattr(cfg, f.name)
-        out[f.name] = to_dict(v) if is_dataclass(v) else v
-    return out
-
-
-def from_dict(d, base=None):
-    """Rebuild a ScenarioConfig from `to_dict` output (unknown keys are errors)."""
-    flat = dict(_flatten(d))
-    return apply_overrides(base or ScenarioConfig(), flat)
-
-
-def _flatten(d, prefix=""):
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            yield from _flatten(v, key + ".")
-        else:
-            yield key, v
-
-
-def known_keys(cfg=None, prefix=""):
-    """Every dotted key of the config tree."""
-    cfg = cfg or ScenarioConfig()
-    keys = []
-    for f in fields(cfg):
-        v = getattr(cfg, f.name)
-        if is_dataclass(v):
-            keys += known_keys(v, prefix + f.name + ".")
-        else:
-            keys.append(prefix + f.name)
-    return keys
-
-
-def _parse(key, raw, typ):
-    if not isinstance(raw, str):
-        if isinstance(raw, bool):
-            if typ is bool:
-                return raw
-        elif typ is bool and isinstance(raw, int) and raw in (0, 1):
-            return bool(raw)
-        elif typ is float and isinstance(raw, (int, float)):
-            return float(raw)
-        elif typ is int and isinstance(raw, int):
-            return raw
-        elif typ is str and isinstance(raw, str):
-            return raw
-        raise ConfigError(f"{key}={raw!r} is not a valid {typ.__name__}")
-    try:
-        if typ is bool:
-            low = raw.strip().lower()
-            if low in ("1", "true", "yes", "on"):
-                return True
-            if low in ("0", "false", "no", "off"):
-                return False
-            raise ValueError
-        if typ is int:
-            return int(raw)
-        if typ is float:
-            return float(raw)
-        return str(raw)
-    except ValueError:
-        raise ConfigError(f"{key}={raw!r} is not a valid {typ.__name__}") from None
-
-
-def apply_overrides(cfg, overrides):
-    """Return cfg with every dotted KEY=VALUE applied at once, then validated.
-
-    All keys are set before any config is rebuilt, so the order of the overrides never matters
-    (`ring.vehicles=100` with `ring.length=1000` works either way). Unknown keys and bad values
-    raise ConfigError."""
-    tree = _tree(cfg)
-    for key, raw in overrides.items():
-        node, typ = tree, type(cfg)
-        parts = key.split(".")
-        for depth, part in enumerate(parts):
-            names = {f.name: f for f in fields(typ)}
-            if part not in names:
-                where = ".".join(parts[:depth])
-                raise ConfigError(f"unknown key {key!r}; known keys{' under ' + where if where else ''}: "
-                                  f"{', '.join(sorted(names))}")
-            ftype = names[part].type
-            last = depth == len(parts) - 1
-            if is_dataclass(ftype):
-                if last:
-                    raise ConfigError(f"{key!r} is a group; set one of its fields, e.g. {key}.{fields(ftype)[0].name}")
-                node, typ = node[part], ftype
-            elif not last:
-                raise ConfigError(f"unknown key {key!r}; {'.'.join(parts[:depth + 1])} has no sub-keys")
-            else:
-                node[part] = _parse(key, raw, ftype)
-    return _build(type(cfg), tree)
-
-
-def _tree(obj):
-    return {f.name: (_tree(getattr(obj, f.name)) if is_dataclass(getattr(obj, f.name)) else getattr(obj, f.name))
-            for f in fields(obj)}
-
-
-def _build(cls, tree):
-    kw = {}
-    for f in fields(cls):
-        if is_dataclass(f.type):
-            try:
-                kw[f.name] = _build(f.type, tree[f.name])
-            except ConfigError as e:
-                raise e.within(f.name) from None
-        else:
-            kw[f.name] = tree[f.name]
-    return cls(**kw)
-
-
-def parse_set_args(items):
-    """['idm.a=1.0', ...] -> {'idm.a': '1.0', ...}."""
-    out = {}
-    for item in items or ():
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r} must have the form KEY=VALUE, e.g. idm.a=1.0")
-        k, v = item.split("=", 1)
-        out[k.strip()] = v.strip()
-    return out

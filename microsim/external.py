@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from microsim.kernels.external import observe_avs, place_pending, set_actions
 
 

@@ -1,14 +1,22 @@
-"""Where numba keeps the simulator's compiled kernels: a folder keyed by a hash of the source.
+"""Where numba keeps the simulator's compiled kernels: a folder keyed by a hash of the simulator's source.
 
 numba's own cache only checks the modification time of the file that defines a function, not
 of the modules it imports, so editing a shared constant (an accumulator column, a parameter
 index) or a controller the step calls would silently reuse stale machine code. `@kernel` here
 is controllers' decorator (controllers/kernel.py) with one difference: while numba creates the
-dispatcher, its cache folder points at `folder()`, keyed by every source file of controllers/
-and microsim/, so any edit there recompiles everything once. numba's setting is restored right
-after, so importing the package changes neither numba's configuration nor the environment.
-An explicit NUMBA_CACHE_DIR from the user is respected. The command-line tools call
-`prune_old` (importing deletes nothing).
+dispatcher, its cache folder points at `folder()`, keyed by `source_hash()`, so any edit to the
+simulator recompiles everything once. numba's setting is restored right after, so importing the
+package changes neither numba's configuration nor the environment. An explicit NUMBA_CACHE_DIR
+from the user is respected. The command-line tools call `prune_old` (importing deletes nothing).
+
+What the hash covers is the simulator, by construction (docs/architecture.md, "The hashed
+core"): every file of controllers/, the modules at microsim/'s top level (but `__main__.py`, the
+entry point of `python -m microsim`) and microsim/kernels/.
+Every other folder of microsim/ (batch/, output/, cli/, envs/) sits above the simulator and is
+left out, so an edit to a plot, a table, a CLI help string or an engine keeps the compiled
+kernels, the cached warm-ups, resumable sweep rows and Ray workers of the same core. Nothing in
+the core imports from those folders (tests/test_layout.py), and a kernel defined in one of them
+(microsim/envs/slots.py) imports only the core, so numba's check of its own file keeps it current.
 """
 import functools
 import hashlib
@@ -19,24 +27,33 @@ import numba
 
 from controllers.kernel import KERNEL_OPTIONS
 
-_PACKAGES = ("controllers", "microsim")  # everything a kernel can depend on (imitation sits above)
-# inside microsim but above every kernel: editing it recompiles nothing (its own kernels, envs/slots.py,
-# depend on no other file there, so numba's check of their file keeps them current; the engines, their
-# tasks and the sweep hold no kernel)
-_ABOVE = ("microsim/envs", "microsim/engine.py", "microsim/tasks.py", "microsim/sweep.py")
+CORE_KERNELS = "kernels"  # the one folder of microsim/ inside the hashed core; every other one sits above it
+
+
+def core_files(root=None):
+    """The simulator's source files, in hash order: controllers/**, microsim/*.py (but `__main__.py`, the
+    command line's entry point) and microsim/kernels/**."""
+    root = Path(root) if root is not None else Path(__file__).resolve().parent.parent
+    files = list((root / "controllers").rglob("*.py"))
+    files += [f for f in (root / "microsim").glob("*.py") if f.name != "__main__.py"]
+    files += (root / "microsim" / CORE_KERNELS).rglob("*.py")
+    return sorted(files, key=lambda f: f.relative_to(root).as_posix())
+
+
+def tree_hash(root):
+    """The hash of the simulator's source under root (a checkout): each core file's path and bytes."""
+    root = Path(root)
+    h = hashlib.sha256()
+    for f in core_files(root):
+        h.update(f.relative_to(root).as_posix().encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
 
 
 @functools.lru_cache(maxsize=1)
 def source_hash():
-    root = Path(__file__).resolve().parent.parent
-    h = hashlib.sha256()
-    for pkg in _PACKAGES:
-        for f in sorted((root / pkg).rglob("*.py")):
-            if f.relative_to(root).as_posix().startswith(_ABOVE):
-                continue
-            h.update(str(f.relative_to(root)).encode())
-            h.update(f.read_bytes())
-    return h.hexdigest()[:16]
+    """This checkout's `tree_hash`: the key of compiled kernels, warm-up snapshots, sweep rows and Ray workers."""
+    return tree_hash(Path(__file__).resolve().parent.parent)
 
 
 def _base():

@@ -17,8 +17,11 @@ GRID_KEYS = ("mpg", "mpg_paper_code", "mpg_segments", "mpg_segments_paper_code",
              "accel_abs_mean_realized", "mean_speed", "speed_std", "approach_speed", "outflow_vph_per_lane")
 
 
-def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting):
-    """The metrics of one scenario from its accumulator row."""
+def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting, steps=0, updates_before=0.0):
+    """The metrics of one scenario from its accumulator row: the one place that builds the dict of
+    the metrics contract (docs/architecture.md). `steps` is the evaluation window's length and
+    `updates_before` the VEH_UPDATES accumulator at its start, so `vehicle_updates` counts the
+    window's vehicle-updates only."""
     n = acc[ACC.VEH_STEPS]
     mean_v = acc[ACC.SUM_V] / n if n > 0 else float("nan")
     var_v = max(acc[ACC.SUM_V2] / n - mean_v * mean_v, 0.0) if n > 0 else float("nan")
@@ -40,15 +43,15 @@ def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting):
         "safety_hard_stops": int(acc[ACC.HARD_STOPS]),
         "lane_changes": int(acc[ACC.LANE_CHANGES]),
         "lane_change_conflicts": int(acc[ACC.LC_CONFLICTS]),
-        "vehicle_updates": int(acc[ACC.VEH_UPDATES]),
+        "vehicle_updates": int(acc[ACC.VEH_UPDATES] - updates_before),
         "vehicles_entered": int(acc[ACC.ENTERED]),
         "vehicles_exited": int(acc[ACC.EXITED]),
     }
     m["mpg_paper_code"] = m["mpg_by_setup"]["paper-code"]
     # the paper's definitions (docs/model.md section 7): |accel| as a mean of per-step means of the
     # raw command, and mpg as the mean of per-vehicle 50 m segment values
-    steps = acc[ACC.EVAL_STEPS]
-    m["accel_abs_mean_paper"] = acc[ACC.SUM_STEP_A_PAPER] / steps if steps > 0 else float("nan")
+    eval_steps = acc[ACC.EVAL_STEPS]
+    m["accel_abs_mean_paper"] = acc[ACC.SUM_STEP_A_PAPER] / eval_steps if eval_steps > 0 else float("nan")
     m["mpg_segments_by_setup"] = {s: (acc[c] / acc[c + 1] if acc[c + 1] > 0 else float("nan"))
                                   for s, c in SEGMENT_COLUMNS.items()}
     m["mpg_segments"] = m["mpg_segments_by_setup"][cfg.energy.setup]
@@ -58,6 +61,7 @@ def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting):
         m["outflow_vph_per_lane"] = acc[ACC.EXITS] / cfg.sim.horizon * 3600.0 / cfg.road.lanes
         n_appr = acc[ACC.N_APPROACH]
         m["approach_speed"] = acc[ACC.SUM_V_APPROACH] / n_appr if n_appr > 0 else float("nan")
+    m["steps"] = int(steps)
     return m
 
 

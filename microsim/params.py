@@ -24,7 +24,7 @@ _FIELDS = (  # (name, meaning [unit]); the order is the row's column order
     ("delta", "IDM exponent [-]"),
     ("s0", "IDM jam distance [m]"),
     ("noise", "acceleration noise sigma [m/s^2 s^-1/2]"),
-    ("len", "vehicle length [m]"),
+    ("veh_length", "vehicle length [m]"),
     ("a_min", "lower acceleration bound [m/s^2]"),
     ("a_max", "upper acceleration bound [m/s^2]"),
     ("b_emerg", "deceleration the safety bound assumes [m/s^2]"),
@@ -44,7 +44,7 @@ _FIELDS = (  # (name, meaning [unit]); the order is the row's column order
     ("rate", "inflow per lane [veh/h/lane]"),
     ("headways", "modes.Headways of the inflow [-]"),
     ("depart_speed", "insertion speed [m/s]"),
-    ("pen", "AV penetration [-]"),
+    ("penetration", "AV penetration [-]"),
     ("controller", "modes.Controller of the AVs [-]"),
     ("fs_u", "U of the fs controller [m/s]"),
     ("fs_c", "gap-recovery gain [1/(m s)]"),
@@ -67,7 +67,7 @@ _FIELDS = (  # (name, meaning [unit]); the order is the row's column order
     ("half_step", "first step of the evaluation window's second half (segment mpg) [-]"),
     ("gal_rav4", "gallons per gram of fuel, set-up rav4 [gal/g]"),
     ("gal_paper", "gallons per gram, set-up paper-code [gal/g]"),
-    ("pol", "index of the scenario's policy among the batch's KernelPolicies [-]"),
+    ("policy_index", "index of the scenario's policy among the batch's KernelPolicies [-]"),
 )
 
 # the record of one scenario's parameters, every field a float64 (flags 0/1, modes as their codes)
@@ -101,7 +101,7 @@ def pack(cfg, collect=0.0, salt=0, policy=0):
     _, gal_per_g = setup_arrays()
     vals = Params(
         v0=idm.v0, T=idm.T, a=idm.a, b=idm.b, delta=idm.delta, s0=idm.s0, noise=idm.noise,
-        len=veh.length, a_min=veh.accel_min, a_max=veh.accel_max, b_emerg=veh.emergency_decel,
+        veh_length=veh.length, a_min=veh.accel_min, a_max=veh.accel_max, b_emerg=veh.emergency_decel,
         lc_on=float(lc.enabled and not ring and r.lanes > 1 and lc.frequency > 0),
         lc_freq=lc.frequency, lc_polite=lc.politeness, lc_thresh=lc.threshold,
         lc_bsafe=lc.safe_decel, lc_bias=lc.keep_right_bias,
@@ -109,7 +109,7 @@ def pack(cfg, collect=0.0, salt=0, policy=0):
         speed_limit=r.speed_limit, end_speed=r.speed_limit if ring else r.end_speed,
         slow_start=np.inf if ring else r.slow_start, ctrl_start=c0, ctrl_end=c1,
         rate=0.0 if ring else inf.rate, headways=float(Headways.of(inf.headways)), depart_speed=inf.depart_speed,
-        pen=av.penetration, controller=float(Controller.of(av.controller)),
+        penetration=av.penetration, controller=float(Controller.of(av.controller)),
         fs_u=av.u, fs_c=fs.c, fs_amax=fs.a_max, fs_dx10=fs.dx10, fs_dx20=fs.dx20, fs_dx30=fs.dx30,
         fs_d1=fs.d1, fs_d2=fs.d2, fs_d3=fs.d3,
         dt=cfg.sim.dt, warmup_steps=float(cfg.sim.warmup_steps),
@@ -119,6 +119,6 @@ def pack(cfg, collect=0.0, salt=0, policy=0):
         approach_start=np.inf if ring else r.slow_start - APPROACH_ZONE,
         half_step=float(cfg.sim.warmup_steps + cfg.sim.horizon_steps // 2),
         gal_rav4=gal_per_g[SETUP_NAMES.index("rav4")], gal_paper=gal_per_g[SETUP_NAMES.index("paper-code")],
-        pol=float(policy),
+        policy_index=float(policy),
     )
     return np.array(vals, dtype=np.float64)

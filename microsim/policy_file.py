@@ -9,7 +9,7 @@ import numpy as np
 
 from controllers.observations import input_dim
 from controllers.policy import PolicyArrays
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from microsim.io import write_npz
 
 FORMAT = "microsim-mlp"

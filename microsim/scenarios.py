@@ -1,9 +1,9 @@
 """Named presets (docs/architecture.md) and the 27-cell grid of boundary conditions (docs/model.md section 4)."""
 from dataclasses import replace
 
-from controllers.validation import ConfigError
-from microsim.config import (InflowConfig, LaneChangeParams, RingConfig, RoadConfig, ScenarioConfig, SimConfig,
-                             apply_overrides)
+from microsim.errors import ConfigError
+from microsim.config import InflowConfig, LaneChangeParams, RingConfig, RoadConfig, ScenarioConfig, SimConfig
+from microsim.overrides import apply_overrides
 
 GRID_INFLOWS = tuple(range(1900, 2301, 50))   # [veh/h/lane]
 GRID_END_SPEEDS = (5.0, 6.0, 7.0)             # [m/s]

@@ -7,7 +7,7 @@ import numpy as np
 
 from controllers.policy import empty as no_policy, for_kernel
 from controllers.observations import input_dim
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from microsim import policy_file, snapshot
 from microsim.accumulators import VEH_UPDATES
 from microsim.energy import COEFFS, SETUP_NAMES, setup_arrays
@@ -16,7 +16,8 @@ from microsim.metrics import scenario_metrics
 from microsim.params import pack
 from microsim.record import RecordBuffers
 from microsim.kernels.lane_passes import LANE_RUN
-from microsim.state import Data, copy_state, make_state, make_work, no_data, scenarios_of
+from microsim.kernels.work import make_work
+from microsim.state import Data, copy_state, make_state, no_data, scenarios_of
 
 _MODELS, _ = setup_arrays()
 assert SETUP_NAMES == ("rav4", "paper-code")  # the kernel's two fuel columns, in this order
@@ -92,9 +93,12 @@ def load_policies(configs, loaded=None):
         if meta["history"] != c.obs.history or abs(meta["every_s"] - c.obs.every) > 1e-9:
             raise ConfigError(f"obs.history={c.obs.history} obs.every={c.obs.every:g} do not match the policy "
                               f"{path!r}, trained with history={meta['history']} every={meta['every_s']:g}")
+        if not np.array_equal(pol.sizes, arrays[0].sizes if arrays else pol.sizes):
+            raise ConfigError(f"av.policy={path!r} has layer sizes {pol.sizes.tolist()}, but the batch's first "
+                              f"policy has {arrays[0].sizes.tolist()}; one batch runs one architecture")
         arrays.append(pol)
     index = [paths.index(c.av.policy) if c.av.controller == "policy" else 0 for c in configs]
-    return for_kernel(arrays, paths), index
+    return for_kernel(arrays), index
 
 
 class Stepper:
@@ -277,10 +281,8 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
         bar.close()
     metrics = []
     for b, c in enumerate(configs):
-        m = scenario_metrics(state.acc[b], c, state.active[b].sum(), state.waiting[b].sum())
-        m["steps"] = H
-        m["vehicle_updates"] = int(state.acc[b, VEH_UPDATES] - updates_before[b])  # of the evaluation window
-        metrics.append(m)
+        metrics.append(scenario_metrics(state.acc[b], c, state.active[b].sum(), state.waiting[b].sum(), H,
+                                        updates_before[b]))
     trajs = []
     if every:
         length = c0.ring.length if c0.is_ring else c0.road.length

@@ -12,17 +12,15 @@ from pathlib import Path
 
 import numpy as np
 
-from microsim.config import AVConfig, EnergyConfig, ObsConfig, to_dict
+from microsim.errors import SnapshotError
+from microsim.config import AVConfig, EnergyConfig, ObsConfig
+from microsim.overrides import to_dict
 from microsim.jit_cache import source_hash
 from microsim.accumulators import NACC
 from microsim.io import write_npz
 from microsim.state import State, scenarios_of
 
 SNAPSHOT_VERSION = 6  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
-
-
-class SnapshotError(ValueError):
-    """A snapshot file is corrupt or does not fit the scenario."""
 
 
 def save(path, state, b=None, meta=None):

@@ -2,7 +2,8 @@
 import numpy as np
 
 from microsim.params import pack
-from microsim.state import empty_state, make_work
+from microsim.kernels.work import make_work
+from microsim.state import empty_state
 from microsim import rng
 
 
@@ -52,10 +53,10 @@ def compute_accelerations(st, wk, P, lanes):
     """Run phase 2 (accelerations, noise drawn inside) of scenario 0 at the state's current step."""
     from controllers import policy
     from microsim.energy import COEFFS, setup_arrays
-    from microsim.kernels.step import sweep
+    from microsim.kernels.step import advance_lanes
     from microsim.params import read
     from microsim.state import no_data
     p = read(P, 0)
-    sweep(p, 0, int(st.step[0]), st, wk, lanes, st.rng[0], policy.empty(), no_data(1), setup_arrays()[0], COEFFS,
+    advance_lanes(p, 0, int(st.step[0]), st, wk, lanes, st.rng[0], policy.empty(), no_data(1), setup_arrays()[0], COEFFS,
           True, False)
     return p

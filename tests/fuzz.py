@@ -37,10 +37,11 @@ import numpy as np
 from hypothesis import strategies as st
 
 from controllers.observations import input_dim
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from microsim import accumulators as ACC
 from microsim import external, policy_file, scenarios
-from microsim.config import CONTROLLERS, ENERGY_SETUPS, HEADWAYS, LIMIT_MODELS, parse_set_args
+from microsim.config import CONTROLLERS, ENERGY_SETUPS, HEADWAYS, LIMIT_MODELS
+from microsim.overrides import parse_set_args
 from microsim.kernels.step import SEGMENT_MPG_MAX
 from microsim.metrics import scenario_metrics
 from microsim.params import pack
@@ -556,7 +557,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.replay:
         return replay(args.replay[0], args.replay[1:])
-    from microsim.table import render
+    from microsim.output.table import render
     counts, coverage, failures, wall = fuzz(args.cases, args.seed, args.every_step)
     total = sum(counts.values())
     print(render(["cases", "passed", "refusals", "failures", "wall_s"],

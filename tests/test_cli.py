@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from microsim.cli import main
+from microsim.cli.main import main
 
 REQUIRED = ("scenario", "seed", "config", "dt", "steps", "vehicle_updates", "wall_s", "mean_speed", "speed_std",
             "accel_abs_mean", "mpg", "vehicles_final", "vehicles_waiting", "collisions", "safety_interventions",

@@ -4,10 +4,10 @@ import json
 
 import pytest
 
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from microsim import scenarios
-from microsim.config import (RingConfig, RoadConfig, ScenarioConfig, VehicleParams, apply_overrides, from_dict,
-                             known_keys, parse_set_args, to_dict)
+from microsim.config import RingConfig, RoadConfig, ScenarioConfig, VehicleParams
+from microsim.overrides import apply_overrides, from_dict, known_keys, parse_set_args, to_dict
 
 
 @pytest.fixture

@@ -14,7 +14,7 @@ gym = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env, data_equivalence  # noqa: E402
 from gymnasium.vector import AutoresetMode, SyncVectorEnv  # noqa: E402
 
-from controllers.validation import ConfigError  # noqa: E402
+from microsim.errors import ConfigError  # noqa: E402
 from microsim import scenarios  # noqa: E402
 from microsim.envs import MixedAutonomyEnv, MixedAutonomyVectorEnv, registration  # noqa: E402
 from microsim.envs.episodes import default_max_avs  # noqa: E402
@@ -30,7 +30,7 @@ def _run(code):
 
 
 def test_import_microsim_imports_no_rl_library():
-    loaded = _run("import sys, microsim, microsim.simulate, microsim.external, microsim.runs, microsim.cli\n"
+    loaded = _run("import sys, microsim, microsim.simulate, microsim.external, microsim.batch.runs, microsim.cli\n"
                   "print(*[m for m in ('gymnasium', 'pettingzoo', 'stable_baselines3') if m in sys.modules])")
     assert loaded == []
     loaded = _run("import sys, microsim.envs\n"

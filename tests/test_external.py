@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from microsim import external, scenarios
 from microsim.kernels.longitudinal import fs_raw
 from microsim.params import read

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
-from controllers.follower_stopper import (NO_LEADER_GAP, FollowerStopperParams, command_speed, fs_command_speed,
-                                          track_speed)
-from controllers.validation import ConfigError
+from controllers.follower_stopper import NO_LEADER_GAP, command_speed, fs_command_speed, track_speed
+from microsim.config import FollowerStopperParams
+from microsim.errors import ConfigError
 
 P = FollowerStopperParams()
 
@@ -156,7 +156,7 @@ def test_track_speed_respects_a_max(v_cmd, v, dt, a_max):
 def test_params_reject_bad_values(field, value):
     """The parameter class names its own field; a scenario config adds the path the user typed."""
     from microsim import scenarios
-    from microsim.config import apply_overrides
+    from microsim.overrides import apply_overrides
     with pytest.raises(ConfigError, match=rf"^{field}="):
         FollowerStopperParams(**{field: value})
     with pytest.raises(ConfigError, match=rf"^av\.fs\.{field}="):
@@ -172,7 +172,7 @@ def test_params_reject_unordered_bands(bands):
 
 def test_unordered_band_error_names_the_dotted_key():
     from microsim import scenarios
-    from microsim.config import apply_overrides
+    from microsim.overrides import apply_overrides
     with pytest.raises(ConfigError, match=r"^dx10=6.0 breaks"):
         FollowerStopperParams(dx10=6.0)
     with pytest.raises(ConfigError, match=r"^av\.fs\.dx10=6.0 breaks"):
@@ -185,7 +185,7 @@ def test_params_accept_original_controller():
 
 def test_gap_recovery_closes_the_gap_the_original_keeps():
     """Paper Figure 3: after an error opens a gap, c = 0 keeps it and c = 0.001 closes it."""
-    from microsim.gap_recovery import run
+    from imitation.gap_recovery import run
 
     t, gap0, *_ = run(0.0)
     t, gap1, *_ = run(0.001)
@@ -197,7 +197,7 @@ def test_gap_recovery_closes_the_gap_the_original_keeps():
 
 
 def test_gap_recovery_cli_writes_the_figure(tmp_path):
-    from microsim.cli import main
+    from imitation.cli import main
 
     assert main(["gap-recovery", "--out", str(tmp_path)]) == 0
     assert (tmp_path / "gap_recovery.png").stat().st_size > 10_000

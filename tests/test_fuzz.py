@@ -139,7 +139,7 @@ def test_a_case_prints_as_a_replay_line_that_round_trips():
     case = fuzz.Case("ring", (("idm.noise", 0.30000000000000004), ("road.approach", True), ("road.lanes", 2)))
     assert case.replay() == ("python -m tests.fuzz --replay ring idm.noise=0.30000000000000004 road.approach=true "
                              "road.lanes=2")
-    from microsim.config import parse_set_args
+    from microsim.overrides import parse_set_args
     assert scenarios.get("ring", parse_set_args(case.as_sets())) == scenarios.get("ring", dict(case.overrides))
 
 

@@ -4,9 +4,10 @@ import math
 import pytest
 from hypothesis import given, strategies as st
 
-from controllers.idm import (GAP_FLOOR, IDMParams, desired_gap, equilibrium_gap, equilibrium_speed, free_term,
-                             idm_accel, idm_free_accel)
-from controllers.validation import ConfigError
+from controllers.idm import (GAP_FLOOR, desired_gap, equilibrium_gap, equilibrium_speed, free_term, idm_accel,
+                             idm_free_accel)
+from microsim.config import IDMParams
+from microsim.errors import ConfigError
 
 P = IDMParams()  # the paper's Table 1: v0 = 30, T = 1, a = 1.3, b = 2, delta = 4, s0 = 2
 
@@ -161,7 +162,7 @@ def test_free_term_integer_like_deltas():
 def test_params_reject_bad_values(field, value):
     """The parameter class names its own field; a scenario config adds the path the user typed."""
     from microsim import scenarios
-    from microsim.config import apply_overrides
+    from microsim.overrides import apply_overrides
     with pytest.raises(ConfigError, match=rf"^{field}="):
         IDMParams(**{field: value})
     with pytest.raises(ConfigError, match=rf"^idm\.{field}="):

@@ -10,9 +10,10 @@ from hypothesis import given, settings, strategies as hst
 
 from controllers import policy
 from microsim import policy_file
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from imitation import config as tc
-from imitation.dagger import CheckpointError, train
+from imitation.dagger import train
+from microsim.errors import CheckpointError
 from imitation.model import export, make_model
 
 TINY = {"preset": "highway-1lane", "scenario.sim.warmup": "300", "scenario.sim.horizon": "60",

@@ -8,11 +8,11 @@ from dataclasses import replace
 import numba
 import numpy as np
 
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 import pytest
 from numpy.testing import assert_array_equal
 
-from controllers.idm import IDMParams
+from microsim.config import IDMParams
 from microsim import accumulators as ACC
 from microsim.config import (AVConfig, InflowConfig, LaneChangeParams, RingConfig, RoadConfig, ScenarioConfig,
                              SimConfig)
@@ -312,17 +312,18 @@ def test_lane_change_never_forces_actual_new_follower_below_bsafe():
     ("ring", {"av.controller": "fs", "av.penetration": 2 / 22, "sim.warmup": 30.0}),
     ("highway-1lane", {"av.controller": "expert", "av.penetration": 0.1, "sim.warmup": 60.0, "sim.horizon": 60.0}),
 ])
-def test_one_sweep_step_equals_the_two_sweeps_of_a_lane_change_step(preset, overrides):
+def test_one_fused_pass_equals_the_two_passes_of_a_lane_change_step(preset, overrides):
     """Without lane changes a step does the accelerations and the move in one pass over each
     lane, carrying the leader's state; as two passes, the way a step with lane changes runs
     them, every array and accumulator must come out the same, bit for bit (AVs included)."""
     from controllers import policy
     from microsim import scenarios
     from microsim.energy import COEFFS, setup_arrays
-    from microsim.kernels.step import sweep
+    from microsim.kernels.step import advance_lanes
     from microsim.params import read
     from microsim.simulate import simulate
-    from microsim.state import make_work, no_data
+    from microsim.kernels.work import make_work
+    from microsim.state import no_data
 
     cfg = scenarios.get(preset, overrides)
     start = simulate(cfg, use_cache=False).state
@@ -333,7 +334,7 @@ def test_one_sweep_step_equals_the_two_sweeps_of_a_lane_change_step(preset, over
         for st, passes in ((one, [(True, True)]), (two, [(True, False), (False, True)])):
             wk = make_work(1, st.order.shape[1], st.x.shape[1])
             for do_accel, do_move in passes:
-                sweep(p, 0, int(st.step[0]), st, wk, cfg.road.lanes, st.rng[0], policy.empty(), no_data(1), models,
+                advance_lanes(p, 0, int(st.step[0]), st, wk, cfg.road.lanes, st.rng[0], policy.empty(), no_data(1), models,
                       COEFFS, do_accel, do_move)
             st.step[0] += 1
     for name in State._fields:

@@ -19,7 +19,7 @@ def _cfg(**ov):
 def _proposals(cfg, vehicles):
     st, wk, P = highway_state(cfg, vehicles)
     p = compute_accelerations(st, wk, P, cfg.road.lanes)
-    n = propose(p, st.x[0], st.v[0], wk.free[0], wk.cap[0], wk.a_cmd[0], st.is_av[0], st.order[0], st.count[0],
+    n = propose(p, st.x[0], st.v[0], wk.free_term[0], wk.cap[0], wk.a_cmd[0], st.is_av[0], st.order[0], st.count[0],
                 st.rng[0], cfg.road.lanes, wk.prop[0], wk.prop_tl[0], wk.prop_j[0], wk.prop_nf[0], wk.prop_a[0],
                 wk.prop_raw[0], wk.lc_rows[0], wk.lc_x[0])
     return [(int(wk.prop[0, m]), int(wk.prop_tl[0, m])) for m in range(n)], st
@@ -99,7 +99,7 @@ def _every_candidate(p, st, wk, lanes):
                 continue
             j_r = insertion_index(order[l - 1], count[l - 1], x, x[i]) if l > 0 else 0
             j_l = insertion_index(order[l + 1], count[l + 1], x, x[i]) if l + 1 < lanes else 0
-            tl, j, nf, a_new, raw = best_change(p, x, st.v[0], wk.free[0], wk.cap[0], wk.a_cmd[0], st.is_av[0],
+            tl, j, nf, a_new, raw = best_change(p, x, st.v[0], wk.free_term[0], wk.cap[0], wk.a_cmd[0], st.is_av[0],
                                                  order, count, lanes, l, k, j_r, j_l, False)
             if tl >= 0:
                 out.append((int(i), int(tl), int(j), int(nf), float(a_new), float(raw)))
@@ -121,7 +121,7 @@ def test_the_filter_drops_no_change(seed, n, av_share, polite):
     st, wk, P = highway_state(cfg, veh)
     p = compute_accelerations(st, wk, P, lanes)
     expected = _every_candidate(p, st, wk, lanes)
-    m = propose(p, st.x[0], st.v[0], wk.free[0], wk.cap[0], wk.a_cmd[0], st.is_av[0], st.order[0], st.count[0],
+    m = propose(p, st.x[0], st.v[0], wk.free_term[0], wk.cap[0], wk.a_cmd[0], st.is_av[0], st.order[0], st.count[0],
                 st.rng[0], lanes, wk.prop[0], wk.prop_tl[0], wk.prop_j[0], wk.prop_nf[0], wk.prop_a[0], wk.prop_raw[0],
                 wk.lc_rows[0], wk.lc_x[0])
     got = [(int(wk.prop[0, q]), int(wk.prop_tl[0, q]), int(wk.prop_j[0, q]), int(wk.prop_nf[0, q]),

@@ -21,7 +21,7 @@ from microsim.simulate import Stepper
 from microsim.state import make_state
 
 P = read(pack(scenarios.get("i210"))[None], 0)
-LENGTH, B_E, DT = P.len, P.b_emerg, P.dt  # [m], [m/s^2], [s]
+LENGTH, B_E, DT = P.veh_length, P.b_emerg, P.dt  # [m], [m/s^2], [s]
 
 
 def sequential(xs, vs, at, has0, x0, v0):

@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from controllers.idm import IDMParams, equilibrium_gap, equilibrium_speed
+from controllers.idm import equilibrium_gap, equilibrium_speed
+from microsim.config import IDMParams
 from microsim import scenarios
 from microsim.simulate import simulate
 

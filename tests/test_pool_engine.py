@@ -1,11 +1,12 @@
-"""microsim.engine.PoolEngine, which runs the local study's evaluations on its training processes:
+"""microsim.batch.engine.PoolEngine, which runs the local study's evaluations on its training processes:
 the same numbers as the local engine, in task order, with done() once per task."""
 import json
 import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor
 
-from microsim import scenarios, tasks
-from microsim.engine import LocalEngine, PoolEngine
+from microsim import scenarios
+from microsim.batch import tasks
+from microsim.batch.engine import LocalEngine, PoolEngine
 
 
 def _square(x):

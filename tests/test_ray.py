@@ -14,9 +14,9 @@ import pytest
 import ray
 
 from imitation.cli import main as imitation_main
-from microsim.cli import main
-from microsim.engine import LocalEngine, RayEngine
-from microsim.sweep import sweep
+from microsim.cli.main import main
+from microsim.batch.engine import LocalEngine, RayEngine
+from microsim.batch.sweep import sweep
 
 TINY = ["highway-1lane", "--set", "sim.warmup=60", "--set", "sim.horizon=60"]
 

@@ -14,10 +14,9 @@ import pytest
 from hypothesis import given, settings, strategies as hst
 from numpy.testing import assert_allclose, assert_array_equal
 
-from controllers.follower_stopper import FollowerStopperParams
-from controllers.idm import IDMParams
+from microsim.config import FollowerStopperParams, IDMParams
 from microsim import accumulators as ACC
-from microsim import reference as R
+from tests import reference as R
 from microsim import rng as mrng
 from microsim.config import (AVConfig, InflowConfig, LaneChangeParams, RingConfig, RoadConfig, ScenarioConfig,
                              SimConfig)

@@ -11,7 +11,8 @@ import pytest
 from hypothesis import given, settings, strategies as hst
 
 from builders import highway_state
-from controllers.idm import IDMParams, equilibrium_gap
+from controllers.idm import equilibrium_gap
+from microsim.config import IDMParams
 from microsim import scenarios
 from microsim.energy import METERS_PER_MILE, fuel_rate, gallons
 from microsim.metrics import scenario_metrics

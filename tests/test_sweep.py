@@ -7,10 +7,10 @@ import sys
 
 import pytest
 
-from microsim import tasks
-from microsim.cli import main
-from microsim.engine import LocalEngine, get_engine
-from microsim.sweep import parse_vary, plan
+from microsim.batch import tasks
+from microsim.cli.main import main
+from microsim.batch.engine import LocalEngine, get_engine
+from microsim.batch.sweep import parse_vary, plan
 
 TINY = ["highway-1lane", "--set", "sim.warmup=60", "--set", "sim.horizon=60"]
 VARY = ["--vary", "av.penetration=0.05,0.1", "--vary", "road.end_speed=5,6,7", "--controller", "expert"]
@@ -53,7 +53,7 @@ class Interrupting(LocalEngine):
 
 
 def test_interrupted_sweep_resumes_without_recomputing(tmp_path, capsys):
-    from microsim.sweep import sweep
+    from microsim.batch.sweep import sweep
     out = tmp_path / "s"
     args = dict(preset="highway-1lane", vary=["road.end_speed=5,6,7", "idm.a=1.0,1.3"],
                 sets=["sim.warmup=60", "sim.horizon=60"], out=out, batch=2, progress=False, quiet=True)
@@ -104,6 +104,6 @@ def test_engine_names_are_checked():
 
 
 def test_microsim_imports_no_ray():
-    code = ("import sys, microsim, microsim.engine, microsim.tasks, microsim.sweep, microsim.cli, imitation.study; "
+    code = ("import sys, microsim, microsim.batch.engine, microsim.batch.tasks, microsim.batch.sweep, microsim.cli, imitation.study; "
             "assert 'ray' not in sys.modules, 'ray imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -2,9 +2,9 @@
 `env.reward.energy=-10`), frozen and validated like every config of the project."""
 from dataclasses import dataclass, field
 
-from controllers.validation import ConfigError, check_range
+from microsim.errors import ConfigError, check_range
 from microsim import scenarios
-from microsim.config import apply_overrides
+from microsim.overrides import apply_overrides
 
 PREFIX = "env."  # the dotted keys of an EnvConfig start with it; every other key is the scenario's
 

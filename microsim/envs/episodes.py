@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from controllers.observations import SPEED_SCALE, input_dim
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from microsim import external
 from microsim.envs.config import action_steps
 from microsim.envs.rewards import ScenarioComponents

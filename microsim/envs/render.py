@@ -1,11 +1,11 @@
 """render(): an RGB time-space strip per scenario, position up (downstream at the top), env steps
 to the right (the newest last), coloured by the mean speed of each position bin over all lanes
-on the colours of microsim.plots.timespace (red stopped, green free), AVs black, empty road grey."""
+on the colours of microsim.output.plots.timespace (red stopped, green free), AVs black, empty road grey."""
 import numpy as np
 
 HEIGHT = 128        # position bins of a frame [-]
 WIDTH = 256         # env steps a frame shows [-]
-SPEED_CMAP = "RdYlGn"  # as microsim.plots.SPEED_CMAP; named here so rendering never selects a plot backend
+SPEED_CMAP = "RdYlGn"  # as microsim.output.plots.SPEED_CMAP; named here so rendering never selects a plot backend
 EMPTY_RGB = (200, 200, 200)  # a bin without vehicles, grey [0-255]
 AV_RGB = (0, 0, 0)           # a bin holding an AV, black [0-255]
 

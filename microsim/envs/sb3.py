@@ -6,7 +6,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env import VecEnv
 
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 
 
 def _split(info, num_envs):

@@ -18,7 +18,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError
 from microsim.envs import info as I
 from microsim.envs import spaces
 from microsim.envs.config import resolve

@@ -12,14 +12,14 @@ AV_CREDIT_EPS = 1e-9  # [-] so that n vehicles at share 1/n give exactly one AV 
 
 @kernel
 def av_mode(p):
-    return int(p.controller) != Controller.IDM and p.pen > 0.0
+    return int(p.controller) != Controller.IDM and p.penetration > 0.0
 
 
 @kernel
 def place_avs(p, b, st, n_lanes, rs):
     """End of warm-up: in each lane, every (1/p)-th vehicle upstream of the slow segment becomes an AV,
     counted front to back from a random offset; the same per-lane credit then drives the inflow."""
-    pen = p.pen
+    pen = p.penetration
     for l in range(n_lanes):
         credit = uniform(rs)
         for k in range(st.count[b, l]):
@@ -62,7 +62,7 @@ def insertion_safe(p, b, st, l, v_in):
     if n == 0:
         return True
     tail = st.order[b, l, n - 1]
-    gap = st.x[b, tail] - p.len
+    gap = st.x[b, tail] - p.veh_length
     if gap <= 0.0:
         return False
     return human_accel(p, 0.0, v_in, True, st.v[b, tail], gap) >= -p.b
@@ -91,7 +91,7 @@ def inflow(p, b, st, n_lanes, t_next, eval_window, rs):
         st.vid[b, i] = int(st.acc[b, ACC.ENTERED])
         is_av = False
         if avs:
-            st.av_credit[b, l] += p.pen
+            st.av_credit[b, l] += p.penetration
             if st.av_credit[b, l] >= 1.0 - AV_CREDIT_EPS:
                 st.av_credit[b, l] -= 1.0
                 is_av = True

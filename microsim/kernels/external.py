@@ -51,7 +51,7 @@ def observe_avs(P, st, obs, raw, vid, slot, n_avs):
                     x_l, v_l = x[j] + p.length, v[j]
                 else:
                     x_l, v_l = 0.0, 0.0
-                gap = x_l - p.len - xi if has else 0.0
+                gap = x_l - p.veh_length - xi if has else 0.0
                 if m < M:
                     o0, o1, o2 = observe(v[i], has, v_l, gap)
                     build_input(obs[b, m], o0, o1, o2, st.hist[b, i], st.hist_n[b, i])

@@ -30,7 +30,7 @@ def mobil(p, a_c, a_new, d_of, left, has_nl, x_nl, v_nl, xi, vi, has_nf, x_nf, v
     free-road term and limit cap; a_nf: its acceleration now behind nl, or nan to work it out).
     Returns incentive - threshold (> 0: change), or -inf if unsafe.
     """
-    length = p.len
+    length = p.veh_length
     if has_nl and x_nl - length - xi <= 0.0:
         return -np.inf
     if has_nf and xi - length - x_nf <= 0.0:
@@ -135,7 +135,7 @@ def _mark_hopeful(p, x, v, free, cap, a_cmd, is_av, order, count, l, tl, ring, b
     and get the IDM terms worked out, in a loop without a branch on the data: a loop that
     branches on these tests mispredicts often, and that, not the arithmetic, was most of the
     phase's cost."""
-    length, b_safe = p.len, p.lc_bsafe
+    length, b_safe = p.veh_length, p.lc_bsafe
     n, nt = count[l], count[tl]
     side = 0 if tl < l else 1
     thr = p.lc_thresh + (p.lc_bias if side == 1 else -p.lc_bias)
@@ -172,7 +172,7 @@ def _mark_hopeful(p, x, v, free, cap, a_cmd, is_av, order, count, l, tl, ring, b
 def best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l, k, j_r, j_l, ring):
     """The candidate at rank k of lane l: (target lane or -1, insertion index, new follower or
     -1, a_new, its raw value) of its best change by `mobil`, right first (it wins a tie)."""
-    length = p.len
+    length = p.veh_length
     n = count[l]
     i = order[l, k]
     xi, vi, fi, ci = x[i], v[i], free[i], cap[i]
@@ -233,7 +233,7 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
         m, r0, r1, r2, r3 = _candidates(is_av, order, count, l, p_look, buf, r0, r1, r2, r3)
         for tl in (l - 1, l + 1):
             if 0 <= tl < n_lanes:
-                _insertion(xs, count, l, tl, p.len, buf, m)
+                _insertion(xs, count, l, tl, p.veh_length, buf, m)
                 _mark_hopeful(p, x, v, free, cap, a_cmd, is_av, order, count, l, tl, ring, buf, m)
         for q in range(m):
             if not buf[_FLAGS, q] & _HOPEFUL:
@@ -278,7 +278,7 @@ def lane_changes(p, b, st, wk, n_lanes, rs):
     moved = wk.lane_moved[b]
     moved[:] = 0
     prop, prop_tl, prop_a, prop_raw = wk.prop[b], wk.prop_tl[b], wk.prop_a[b], wk.prop_raw[b]
-    n_prop = propose(p, x, st.v[b], wk.free[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b], st.count[b],
+    n_prop = propose(p, x, st.v[b], wk.free_term[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b], st.count[b],
                      rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw, wk.lc_rows[b],
                      wk.lc_x[b])
     if n_prop == 0:

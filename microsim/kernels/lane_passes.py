@@ -1,7 +1,7 @@
 """The passes of a step over one lane's vehicles, held contiguous in lane order (front first).
 
 The step (microsim/kernels/step.py) loads a lane's positions, speeds and AV flags from their
-slots into the rows of `Work.lane` and `Work.lane_flags` (`load`: gathers, or copies where the
+slots into the rows of `Work.rows` and `Work.row_flags` (`load`: gathers, or copies where the
 slots are consecutive, as a ring's are), runs the passes below over them, and stores the results
 back (`store`). With lane changes between the accelerations and the move, a lane that fits in one
 run keeps rows of its own across them. Two rules make the passes fast, both measured
@@ -31,7 +31,7 @@ from microsim.modes import RoadKind
 from microsim.rng import normal_r
 
 LANE_RUN = 512  # [vehicles] a lane is stepped in runs of this many, so that its rows (14 x 4 KB) stay in cache
-# rows of Work.lane[b, r] (a set of rows per lane of a multi-lane road, and one shared): each row one
+# rows of Work.rows[b, r] (a set of rows per lane of a multi-lane road, and one shared): each row one
 # quantity of the lane being stepped, in lane order
 X, V, FREE, CAP, RAW, A_CMD, A_TOT, EPS, X_NEW, V_NEW, A_MET, A_REAL, FUEL1, FUEL2 = range(14)
 LANE_ROWS = 14
@@ -42,7 +42,7 @@ REC_COLS = 8  # [-] 64 bytes: one cache line
 # entries of Work.eval_sums: a step's sums over its evaluated vehicle-steps (evaluation_sums)
 SUM_V, SUM_V2, SUM_A, SUM_FUEL1, SUM_FUEL2, SUM_D, SUM_A_REAL, SUM_V_APPR, SUM_RAW = range(9)
 N_SUMS = 9
-# rows of Work.lane_flags
+# rows of Work.row_flags
 AV, OK, CODE = range(3)
 FLAG_ROWS = 3
 
@@ -120,7 +120,7 @@ def gather_record(order_l, n, rec, ac, eps, rw):
 def human_accels(p, xs, vs, n, has0, x0, v0, free, raw):
     """Every vehicle's IDM free-road term and raw IDM acceleration behind the one ahead of it
     (an AV's are replaced later). Vehicle 0's leader is (x0, v0) if has0, else it has none."""
-    length = p.len
+    length = p.veh_length
     if n == 0:
         return
     f0 = free_accel(p, xs[0], vs[0])
@@ -191,7 +191,7 @@ def moves(p, xs, vs, at, n, xn, vn):
 def bound_holds(p, xn, vn, n, has0, x0, v0, ok):
     """ok[k] = 1 where vehicle k's unbounded step keeps the safety bound behind its leader's
     unbounded step (vehicle 0: behind (x0, v0) if has0), with safe_step's test and operations."""
-    length, b_e = p.len, p.b_emerg
+    length, b_e = p.veh_length, p.b_emerg
     if n == 0:
         return
     g = x0 - length - xn[0]
@@ -207,7 +207,7 @@ def settle(p, xs, vs, at, ac, ok, n, has0, x0, v0, xn, vn, am, code):
     leader's step was bounded, is stepped by safe_step behind its leader's final state. am[k]
     is the metric acceleration: the command, or less if the bound held the vehicle back.
     Returns the counts of bounded steps, hard stops and collisions."""
-    dt, length, b_e = p.dt, p.len, p.b_emerg
+    dt, length, b_e = p.dt, p.veh_length, p.b_emerg
     n_safe, n_hard, n_coll = 0, 0, 0
     c = 0
     for k in range(n):

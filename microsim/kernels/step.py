@@ -2,7 +2,7 @@
 
 Phases (docs/architecture.md): 1 order (lane lists are kept sorted), 2 accelerations, 3 lane changes,
 4 safety bound + ballistic integration with the online accumulators, 5 boundaries. Without
-lane changes, 2 and 4 run in one pass over the lanes (`sweep`).
+lane changes, 2 and 4 run in one pass over the lanes (`advance_lanes`).
 Random draws, in this order each step: at the warm-up step only, one uniform per lane for the
 AV placement offset; one normal per noisy vehicle, in lane order front first; one uniform per
 human who might reconsider its lane, in the same order; then inflow (Poisson headways only).
@@ -22,7 +22,7 @@ from microsim.kernels.longitudinal import av_accel, bounded_av_accel, expert_acc
 from microsim.modes import Controller, RoadKind
 from microsim.params import read
 from microsim.rng import splitmix64
-from microsim.state import RNG_PAD
+from microsim.kernels.work import RNG_PAD
 
 
 @kernel
@@ -50,14 +50,14 @@ def av_command(p, s, k, i, xs, vs, has, x_l, v_l, rw, ac, hist, hist_n, obs_in, 
     kind = int(p.controller)
     collect = p.collect > 0.0 and s >= p.warmup_steps
     xi, vi = xs[k], vs[k]
-    gap = x_l - p.len - xi if has else 0.0
+    gap = x_l - p.veh_length - xi if has else 0.0
     v_l = v_l if has else 0.0
     o0, o1, o2 = observe(vi, has, v_l, gap)
     if _in_control(p, xi):
         if kind == Controller.POLICY or collect:
             build_input(obs_in, o0, o1, o2, hist[i], hist_n[i])
         if kind == Controller.POLICY:
-            k_pol = int(p.pol)
+            k_pol = int(p.policy_index)
             out = forward(pol.sizes, pol.weights[k_pol], pol.biases[k_pol], obs_in, mlp_a, mlp_b)
             r = min(max(out, -p.fs_amax), p.fs_amax)  # the same lower-level bound as the expert's
             a = bounded_av_accel(p, xi, vi, r)
@@ -80,11 +80,11 @@ def av_command(p, s, k, i, xs, vs, has, x_l, v_l, rw, ac, hist, hist_n, obs_in, 
 
 
 @kernel
-def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_accel, do_move):
+def advance_lanes(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_accel, do_move):
     """One pass over every lane, front to back, doing phase 2 (do_accel), phase 4 (do_move) or
     both in one go, which is how a step runs when no lane changes sit between them.
 
-    A lane's positions, speeds and AV flags are loaded into lane order (Work.lane: gathered, or
+    A lane's positions, speeds and AV flags are loaded into lane order (Work.rows: gathered, or
     copied where its slots are consecutive) and the step runs as passes over them
     (microsim.kernels.lane_passes): the uniform work vectorised, the sequential work (the noise,
     the AVs, the safety bound) in small loops of its own. Between split phases a lane that fits
@@ -108,8 +108,8 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
     the lane's last one a lap ahead, not yet updated, which is conservative."""
     x, v, a_out, is_av, order, count = st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b]
     acc = st.acc[b]
-    run = wk.lane.shape[3]  # vehicles per run of a lane (lane_passes.LANE_RUN unless a test asks for fewer)
-    shared = wk.lane.shape[1] - 1  # the rows of lanes that do not keep their own
+    run = wk.rows.shape[3]  # vehicles per run of a lane (lane_passes.LANE_RUN unless a test asks for fewer)
+    shared = wk.rows.shape[1] - 1  # the rows of lanes that do not keep their own
     ring = int(p.road_kind) == RoadKind.RING
     sig = p.noise * np.sqrt(p.dt)
     keep = do_accel and not do_move  # lane changes come between: phase 4 runs later and reads the accelerations back
@@ -133,7 +133,7 @@ def sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_acc
         # steps), the move reuses them rather than gathering its vehicles and their records again
         own = do_accel != do_move and n_l <= run and l < shared
         kept = own and do_move and not wk.lane_moved[b, l]
-        ln, fl = wk.lane[b, l if own else shared], wk.lane_flags[b, l if own else shared]
+        ln, fl = wk.rows[b, l if own else shared], wk.row_flags[b, l if own else shared]
         xs, vs, fr, cp, rw, ac, at, eps = (ln[LP.X], ln[LP.V], ln[LP.FREE], ln[LP.CAP], ln[LP.RAW], ln[LP.A_CMD],
                                            ln[LP.A_TOT], ln[LP.EPS])
         xn, vn, am, ar, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.A_REAL], ln[LP.FUEL1], ln[LP.FUEL2]
@@ -309,10 +309,10 @@ def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol
             f = (s - w) // rec.every
             if f < rec.x.shape[1]:
                 record_frame(p, b, st, f, rec.x, rec.v, rec.lane, rec.av)
-        # one call site for sweep: LLVM inlines it once, not three times (the cold compile)
+        # one call site for advance_lanes: LLVM inlines it once, not three times (the cold compile)
         split = p.lc_on > 0.0  # lane changes sit between the accelerations and the move
         for half in range(2 if split else 1):
-            sweep(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, half == 0, half == 1 or not split)
+            advance_lanes(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, half == 0, half == 1 or not split)
             if split and half == 0:
                 lane_changes(p, b, st, wk, n_lanes, rs)
         if int(p.road_kind) != RoadKind.RING:

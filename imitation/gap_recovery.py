@@ -9,7 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.follower_stopper import FollowerStopperParams, fs_command_speed, track_speed
+from controllers.follower_stopper import fs_command_speed, track_speed
+from microsim.config import FollowerStopperParams
 from microsim.kernels.integrate import ballistic
 
 

@@ -1,7 +1,7 @@
 """Where simulation batches run: in this process (`local`, the default) or on a Ray cluster (`ray`).
 
 The seam is one small object, so another engine (dask.distributed, say) fits behind it without
-touching its callers (`microsim.tasks`, the sweep, the grid, DAgger's rollouts, the study):
+touching its callers (`microsim.batch.tasks`, the sweep, the grid, DAgger's rollouts, the study):
 
     engine.put(obj) -> handle        an object many tasks read, stored once (Ray: the object store)
     engine.map(fn, tasks, done=None) fn(*task) for every task; the results in task order, and
@@ -23,7 +23,7 @@ import logging
 import os
 import socket
 
-from controllers.validation import ConfigError
+from microsim.errors import ConfigError, DependencyError
 
 ENGINES = ("local", "ray")
 TASK_RETRIES = 3        # reruns of a task whose worker process died [-]
@@ -112,7 +112,7 @@ class RayEngine:
         try:
             import ray
         except ImportError:
-            raise ConfigError("engine='ray' needs Ray installed; install the extra: pip install -e '.[ray]'") from None
+            raise DependencyError("engine='ray' needs Ray installed; install the extra: pip install -e '.[ray]'") from None
         self.ray, self.threads, self.retries = ray, int(cpus_per_task), retries
         self._owned = False
         if address not in (None, "auto"):

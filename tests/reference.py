@@ -160,7 +160,7 @@ class _Par:
     def __init__(self, P):
         names = PP.NAMES  # column names, in row order
         for k, name in enumerate(names):
-            setattr(self, name.lower(), float(P[k]))
+            setattr(self, name, float(P[k]))
         self.ring = int(self.road_kind) == RoadKind.RING
         self.ctrl = Controller(int(self.controller))
         self.poisson = int(self.headways) == Headways.POISSON
@@ -171,7 +171,7 @@ class _Par:
 def idm(p, v, v_lead, gap, v0):
     """a*[1 - (v/v0)^delta - (s*/s)^2], s* = s0 + max(0, v T + v (v - v_l) / (2 sqrt(a b))); s floored."""
     s = max(gap, GAP_FLOOR)
-    s_star = p.s0 + max(0.0, v * p.t + v * (v - v_lead) / (2.0 * math.sqrt(p.a * p.b)))
+    s_star = p.s0 + max(0.0, v * p.T + v * (v - v_lead) / (2.0 * math.sqrt(p.a * p.b)))
     return p.a * (1.0 - (v / v0) ** p.delta - (s_star / s) ** 2)
 
 
@@ -331,7 +331,7 @@ def place_avs(p, s):
         for i in lane_order(s.x, s.lane, s.active, l):
             if s.x[i] >= p.slow_start:
                 continue
-            credit += p.pen
+            credit += p.penetration
             if credit >= 1.0 - AV_CREDIT_EPS:
                 credit -= 1.0
                 s.is_av[i] = True
@@ -348,7 +348,7 @@ def accelerations(p, s, orders):
             if sig > 0.0 and not controlled(p, s, i):  # one normal per noisy vehicle, in lane order, front first
                 accels.noise[i] = sig * normal(s.rng)
             ld = leader_of(p, o, k, s.x, s.v)
-            leader = None if ld is None else (ld[1], ld[0] - p.len - s.x[i])
+            leader = None if ld is None else (ld[1], ld[0] - p.veh_length - s.x[i])
             x = road_pos(p, s.x[i])
             if controlled(p, s, i):
                 accels.raw[i], accels.cmd[i] = av(p, x, s.v[i], leader)
@@ -362,7 +362,7 @@ def accel_behind(p, x, v, f, lead):
     """MOBIL's noise-free human acceleration of slot f behind slot lead, None: none (docs/model.md section 3)."""
     if lead is None:
         return human(p, x[f], v[f], None)
-    return human(p, x[f], v[f], (v[lead], x[lead] - p.len - x[f]))
+    return human(p, x[f], v[f], (v[lead], x[lead] - p.veh_length - x[f]))
 
 
 def nearest_ahead(x, order, i):
@@ -380,9 +380,9 @@ def mobil(p, x, v, orders, a_cmd, l, k, tl):
     j = len(ahead)
     nl = min(ahead, key=lambda q: x[q]) if ahead else None
     nf = max(behind, key=lambda q: x[q]) if behind else None
-    if nl is not None and x[nl] - p.len - x[i] <= 0.0:
+    if nl is not None and x[nl] - p.veh_length - x[i] <= 0.0:
         return -np.inf, j, None, 0.0
-    if nf is not None and x[i] - p.len - x[nf] <= 0.0:
+    if nf is not None and x[i] - p.veh_length - x[nf] <= 0.0:
         return -np.inf, j, None, 0.0
     a_new = accel_behind(p, x, v, i, nl)
     if a_new < -p.lc_bsafe:
@@ -443,7 +443,7 @@ def apply_lane_changes(p, s, orders, proposals, accels, eval_window):
     for i, tl, a_new, nl in accepted:
         s.lane[i] = tl
         accels.cmd[i] = a_new
-        accels.raw[i] = human_raw(p, x[i], v[i], None if nl is None else (v[nl], x[nl] - p.len - x[i]))
+        accels.raw[i] = human_raw(p, x[i], v[i], None if nl is None else (v[nl], x[nl] - p.veh_length - x[i]))
         accels.tot[i] = clip(p, a_new + accels.noise[i])
     if eval_window:
         s.acc[ACC.LANE_CHANGES] += len(accepted)
@@ -456,8 +456,8 @@ def capped(p, x, v, acc):
 
 def count_safety(p, s, x, v, ld, v1, code, a_m):
     """Count the safety bound's interventions; returns a_metric, lowered where it acted (docs/model.md section 2)."""
-    if code in (1, 2) and ld is not None and 0.0 <= ld[0] - p.len - x < v * p.dt / 2.0:
-        G = ld[0] - p.len - x
+    if code in (1, 2) and ld is not None and 0.0 <= ld[0] - p.veh_length - x < v * p.dt / 2.0:
+        G = ld[0] - p.veh_length - x
         if abs(v * v - 2.0 * p.b_emerg * G) <= HARD_STOP_TIE_RTOL * v * v:
             s.hard_stop_ties += 1
     if code > 0:
@@ -505,7 +505,7 @@ def move(p, s, accels, eval_window):
             else:
                 ld = None
             x, v = x0[i], v0[i]
-            x1, v1, code = safe_update(x, v, capped(p, x, v, accels.tot[i]), p.dt, ld, p.len, p.b_emerg)
+            x1, v1, code = safe_update(x, v, capped(p, x, v, accels.tot[i]), p.dt, ld, p.veh_length, p.b_emerg)
             a_m = count_safety(p, s, x, v, ld, v1, code, capped(p, x, v, accels.cmd[i]))
             if eval_window and in_control(p, x):
                 evaluated.append(accumulate(p, s, i, x, v, x1, v1, a_m, accels.raw[i]))
@@ -558,7 +558,7 @@ def inflow(p, s, step, av_mode):
         o = lane_order(s.x, s.lane, s.active, l)
         if o:
             tail = o[-1]
-            gap = s.x[tail] - p.len
+            gap = s.x[tail] - p.veh_length
             if gap <= 0.0 or human(p, 0.0, p.depart_speed, (s.v[tail], gap)) < -p.b:
                 continue
         i = s.free.pop()
@@ -567,7 +567,7 @@ def inflow(p, s, step, av_mode):
         s.active[i] = True
         new_av = False
         if avs:
-            s.av_credit[l] += p.pen
+            s.av_credit[l] += p.penetration
             if s.av_credit[l] >= 1.0 - AV_CREDIT_EPS:
                 s.av_credit[l] -= 1.0
                 new_av = True
@@ -583,7 +583,7 @@ def reference_step(P, state):
     s = state.copy()
     step = s.step
     eval_window = step >= p.warmup_steps
-    av_mode = p.ctrl != Controller.IDM and p.pen > 0.0
+    av_mode = p.ctrl != Controller.IDM and p.penetration > 0.0
     if p.ctrl == Controller.POLICY and (av_mode or s.is_av.any()):
         raise NotImplementedError("the reference step does not evaluate learned policies")
     if step == p.warmup_steps and av_mode:

@@ -1,18 +1,19 @@
-"""Command line: `microsim run`, `microsim sweep`, `microsim scenarios`, `microsim gap-recovery`
-(docs/architecture.md contract; the demo is `imitation demo`).
+"""Command line: `microsim run`, `microsim sweep`, `microsim scenarios` (docs/architecture.md
+contract; the demo and the paper's Figure 3 are `imitation demo` and `imitation gap-recovery`).
 
-The runs themselves are library functions in microsim/runs.py; this module only parses.
+The runs themselves are library functions in microsim/batch/runs.py; this module only parses.
 """
 import argparse
 import sys
-from pathlib import Path
 
-from microsim import command, engine, scenarios
-from controllers.validation import ConfigError
-from microsim.config import CONTROLLERS, known_keys
-from microsim.io import write_json
-from microsim.runs import build_config, run_grid, run_one, run_with_baseline
-from microsim.table import render
+from microsim import scenarios
+from microsim.cli import tool
+from microsim.batch import engine
+from microsim.errors import ConfigError
+from microsim.config import CONTROLLERS
+from microsim.overrides import known_keys
+from microsim.batch.runs import build_config, run_grid, run_one, run_with_baseline
+from microsim.output.table import render
 
 
 def _controller(text):
@@ -57,25 +58,14 @@ def cmd_run(args):
 
 
 def cmd_sweep(args):
-    from microsim.sweep import sweep
+    from microsim.batch.sweep import sweep
     sweep(args.scenario, args.vary, args.set, args.controller, args.seeds, args.out,
           lambda: engine.get_engine(args.engine, args.address, args.threads), args.batch, args.plot)
 
 
-def cmd_gap_recovery(args):
-    from microsim.gap_recovery import figure
-    out = Path(args.out)
-    summary = figure(out / "gap_recovery.png")
-    write_json(out / "gap_recovery.json", {str(c): v for c, v in summary.items()})
-    rows = [[f"c = {c:g}", v["max_gap_m"], v["gap_end_m"], v["lag_end_m"]] for c, v in summary.items()]
-    print(render(["controller", "max gap [m]", "final gap [m]", "final lag [m]"], rows,
-                 title="Follower Stopper after a gap-opening error (paper Figure 3)"))
-    print(f"-> {out}/gap_recovery.png")
-
-
 def main(argv=None):
-    command.prepare_process()
-    ap, sub = command.parser("microsim", "Batched numba traffic microsimulator")
+    tool.prepare_process()
+    ap, sub = tool.parser("microsim", "Batched numba traffic microsimulator")
     r = sub.add_parser("run", help="simulate a preset scenario")
     r.add_argument("scenario", choices=scenarios.names())
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
@@ -107,10 +97,7 @@ def main(argv=None):
     w.set_defaults(fn=cmd_sweep)
     s = sub.add_parser("scenarios", help="list presets and their parameters")
     s.set_defaults(fn=cmd_scenarios)
-    g = sub.add_parser("gap-recovery", help="paper Figure 3: the Follower Stopper with and without gap recovery")
-    g.add_argument("--out", default="out/gap_recovery")
-    g.set_defaults(fn=cmd_gap_recovery)
-    return command.run(ap, argv)
+    return tool.run(ap, argv)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Simulation batches as engine tasks (microsim.engine): one task is one whole numba batch.
+"""Simulation batches as engine tasks (microsim.batch.engine): one task is one whole numba batch.
 
     run(engine, batches, ...) -> one BatchResult per batch, in order
 

@@ -7,7 +7,7 @@ import argparse
 import os
 import sys
 
-from controllers.validation import ConfigError
+from microsim.errors import UserError
 
 
 def prepare_process():
@@ -30,14 +30,14 @@ def parser(prog, description):
     return ap, ap.add_subparsers(dest="cmd", required=True, parser_class=Parser)
 
 
-def run(ap, argv, errors=()):
-    """Parse argv, run the chosen subcommand; a ConfigError (or one of `errors`) is one line and status 2."""
+def run(ap, argv):
+    """Parse argv, run the chosen subcommand; a UserError (microsim/errors.py) is one line and status 2."""
     from microsim import jit_cache
     args = ap.parse_args(argv)
     jit_cache.prune_old()
     try:
         args.fn(args)
-    except (ConfigError, *errors) as e:
+    except UserError as e:
         sys.stderr.write(f"{ap.prog}: error: {e}\n")
         return 2
     return 0

@@ -7,14 +7,16 @@ from typing import NamedTuple
 
 import numpy as np
 
-from controllers.validation import ConfigError
-from microsim import plots, scenarios, tasks
-from microsim.config import apply_overrides, parse_set_args, to_dict
-from microsim.engine import LocalEngine
+from microsim.errors import ConfigError
+from microsim import scenarios
+from microsim.output import plots
+from microsim.batch import tasks
+from microsim.overrides import apply_overrides, parse_set_args, to_dict
+from microsim.batch.engine import LocalEngine
 from microsim.io import write_json
 from microsim.metrics import grid_average
 from microsim.simulate import simulate
-from microsim.table import relative_change, render
+from microsim.output.table import relative_change, render
 
 SUMMARY_KEYS = ("mean_speed", "speed_std", "approach_speed", "accel_abs_mean", "accel_abs_mean_paper", "mpg",
                 "mpg_segments", "mpg_paper_code", "outflow_vph_per_lane", "vehicles_final", "vehicles_waiting",

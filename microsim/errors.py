@@ -1,7 +1,18 @@
-"""Config validation shared by every layer: one error type, one message shape."""
+"""The project's one family of user errors, and the two checks every config field uses.
+
+Everything a user can get wrong (a config value, a snapshot or policy file, a training
+checkpoint, a dataset chunk, an optional dependency that is not installed) raises a subclass of
+`UserError`; each command-line tool catches that base once and prints its one-line message
+with exit status 2 (microsim/cli/tool.py). A message names the key or file, the value and what
+is allowed.
+"""
 
 
-class ConfigError(ValueError):
+class UserError(ValueError):
+    """Bad input from the user: the message says what was wrong and what is allowed."""
+
+
+class ConfigError(UserError):
     """An invalid configuration value; the message names the key, the value and what is allowed.
 
     A config class names its own fields (`key`, at the start of the message); a config that
@@ -18,6 +29,22 @@ class ConfigError(ValueError):
         if self.key is None or not msg.startswith(self.key):
             return self
         return ConfigError(f"{prefix}.{msg}", f"{prefix}.{self.key}")
+
+
+class DependencyError(UserError):
+    """An optional dependency (an extra of setup.cfg) that the request needs is not installed."""
+
+
+class SnapshotError(UserError):
+    """A snapshot file is corrupt or does not fit the scenario."""
+
+
+class CheckpointError(UserError):
+    """A training checkpoint is corrupt or belongs to another configuration."""
+
+
+class DatasetError(UserError):
+    """A data chunk on disk is missing or corrupt."""
 
 
 def check_range(key, value, lo=None, hi=None, lo_open=False, hi_open=False):

@@ -1,5 +1,5 @@
 """`microsim sweep`: the product of varied config values x controllers x seeds, run in shared
-batches through an engine (microsim.engine), one row per run in sweep.csv and sweep.json, and
+batches through an engine (microsim.batch.engine), one row per run in sweep.csv and sweep.json, and
 heatmaps of a metric over any two varied keys.
 
     microsim sweep i210 --vary av.penetration=0.025,0.05 --vary road.end_speed=5,6,7 --seeds 2 \\
@@ -23,15 +23,16 @@ from pathlib import Path
 
 import numpy as np
 
-from controllers.validation import ConfigError, check_range
-from microsim import plots, tasks
+from microsim.errors import ConfigError, check_range
+from microsim.output import plots
+from microsim.batch import tasks
 from microsim.accumulators import NACC
-from microsim.config import _flatten, to_dict
+from microsim.overrides import flatten, to_dict
 from microsim.io import write_json, write_text
 from microsim.jit_cache import source_hash
 from microsim.metrics import scenario_metrics
-from microsim.runs import build_config
-from microsim.table import render
+from microsim.batch.runs import build_config
+from microsim.output.table import render
 
 DEFAULT_BATCH = 27      # scenarios of one task: a grid's worth, and a progress step a few seconds long [-]
 TABLE_KEYS = ("mean_speed", "speed_std", "accel_abs_mean", "mpg", "outflow_vph_per_lane")
@@ -109,7 +110,7 @@ def metric_names(cfg):
     """The scalar metrics a run of cfg reports (what a heatmap can show)."""
     with np.errstate(all="ignore"):
         m = scenario_metrics(np.zeros(NACC), cfg, 0, 0)
-    return sorted(k for k, v in m.items() if isinstance(v, (int, float)) and not isinstance(v, bool)) + ["steps"]
+    return sorted(k for k, v in m.items() if isinstance(v, (int, float)) and not isinstance(v, bool))
 
 
 def parse_plot(text, runs):
@@ -177,7 +178,7 @@ def run_sweep(runs, out, engine, batch=DEFAULT_BATCH, progress=True):
 
 def to_csv(rows):
     """The rows as CSV text, nested metrics as dotted columns, in the first row's order."""
-    flat = [dict(_flatten(r)) for r in rows]
+    flat = [flatten(r) for r in rows]
     columns = list(dict.fromkeys(k for f in flat for k in f))
     buf = io.StringIO()
     w = csv.DictWriter(buf, columns, lineterminator="\n")

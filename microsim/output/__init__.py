@@ -1,0 +1,1 @@
+"""Presentation: time-space diagrams, heatmaps and their specs, terminal tables."""
