@@ -28,11 +28,11 @@ import numpy as np
 import torch
 
 from controllers.observations import input_dim
-from microsim.errors import ConfigError
+from microsim.errors import CheckpointError, ConfigError
 from imitation import config as tconfig
 from imitation.dataset import Dataset, read_chunk, write_chunk
-from microsim.errors import CheckpointError
 from imitation.model import MLP, export, make_model
+from imitation.run_folder import CHECKPOINT, POLICY, write_progress
 from imitation.train_kernel import adam_epoch, mask_key, pack, unpack
 from microsim import scenarios, snapshot
 from microsim.batch import tasks
@@ -42,9 +42,7 @@ from microsim.batch.engine import LocalEngine
 from microsim.simulate import reseed, warm_states
 from microsim.state import copy_state, scenarios_of
 
-CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_VERSION = 3  # 3: parameters and Adam moments as imitation.train_kernel arrays
-POLICY = "policy.npz"
 
 
 def _threads(cfg):
@@ -288,7 +286,7 @@ class Trainer:
             t_roll += t2 - t1
             self.save()
             for m in self.members:
-                write_json(m.out / "progress.json", {"epoch": self.epoch, "epochs": dg.epochs})
+                write_progress(m.out, self.epoch, dg.epochs)
             if bar is not None:
                 e = self.members[0].log[-1]
                 bar.set_postfix(loss=f"{e['loss']:.4f}", mse=f"{e['imitation_mse']:.4f}", pairs=e["pairs"],

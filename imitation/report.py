@@ -7,7 +7,7 @@ from imitation.plan import EVAL_HORIZON, HUMAN_A, LC_FREQUENCY, METHODS, PARTS, 
 from microsim import scenarios
 from microsim.output import plots
 from microsim.io import atomic
-from microsim.batch.runs import ACCEL, ACCEL_PAPER, MPG, MPG_PAPER, OUTFLOW, compare_heatmap, grid_values, marks
+from microsim.output.heatmaps import ACCEL, ACCEL_PAPER, MPG, MPG_PAPER, OUTFLOW, compare_heatmap, grid_values, marks
 from microsim.output.table import relative_change, render
 
 ZERO_BASE = 1e-3  # [m/s^2] a baseline |accel| up to this (a noise-free baseline) shows changes as absolute, not in %

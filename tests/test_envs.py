@@ -30,7 +30,7 @@ def _run(code):
 
 
 def test_import_microsim_imports_no_rl_library():
-    loaded = _run("import sys, microsim, microsim.simulate, microsim.external, microsim.batch.runs, microsim.cli\n"
+    loaded = _run("import sys, microsim, microsim.simulate, microsim.external, microsim.batch.runs, microsim.cli.main\n"
                   "print(*[m for m in ('gymnasium', 'pettingzoo', 'stable_baselines3') if m in sys.modules])")
     assert loaded == []
     loaded = _run("import sys, microsim.envs\n"

@@ -104,6 +104,6 @@ def test_engine_names_are_checked():
 
 
 def test_microsim_imports_no_ray():
-    code = ("import sys, microsim, microsim.batch.engine, microsim.batch.tasks, microsim.batch.sweep, microsim.cli, imitation.study; "
+    code = ("import sys, microsim, microsim.batch.engine, microsim.batch.tasks, microsim.batch.sweep, microsim.cli.main, imitation.study; "
             "assert 'ray' not in sys.modules, 'ray imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -1,15 +1,12 @@
 """Runs as a library: a config from a preset and overrides, one scenario with its files, the 27-cell
-grid of several methods in shared batches, and their tables and heatmaps. The command-line tools
+grid of several methods in shared batches, and their tables and heatmaps (drawn by microsim/output). The command-line tools
 (`microsim`, `imitation`) and the study call these; see docs/architecture.md for the output contract."""
 import time
 from pathlib import Path
-from typing import NamedTuple
-
-import numpy as np
-
 from microsim.errors import ConfigError
 from microsim import scenarios
 from microsim.output import plots
+from microsim.output.heatmaps import COMPARE_HEATMAPS, TRAFFIC_HEATMAPS, compare_heatmap, grid_values, marks
 from microsim.batch import tasks
 from microsim.overrides import apply_overrides, parse_set_args, to_dict
 from microsim.batch.engine import LocalEngine
@@ -23,25 +20,6 @@ SUMMARY_KEYS = ("mean_speed", "speed_std", "approach_speed", "accel_abs_mean", "
                 "lane_changes", "safety_interventions", "collisions")
 GRID_TABLE_KEYS = ("mpg", "mpg_segments", "mpg_paper_code", "accel_abs_mean", "accel_abs_mean_paper",
                    "outflow_vph_per_lane", "mean_speed", "speed_std", "approach_speed")
-
-
-class Heatmap(NamedTuple):
-    """One panel kind of a grid heatmap: the metric, its label, colour map and number format."""
-    key: str
-    label: str
-    cmap: str
-    fmt: str
-
-
-TRAFFIC_HEATMAPS = (Heatmap("mean_speed", "mean speed [m/s]", "viridis", ".1f"),
-                    Heatmap("speed_std", "speed std [m/s]", "magma_r", ".2f"),
-                    Heatmap("outflow_vph_per_lane", "outflow [veh/h/lane]", "cividis", ".0f"))
-MPG = Heatmap("mpg", "mpg", "RdYlGn", ".1f")
-MPG_PAPER = Heatmap("mpg_segments", "mpg (paper's def.)", "RdYlGn", ".1f")
-ACCEL = Heatmap("accel_abs_mean", "|accel| [m/s^2]", "RdYlGn_r", ".2f")
-ACCEL_PAPER = Heatmap("accel_abs_mean_paper", "|accel| (paper's def.) [m/s^2]", "RdYlGn_r", ".2f")
-OUTFLOW = TRAFFIC_HEATMAPS[2]
-COMPARE_HEATMAPS = (MPG, ACCEL, OUTFLOW)
 
 
 def build_config(name, sets=(), controller=None, seed=None):
@@ -59,13 +37,6 @@ def build_config(name, sets=(), controller=None, seed=None):
     if seed is not None:
         extra["sim.seed"] = seed
     return apply_overrides(cfg, extra)
-
-
-def marks(cfg):
-    """Positions to mark on a time-space diagram: the section start and the slow segment."""
-    if cfg.is_ring:
-        return ()
-    return ((cfg.road.entry_length, "section start"), (cfg.road.slow_start, f"slow segment ({cfg.road.end_speed:g} m/s)"))
 
 
 def run_one(cfg, out, plot=True, threads=None, quiet=False):
@@ -124,16 +95,6 @@ def run_grids(methods, threads=None, quiet=False, engine=None):
     return {name: out[name] for name in methods}
 
 
-def grid_values(cells, key):
-    """A metric of the grid's cells as an (end speeds, inflows) array, NaN where a cell is missing."""
-    vals = np.full((len(scenarios.GRID_END_SPEEDS), len(scenarios.GRID_INFLOWS)), np.nan)
-    for m in cells:
-        r = scenarios.GRID_END_SPEEDS.index(m["end_speed"])
-        c = scenarios.GRID_INFLOWS.index(int(m["inflow"]))
-        vals[r, c] = m.get(key, np.nan)
-    return vals
-
-
 def run_grid(cfg, out, threads=None, quiet=False, engine=None):
     """All 27 cells as one batch (and the all-human baseline beside any controller)."""
     if cfg.is_ring:
@@ -173,14 +134,6 @@ def run_methods_grid(methods, out, threads=None, quiet=False, engine=None):
         n_cells = len(next(iter(results.values())))
         print(f"grid of {n_cells} cells x {len(results)} method(s) in {summary['wall_s_total']:.1f} s -> {out}")
     return summary
-
-
-def compare_heatmap(values, spec, path, title):
-    """One metric of several methods side by side on one colour scale; `values` {method: grid array}."""
-    allv = np.concatenate([v.ravel() for v in values.values()])
-    lim = (np.nanmin(allv), np.nanmax(allv))
-    plots.heatmaps([(f"{meth}: {spec.label}", v, spec.cmap, spec.fmt, lim) for meth, v in values.items()],
-                   scenarios.GRID_INFLOWS, scenarios.GRID_END_SPEEDS, path, suptitle=title)
 
 
 def grid_table(summary):
