@@ -312,7 +312,8 @@ def departures(ls):
 
 
 def subscribe_vehicle(ls, vid):
-    """Flow's per-vehicle subscription: lane index, lane position, road id, speed, and the leader within LEADER_RANGE."""
+    """Flow's per-vehicle subscription: lane index, lane position, road id, speed, and the leader
+    within LEADER_RANGE."""
     ls.vehicle.subscribe(vid, (ls.VAR_LANE_INDEX, ls.VAR_LANEPOSITION, ls.VAR_ROAD_ID, ls.VAR_SPEED))
     ls.vehicle.subscribeLeader(vid, LEADER_RANGE)
 

@@ -1,72 +1,24 @@
 """The i210 scenario in SUMO (command-line binary, then libsumo stepped from Python) and in microsim, side by side.
 
-    python -m benchmarks.vs_sumo [--out DIR] [--horizon S] [--warmup S] [--quick]
+    python -m benchmarks.vs_sumo [--out DIR] [--horizon S] [--warmup S] [--quick] [--repeats N]
+                                 [--sumo-repeats N] [--max-depart-delay S] [--keep]
 
-One run, one mode after the other, on the same machine:
-
-1. SUMO's `sumo` binary on the scenario below, warm-up + horizon seconds of simulated time.
-   Wall time is the whole process (it also loads the 2-edge network, a few ms); SUMO's own
-   report of its simulation loop is in the JSON.
-2. libsumo stepped from Python the way Flow drove SUMO: one `simulationStep()` per step, a
-   simulation subscription to the departed and arrived vehicle ids, and every vehicle
-   subscribed on departure to its speed, lane position, road id, lane index and leader
-   (`subscribeLeader(id, 2000)`), its results read back one vehicle at a time every step
-   (Flow's TraCIVehicle.update). The section statistics come from those readings. Wall time is
-   the stepping loop; the part spent inside `simulationStep()` (SUMO's step plus evaluating the
-   subscriptions, leader searches included) is reported too.
-3. microsim: `simulate(cfg, threads=2, use_cache=False)`, then on 1 thread; the wall time is
-   the warm-up loop plus the evaluation loop (`Result.warmup_wall_s + Result.wall_s`), best of
-   --repeats, after an untimed pilot run. Behaviour comes from one more run that records every
-   step of the evaluation window (the same numbers: results do not depend on threads), and from
-   a run with the acceleration noise off (SUMO's IDM has none).
-
-Each row also reports CPU seconds (child-process CPU for the binary, process CPU for the
-others), which the other jobs on a shared machine disturb less than wall time.
-
-The SUMO scenario is generated from the `i210` preset into a temporary directory: nodes at
-0, road.slow_start and road.length on a straight line (netconvert, no internal links), edge
-`main` (road.lanes lanes, road.speed_limit) and edge `slow` (road.end_speed); one <flow> per
-lane, departLane fixed, departPos 0 (front bumper at 0, as microsim inserts), departSpeed =
-inflow.depart_speed, deterministic `period` = 3600/inflow.rate with the lanes staggered as in
-microsim (first arrival of lane l at headway*(l + 0.5)/lanes); vType IDM with a=accel,
-b=decel, T=tau, s0=minGap, delta, length, maxSpeed=v0, speedFactor 1, speedDev 0,
-emergencyDecel=vehicle.emergency_decel, stepping=sim.dt (one IDM evaluation per step, as
-microsim; SUMO's default 0.25 s would take two sub-steps), collisionMinGapFactor 0 (only an
-actual overlap is a collision, as in microsim), LC2013 with its defaults. SUMO runs with
---step-length sim.dt --step-method.ballistic, --time-to-teleport -1 (microsim never
-teleports), --max-depart-delay (default 60 s) so that the insertion backlog stays bounded,
---no-warnings, --statistic-output and --duration-log.statistics; the binary run also writes
---summary-output (one line per step: vehicles running and waiting), the only per-step output,
-from which its vehicle-updates are summed.
-
-Vehicle-updates per second = sum over steps of the vehicles on the road / wall seconds
-(docs/style.md). Behaviour is measured in the studied section before the slow segment (the control
-range [road.entry_length, road.slow_start)) over the evaluation window (the `horizon` seconds
-after `warmup`): mean and standard deviation of speed over vehicle-steps, the fraction of
-vehicle-steps below 1 m/s and above 8 m/s ("stop-and-go" when both exceed 5 %), and the
-outflow at the downstream end [veh/h/lane].
-
-If the `eclipse-sumo` or `libsumo` packages are missing, that SUMO mode is skipped with a
-printed message and a `skipped` entry (with the reason) in the JSON; microsim always runs.
-
-Writes DIR/vs_sumo.json and DIR/vs_sumo.txt (default DIR: out/bench).
+A speed race under SUMO's own IDM semantics, with the section's behaviour beside it; SUMO is
+reached through benchmarks/sumo.py. docs/benchmarks.md describes the modes, the scenario and
+the measures. Writes DIR/vs_sumo.json and DIR/vs_sumo.txt (default DIR: out/bench).
 """
-import importlib
 import math
-import os
 import resource
 import shutil
 import subprocess
 import tempfile
 import time
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field, replace
-from importlib import metadata
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
+from benchmarks import sumo
 from benchmarks.cli import parser
 from benchmarks.machine import load_average, machine_info
 from benchmarks.report import finish, fmt_value, log
@@ -78,194 +30,23 @@ from microsim.simulate import set_threads, simulate
 from microsim.output.table import render
 
 PRESET = "i210"
-MAX_DEPART_DELAY = 60.0   # [s] SUMO drops a vehicle that waited this long to enter; bounds the backlog
 SLOW_SPEED = 1.0          # [m/s] a vehicle-step below this counts as stopped
 FAST_SPEED = 8.0          # [m/s] a vehicle-step above this counts as moving freely
 WAVE_SHARE = 0.05         # [-] stop-and-go when both shares exceed this
-LEADER_RANGE = 2000.0     # [m] Flow's subscribeLeader distance
-QUICK = dict(warmup=60.0, horizon=30.0, repeats=1)
-FULL = dict(repeats=3)
+QUICK = dict(warmup=60.0, horizon=30.0, repeats=1)   # [s], [s], [-]
+FULL = dict(repeats=3)                               # [-]
+SUMO_MODES = ("sumo binary", "libsumo")
+LIBSUMO_QUERIES = ("simulation subscription (departed, arrived ids); per vehicle: subscribe(lane index, "
+                   f"lane position, road id, speed) + subscribeLeader({sumo.LEADER_RANGE:g}) on departure, "
+                   "getSubscriptionResults(id) for every vehicle every step")
 
 
-# ---- finding SUMO --------------------------------------------------------------------------
-
-@dataclass
-class SumoTools:
-    """Where SUMO's binaries and libsumo are, or why a mode cannot run."""
-    sumo: str = None              # path of the sumo binary
-    home: str = None              # SUMO_HOME (data and XML schemas) handed to SUMO
-    netconvert: str = None        # path of netconvert
-    libsumo: object = None        # the imported libsumo module
-    versions: dict = field(default_factory=dict)
-    cli_skip: str = None          # reason the binary run is skipped, or None
-    lib_skip: str = None          # reason the libsumo run is skipped, or None
+def _per_s(count, seconds):
+    """count / seconds, NaN for no time [1/s]."""
+    return count / seconds if seconds > 0 else float("nan")
 
 
-def _dist_version(name):
-    try:
-        return metadata.version(name)
-    except metadata.PackageNotFoundError:
-        return None
-
-
-def _binary(name, home):
-    if home:
-        p = Path(home) / "bin" / name
-        if p.is_file() and os.access(p, os.X_OK):
-            return str(p)
-    return shutil.which(name)
-
-
-def find_sumo():
-    """Locate sumo and netconvert (the `sumo` package's SUMO_HOME, else $SUMO_HOME, else PATH) and libsumo."""
-    t = SumoTools()
-    home = None
-    try:
-        sumo_pkg = importlib.import_module("sumo")
-        home = getattr(sumo_pkg, "SUMO_HOME", None)
-    except ImportError:
-        home = os.environ.get("SUMO_HOME")
-    t.home = home
-    t.sumo, t.netconvert = _binary("sumo", home), _binary("netconvert", home)
-    t.versions = {"eclipse-sumo": _dist_version("eclipse-sumo"), "libsumo": _dist_version("libsumo"),
-                  "sumo_home": home}
-    if t.sumo:
-        try:
-            out = subprocess.run([t.sumo, "--version"], capture_output=True, text=True, timeout=60).stdout
-            t.versions["sumo_binary"] = out.splitlines()[0].strip() if out else None
-        except (OSError, subprocess.SubprocessError) as e:
-            t.versions["sumo_binary"] = None
-            t.sumo = None
-            t.cli_skip = f"the sumo binary did not run: {e}"
-    hint = "pip install eclipse-sumo, or put SUMO's bin on PATH or set SUMO_HOME"
-    missing = [n for n, p in (("sumo", t.sumo), ("netconvert", t.netconvert)) if p is None]
-    no_net = f"SUMO is not installed: no netconvert to build the network ({hint})" if t.netconvert is None else None
-    if missing and t.cli_skip is None:
-        t.cli_skip = f"SUMO is not installed: no {' and no '.join(missing)} found ({hint})"
-    try:
-        t.libsumo = importlib.import_module("libsumo")
-        t.versions["libsumo_api"] = list(t.libsumo.getVersion())
-    except (ImportError, OSError) as e:  # OSError: a wheel whose shared libraries do not load
-        t.libsumo = None
-        t.lib_skip = f"libsumo is not installed ({e}; pip install libsumo)"
-    if no_net:
-        t.lib_skip = f"{t.lib_skip}; {no_net}" if t.lib_skip else no_net
-    return t
-
-
-# ---- the SUMO scenario ---------------------------------------------------------------------
-
-def _env(tools):
-    """The environment for SUMO's binaries: SUMO_HOME set, so that SUMO finds its schemas and does not warn."""
-    env = dict(os.environ)
-    if tools.home and not env.get("SUMO_HOME"):
-        env["SUMO_HOME"] = str(tools.home)
-    return env
-
-
-def start_libsumo(tools, options):
-    """libsumo.start(options), with SUMO_HOME set while SUMO reads it at start (as the binary gets it, _env)."""
-    old_home = os.environ.get("SUMO_HOME")
-    if tools.home and not old_home:
-        os.environ["SUMO_HOME"] = str(tools.home)
-    try:
-        tools.libsumo.start(options)
-    finally:
-        if old_home is None:
-            os.environ.pop("SUMO_HOME", None)
-
-
-def _fmt(v):
-    return f"{float(v):.10g}"
-
-
-def sumo_scenario(cfg, folder, tools, max_depart_delay=MAX_DEPART_DELAY):
-    """Write the preset as SUMO plain XML, build the net with netconvert; returns the files and edge offsets."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    r, veh, idm, inflow = cfg.road, cfg.vehicle, cfg.idm, cfg.inflow
-    cuts = [("main", 0.0, r.slow_start, r.speed_limit)]
-    if r.slow_length > 0.0:
-        cuts.append(("slow", r.slow_start, r.length, r.end_speed))
-    nodes = [0.0] + [c[2] for c in cuts]
-    (folder / "road.nod.xml").write_text(
-        "<nodes>\n" + "".join(f'    <node id="n{k}" x="{_fmt(x)}" y="0" type="priority"/>\n'
-                              for k, x in enumerate(nodes)) + "</nodes>\n")
-    (folder / "road.edg.xml").write_text(
-        "<edges>\n" + "".join(
-            f'    <edge id="{eid}" from="n{k}" to="n{k + 1}" numLanes="{r.lanes}" speed="{_fmt(v)}" '
-            f'length="{_fmt(b - a)}" spreadType="center"/>\n' for k, (eid, a, b, v) in enumerate(cuts)) + "</edges>\n")
-    net = folder / "road.net.xml"
-    cmd = [tools.netconvert, "--node-files", str(folder / "road.nod.xml"), "--edge-files", str(folder / "road.edg.xml"),
-           "--output-file", str(net), "--no-internal-links", "true", "--no-turnarounds", "true",
-           "--offset.disable-normalization", "true", "--no-warnings", "true"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=_env(tools))
-    if done.returncode != 0 or not net.exists():
-        raise RuntimeError(f"netconvert failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
-    lengths = {e.get("id"): float(e.find("lane").get("length"))
-               for e in ET.parse(net).getroot().iter("edge") if e.get("function") != "internal"}
-    for eid, a, b, _ in cuts:
-        if abs(lengths[eid] - (b - a)) > 1e-6:
-            raise RuntimeError(f"netconvert made edge {eid} {lengths[eid]} m long, expected {b - a} m")
-    end = cfg.sim.warmup + cfg.sim.horizon
-    headway = 3600.0 / inflow.rate if inflow.rate > 0 else math.inf
-    period = _fmt(headway) if inflow.headways == "deterministic" else f"exp({_fmt(inflow.rate / 3600.0)})"
-    vtype = (f'    <vType id="human" vClass="passenger" carFollowModel="IDM" laneChangeModel="LC2013" '
-             f'accel="{_fmt(idm.a)}" decel="{_fmt(idm.b)}" emergencyDecel="{_fmt(veh.emergency_decel)}" '
-             f'tau="{_fmt(idm.T)}" minGap="{_fmt(idm.s0)}" delta="{_fmt(idm.delta)}" stepping="{_fmt(cfg.sim.dt)}" '
-             f'length="{_fmt(veh.length)}" maxSpeed="{_fmt(idm.v0)}" speedFactor="1" speedDev="0" sigma="0" '
-             f'collisionMinGapFactor="0"/>\n')
-    flows = ""
-    if inflow.rate > 0:
-        for l in range(r.lanes):
-            begin = headway * (l + 0.5) / r.lanes if inflow.headways == "deterministic" else 0.0
-            flows += (f'    <flow id="lane{l}" type="human" route="road" begin="{_fmt(begin)}" end="{_fmt(end)}" '
-                      f'period="{period}" departLane="{l}" departPos="0" departSpeed="{_fmt(inflow.depart_speed)}"/>\n')
-    routes = folder / "road.rou.xml"
-    routes.write_text("<routes>\n" + vtype + f'    <route id="road" edges="{" ".join(c[0] for c in cuts)}"/>\n'
-                      + flows + "</routes>\n")
-    offsets = {eid: a for eid, a, _, _ in cuts}
-    return {"net": str(net), "routes": str(routes), "folder": str(folder), "offsets": offsets,
-            "edges": [c[0] for c in cuts], "max_depart_delay": max_depart_delay, "end": end}
-
-
-def sumo_options(cfg, scen, stats_file, seed=0):
-    """Command-line options shared by the binary and libsumo runs."""
-    return ["--net-file", scen["net"], "--route-files", scen["routes"],
-            "--begin", "0", "--end", _fmt(scen["end"]),
-            "--step-length", _fmt(cfg.sim.dt), "--step-method.ballistic", "true",
-            "--time-to-teleport", "-1", "--max-depart-delay", _fmt(scen["max_depart_delay"]),
-            "--seed", str(seed), "--no-step-log", "true", "--no-warnings", "true",
-            "--duration-log.statistics", "true", "--statistic-output", str(stats_file)]
-
-
-def parse_statistics(path):
-    """SUMO's --statistic-output as a flat dict of the elements we use."""
-    root = ET.parse(path).getroot()
-    out = {}
-    for tag in ("vehicles", "teleports", "safety", "vehicleTripStatistics", "performance"):
-        el = root.find(tag)
-        if el is not None:
-            out[tag] = {k: _num(v) for k, v in el.attrib.items()}
-    return out
-
-
-def _num(v):
-    try:
-        f = float(v)
-        return int(f) if f.is_integer() and "." not in v and "e" not in v.lower() else f
-    except ValueError:
-        return v
-
-
-def _unserved(stats):
-    """Demand not on the road or through: waiting to enter plus dropped by --max-depart-delay."""
-    v = stats.get("vehicles", {})
-    loaded, inserted, waiting = v.get("loaded"), v.get("inserted"), v.get("waiting")
-    if None in (loaded, inserted, waiting):
-        return None, None
-    return waiting, loaded - inserted - waiting
-
+# ---- the sumo binary -----------------------------------------------------------------------
 
 def _child_cpu():
     ru = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -274,27 +55,21 @@ def _child_cpu():
 
 def run_sumo_cli(cfg, tools, scen):
     """The sumo binary, timed as a whole process; vehicle-updates from its per-step summary."""
-    folder = Path(scen["folder"])
+    folder = Path(scen.folder)
     stats, summary = folder / "cli_statistics.xml", folder / "cli_summary.xml"
-    cmd = [tools.sumo] + sumo_options(cfg, scen, stats) + ["--summary-output", str(summary)]
+    cmd = [tools.sumo] + sumo.sumo_options(cfg, scen, stats) + ["--summary-output", str(summary)]
     c0 = _child_cpu()
     t0 = time.perf_counter()
-    done = subprocess.run(cmd, capture_output=True, text=True, env=_env(tools))
+    done = subprocess.run(cmd, capture_output=True, text=True, env=sumo.sumo_env(tools))
     wall = time.perf_counter() - t0
     cpu = _child_cpu() - c0
     if done.returncode != 0:
         raise RuntimeError(f"sumo exited with {done.returncode}: {(done.stderr or done.stdout).strip()[-2000:]}")
-    st = parse_statistics(stats)
-    running, waiting = [], []
-    for _, el in ET.iterparse(summary):
-        if el.tag == "step":
-            running.append(int(el.get("running")))
-            waiting.append(int(el.get("waiting")))
-            el.clear()
-    running = np.array(running)
+    st = sumo.parse_statistics(stats)
+    running = sumo.read_summary(summary)
     steps = len(running)
     w_steps = cfg.sim.warmup_steps
-    pending, discarded = _unserved(st)
+    pending, discarded = sumo.unserved(st)
     perf = st.get("performance", {})
     return {
         "mode": "sumo binary",
@@ -303,7 +78,7 @@ def run_sumo_cli(cfg, tools, scen):
         "cpu_s": cpu,
         "steps": steps,
         "vehicle_updates": int(running.sum()),
-        "vups": running.sum() / wall if wall > 0 else float("nan"),
+        "vups": _per_s(running.sum(), wall),
         "sumo_reported": {"duration_s": perf.get("clockDuration"), "ups": perf.get("vehicleUpdatesPerSecond")},
         "vehicles_final": int(running[-1]) if steps else 0,
         "vehicles_waiting": pending,
@@ -315,6 +90,8 @@ def run_sumo_cli(cfg, tools, scen):
         "command": " ".join(Path(cmd[0]).name if i == 0 else c for i, c in enumerate(cmd)),
     }
 
+
+# ---- libsumo, stepped as Flow did ----------------------------------------------------------
 
 class SectionStats:
     """Online sums over the vehicle-steps of the section in the evaluation window."""
@@ -345,88 +122,105 @@ class SectionStats:
                 "stop_and_go": bool(n and slow > WAVE_SHARE and fast > WAVE_SHARE)}
 
 
+@dataclass
+class FlowLoop:
+    """What the Flow-style stepping loop of run_libsumo counts."""
+    sec: SectionStats = field(default_factory=SectionStats)   # the section's speeds in the window
+    ids: set = field(default_factory=set)                     # the vehicles on the road
+    lane_of: dict = field(default_factory=dict)               # id -> lane index at its last window reading
+    updates: int = 0            # vehicles read back, summed over steps [-]
+    exits: int = 0              # arrivals after the warm-up [-]
+    lane_changes: int = 0       # changes of lane index in the window [-]
+    collisions: int = 0         # SUMO's colliding vehicles, summed over steps [-]
+    step_s: float = 0.0         # wall time inside simulationStep() [s]
+    on_road_warm: int = None    # vehicles read back at the end of the warm-up [-]
+
+    def step(self, ls):
+        """One simulationStep(), timed; new vehicles subscribed, arrived ones forgotten. Returns the arrived ids."""
+        ts = time.perf_counter()
+        ls.simulationStep()
+        self.step_s += time.perf_counter() - ts
+        departed, arrived = sumo.departures(ls)
+        for vid in departed:
+            sumo.subscribe_vehicle(ls, vid)
+            self.ids.add(vid)
+        for vid in arrived:
+            self.ids.discard(vid)
+            self.lane_of.pop(vid, None)
+        return arrived
+
+    def window(self, ls, obs, offsets, x0, x1):
+        """The section's speeds and the lane changes of one reading in the evaluation window."""
+        self.sec.add([o[ls.VAR_SPEED] for o in obs.values()
+                      if x0 <= offsets.get(o[ls.VAR_ROAD_ID], -1e9) + o[ls.VAR_LANEPOSITION] < x1])
+        for vid, o in obs.items():
+            lane = o[ls.VAR_LANE_INDEX]
+            if self.lane_of.get(vid, lane) != lane:
+                self.lane_changes += 1
+            self.lane_of[vid] = lane
+
+
+def flow_loop(ls, cfg, scen):
+    """Warm-up and window, one simulationStep() and one read per vehicle a step (Flow's TraCIVehicle.update)."""
+    loop = FlowLoop()
+    x0, x1 = cfg.road.entry_length, cfg.road.slow_start
+    w, H = cfg.sim.warmup_steps, cfg.sim.horizon_steps
+    for k in range(1, w + H + 1):
+        arrived = loop.step(ls)
+        obs = {vid: ls.vehicle.getSubscriptionResults(vid) for vid in loop.ids}
+        loop.updates += len(obs)
+        loop.collisions += ls.simulation.getCollidingVehiclesNumber()
+        if k == w:
+            loop.on_road_warm = len(obs)
+        if k > w:
+            loop.exits += len(arrived)
+        if w <= k < w + H:
+            loop.window(ls, obs, scen.offsets, x0, x1)
+    return loop
+
+
 def run_libsumo(cfg, tools, scen):
     """libsumo stepped from Python with Flow's per-step subscriptions; section statistics from them."""
     ls = tools.libsumo
-    folder = Path(scen["folder"])
-    stats = folder / "lib_statistics.xml"
-    offsets = scen["offsets"]
-    x0, x1 = cfg.road.entry_length, cfg.road.slow_start
-    w, H = cfg.sim.warmup_steps, cfg.sim.horizon_steps
-    var_ids = (ls.VAR_LANE_INDEX, ls.VAR_LANEPOSITION, ls.VAR_ROAD_ID, ls.VAR_SPEED)
+    stats = Path(scen.folder) / "lib_statistics.xml"
+    steps = cfg.sim.warmup_steps + cfg.sim.horizon_steps
     t_load = time.perf_counter()
-    start_libsumo(tools, [tools.sumo or "sumo"] + sumo_options(cfg, scen, stats))
+    sumo.start_libsumo(tools, sumo.sumo_options(cfg, scen, stats))
     load_s = time.perf_counter() - t_load
-    sec = SectionStats()
-    ids, lane_of = set(), {}
-    updates, exits, lane_changes, collisions, step_s = 0, 0, 0, 0, 0.0
-    on_road_warm = None
     try:
-        ls.simulation.subscribe((ls.VAR_DEPARTED_VEHICLES_IDS, ls.VAR_ARRIVED_VEHICLES_IDS))
+        sumo.subscribe_departures(ls)
         c0 = time.process_time()
         t0 = time.perf_counter()
-        for k in range(1, w + H + 1):
-            ts = time.perf_counter()
-            ls.simulationStep()
-            step_s += time.perf_counter() - ts
-            sim = ls.simulation.getSubscriptionResults()
-            for vid in sim[ls.VAR_DEPARTED_VEHICLES_IDS]:
-                ls.vehicle.subscribe(vid, var_ids)
-                ls.vehicle.subscribeLeader(vid, LEADER_RANGE)
-                ids.add(vid)
-            arrived = sim[ls.VAR_ARRIVED_VEHICLES_IDS]
-            for vid in arrived:
-                ids.discard(vid)
-                lane_of.pop(vid, None)
-            # one read per vehicle, as Flow's TraCIVehicle.update did
-            obs = {vid: ls.vehicle.getSubscriptionResults(vid) for vid in ids}
-            updates += len(obs)
-            collisions += ls.simulation.getCollidingVehiclesNumber()
-            if k == w:
-                on_road_warm = len(obs)
-            if k > w:
-                exits += len(arrived)
-            if w <= k < w + H:
-                v = [o[ls.VAR_SPEED] for o in obs.values()
-                     if x0 <= offsets.get(o[ls.VAR_ROAD_ID], -1e9) + o[ls.VAR_LANEPOSITION] < x1]
-                sec.add(v)
-                for vid, o in obs.items():
-                    lane = o[ls.VAR_LANE_INDEX]
-                    if lane_of.get(vid, lane) != lane:
-                        lane_changes += 1
-                    lane_of[vid] = lane
+        loop = flow_loop(ls, cfg, scen)
         wall = time.perf_counter() - t0
         cpu = time.process_time() - c0
-        pending = len(ls.simulation.getPendingVehicles())
-        on_road = ls.vehicle.getIDCount()
+        on_road, pending = sumo.on_road(ls)
     finally:
         ls.close()
-    st = parse_statistics(stats)
-    _, discarded = _unserved(st)
+    st = sumo.parse_statistics(stats)
+    _, discarded = sumo.unserved(st)
     return {
         "mode": "libsumo (Flow-style)",
         "threads": 1,
         "wall_s": wall,
         "cpu_s": cpu,
-        "simulation_step_s": step_s,
+        "simulation_step_s": loop.step_s,
         "load_s": load_s,
-        "steps": w + H,
-        "vehicle_updates": updates,
-        "vups": updates / wall if wall > 0 else float("nan"),
-        "vups_step_only": updates / step_s if step_s > 0 else float("nan"),
+        "steps": steps,
+        "vehicle_updates": loop.updates,
+        "vups": _per_s(loop.updates, wall),
+        "vups_step_only": _per_s(loop.updates, loop.step_s),
         "vehicles_final": on_road,
         "vehicles_waiting": pending,
         "vehicles_discarded": discarded,
-        "vehicles_end_of_warmup": on_road_warm,
-        "vehicles_mean": updates / (w + H),
-        "outflow_vph_per_lane": exits / cfg.sim.horizon * 3600.0 / cfg.road.lanes,
-        "lane_changes": lane_changes,
-        "collisions": collisions,
-        **sec.summary(),
+        "vehicles_end_of_warmup": loop.on_road_warm,
+        "vehicles_mean": loop.updates / steps,
+        "outflow_vph_per_lane": loop.exits / cfg.sim.horizon * 3600.0 / cfg.road.lanes,
+        "lane_changes": loop.lane_changes,
+        "collisions": loop.collisions,
+        **loop.sec.summary(),
         "statistics": st,
-        "queries_per_step": "simulation subscription (departed, arrived ids); per vehicle: subscribe(lane index, "
-                            f"lane position, road id, speed) + subscribeLeader({LEADER_RANGE:g}) on departure, "
-                            "getSubscriptionResults(id) for every vehicle every step",
+        "queries_per_step": LIBSUMO_QUERIES,
     }
 
 
@@ -473,7 +267,7 @@ def _microsim_row(cfg, res, walls, threads):
         "compile_s": res.compile_s,
         "steps": steps,
         "vehicle_updates": updates,
-        "vups": updates / wall if wall > 0 else float("nan"),
+        "vups": _per_s(updates, wall),
         "vehicles_final": m["vehicles_final"],
         "vehicles_waiting": m["vehicles_waiting"],
         "vehicles_discarded": 0,
@@ -512,9 +306,9 @@ def microsim_behaviour(cfg, threads, label):
 def speed_table(rows):
     body = []
     for r in rows:
-        body.append([r["mode"], fmt_value(r.get("threads", 1)), r["steps"], fmt_value(r["vehicles_mean"], 0),
+        body.append([r["mode"], fmt_value(r["threads"]), r["steps"], fmt_value(r["vehicles_mean"], 0),
                      f"{r['vehicle_updates'] / 1e6:.2f}", fmt_value(r["wall_s"], 2),
-                     fmt_value(r.get("cpu_s"), 2), f"{r['vups'] / 1e6:.3f}"])
+                     fmt_value(r["cpu_s"], 2), f"{r['vups'] / 1e6:.3f}"])
     return render(["mode", "threads", "steps", "veh on road (mean)", "Mveh-updates", "wall s", "cpu s", "Mvups"],
                   body, title="Speed: warm-up + horizon, vehicle-updates per second (Mvups) = veh-updates / wall s")
 
@@ -574,8 +368,8 @@ def _parser():
     ap.add_argument("--horizon", type=float, default=None,
                     help="evaluation window after warm-up [s] (default: the preset's)")
     ap.add_argument("--sumo-repeats", type=int, default=1, help="runs of each SUMO mode, best reported (default 1)")
-    ap.add_argument("--max-depart-delay", type=float, default=MAX_DEPART_DELAY,
-                    help=f"SUMO's --max-depart-delay [s] (default {MAX_DEPART_DELAY:g})")
+    ap.add_argument("--max-depart-delay", type=float, default=sumo.MAX_DEPART_DELAY,
+                    help=f"SUMO's --max-depart-delay [s] (default {sumo.MAX_DEPART_DELAY:g})")
     ap.add_argument("--keep", action="store_true", help="keep the generated SUMO files in DIR/vs_sumo_scenario")
     return ap
 
@@ -593,59 +387,73 @@ def make_plan(args):
 
 # ---- the runs ------------------------------------------------------------------------------
 
-class SumoRuns(NamedTuple):
+@dataclass
+class SumoRuns:
     """What the SUMO modes left: their rows and why any did not run."""
-    rows: list        # one row per mode that ran, the binary's first
-    scenario: dict    # the generated scenario for the JSON (edges, offsets, routes XML), None if not built
-    skipped: list     # {"mode", "reason"} of every mode that did not run
-    errors: list      # {"mode", "error"} of every failure
+    rows: list = field(default_factory=list)      # one row per mode that ran, the binary's first
+    scenario: dict = None                         # the generated scenario for the JSON, None if not built
+    skipped: list = field(default_factory=list)   # {"mode", "reason"} of every mode that did not run
+    errors: list = field(default_factory=list)    # {"mode", "error"} of every failure
+
+    def skip(self, mode, reason):
+        log(f"SKIPPED {mode}: {reason}")
+        self.skipped.append({"mode": mode, "reason": reason})
+
+    def fail(self, mode, err, modes, why):
+        """Record the failure `err` of `mode`, and `modes` skipped for it."""
+        self.errors.append({"mode": mode, "error": err})
+        self.skipped.extend({"mode": m, "reason": f"{why}: {err}"} for m in modes)
+
+
+def _error(e):
+    return f"{type(e).__name__}: {e}"
+
+
+def _scenario_json(scen):
+    return {"edges": scen.edges, "offsets": scen.offsets, "max_depart_delay": scen.max_depart_delay,
+            "end": scen.end, "routes_xml": Path(scen.routes).read_text()}
+
+
+def _run_mode(plan, tools, scen, mode, run, runs):
+    """The best of plan.sumo_repeats runs of one mode into runs.rows; a failure is reported and skipped."""
+    cfg = plan.cfg
+    log(f"running {mode} ({cfg.sim.warmup:g} + {cfg.sim.horizon:g} s) ...")
+    try:
+        row, tries = best_of(plan.sumo_repeats, lambda: run(cfg, tools, scen), wall=lambda r: r["wall_s"])
+    except Exception as e:  # report and go on: the other modes still run
+        log(f"ERROR in {mode}: {_error(e)}")
+        runs.fail(mode, _error(e), [mode], "failed")
+        return
+    row["wall_s_all"] = [r["wall_s"] for r in tries]
+    log(f"  {row['wall_s']:.1f} s, {row['vups'] / 1e6:.3f} Mvups")
+    runs.rows.append(row)
 
 
 def sumo_modes(plan, tools):
     """The sumo binary, then libsumo, each the best of plan.sumo_repeats runs. A mode that cannot run
     is skipped with the reason, and a failing one is reported and skipped: microsim still runs."""
-    cfg = plan.cfg
-    rows, scenario, skipped, errors = [], None, [], []
-
-    def skip(mode, reason):
-        log(f"SKIPPED {mode}: {reason}")
-        skipped.append({"mode": mode, "reason": reason})
-
-    if tools.cli_skip and tools.lib_skip:
-        skip("sumo binary", tools.cli_skip)
-        skip("libsumo", tools.lib_skip)
-        return SumoRuns(rows, scenario, skipped, errors)
+    runs = SumoRuns()
+    reasons = dict(zip(SUMO_MODES, (tools.cli_skip, tools.lib_skip)))
+    if all(reasons.values()):
+        for mode, why in reasons.items():
+            runs.skip(mode, why)
+        return runs
     folder = plan.out / "vs_sumo_scenario" if plan.keep else Path(tempfile.mkdtemp(prefix="vs_sumo_"))
     try:
-        scen = sumo_scenario(cfg, folder, tools, plan.max_depart_delay)
-        scenario = {k: scen[k] for k in ("edges", "offsets", "max_depart_delay", "end")}
-        scenario["routes_xml"] = Path(scen["routes"]).read_text()
-        for mode, why, run in (("sumo binary", tools.cli_skip, run_sumo_cli), ("libsumo", tools.lib_skip, run_libsumo)):
+        scen = sumo.sumo_scenario(plan.cfg, folder, tools, plan.max_depart_delay)
+        runs.scenario = _scenario_json(scen)
+        for (mode, why), run in zip(reasons.items(), (run_sumo_cli, run_libsumo)):
             if why:
-                skip(mode, why)
-                continue
-            log(f"running {mode} ({cfg.sim.warmup:g} + {cfg.sim.horizon:g} s) ...")
-            try:
-                row, tries = best_of(plan.sumo_repeats, lambda: run(cfg, tools, scen), wall=lambda r: r["wall_s"])
-            except Exception as e:  # report and go on: the other modes still run
-                err = f"{type(e).__name__}: {e}"
-                log(f"ERROR in {mode}: {err}")
-                errors.append({"mode": mode, "error": err})
-                skipped.append({"mode": mode, "reason": f"failed: {err}"})
-                continue
-            row["wall_s_all"] = [r["wall_s"] for r in tries]
-            log(f"  {row['wall_s']:.1f} s, {row['vups'] / 1e6:.3f} Mvups")
-            rows.append(row)
+                runs.skip(mode, why)
+            else:
+                _run_mode(plan, tools, scen, mode, run, runs)
     except Exception as e:
-        err = f"{type(e).__name__}: {e}"
-        log(f"ERROR building the SUMO scenario: {err}")
-        errors.append({"mode": "scenario", "error": err})
-        for mode in ("sumo binary", "libsumo"):
-            skipped.append({"mode": mode, "reason": f"scenario failed: {err}"})
+        log(f"ERROR building the SUMO scenario: {_error(e)}")
+        runs.fail("scenario", _error(e), SUMO_MODES, "scenario failed")
     finally:
         if not plan.keep:
             shutil.rmtree(folder, ignore_errors=True)
-    return SumoRuns(rows, scenario, skipped, errors)
+    return runs
 
 
 def microsim_modes(cfg, repeats):
@@ -670,7 +478,7 @@ def _sumo_pair(sumo_rows):
     return cli, lib
 
 
-def results(plan, tools, sumo, ms_rows, behaviour, load_start):
+def results(plan, tools, runs, ms_rows, behaviour, load_start):
     """The JSON: the settings, every mode's rows, the speed ratios, the machine (load at load_start)."""
     cfg = plan.cfg
     data = {"benchmark": "vs_sumo", "quick": plan.quick, "scenario": PRESET,
@@ -681,11 +489,11 @@ def results(plan, tools, sumo, ms_rows, behaviour, load_start):
             "settings": {"max_depart_delay_s": plan.max_depart_delay, "repeats_microsim": plan.repeats,
                          "section_m": [cfg.road.entry_length, cfg.road.slow_start],
                          "slow_speed_ms": SLOW_SPEED, "fast_speed_ms": FAST_SPEED, "stop_and_go_share": WAVE_SHARE},
-            "skipped": sumo.skipped, "errors": sumo.errors}
-    if sumo.scenario is not None:
-        data["sumo_scenario"] = sumo.scenario
-    data["sumo"] = sumo.rows
-    cli, lib = _sumo_pair(sumo.rows)
+            "skipped": runs.skipped, "errors": runs.errors}
+    if runs.scenario is not None:
+        data["sumo_scenario"] = runs.scenario
+    data["sumo"] = runs.rows
+    cli, lib = _sumo_pair(runs.rows)
     if cli and lib:
         # the binary and libsumo run the same deterministic simulation; their counts must agree
         data["sumo_cli_matches_libsumo"] = (cli["vehicle_updates"] == lib["vehicle_updates"]
@@ -693,7 +501,7 @@ def results(plan, tools, sumo, ms_rows, behaviour, load_start):
     data["microsim"] = ms_rows
     data["microsim_behaviour"] = behaviour
     data["ratios"] = [{"microsim": m["mode"], "sumo": s["mode"], "vups_ratio": m["vups"] / s["vups"],
-                       "wall_ratio": s["wall_s"] / m["wall_s"]} for m in ms_rows for s in sumo.rows]
+                       "wall_ratio": s["wall_s"] / m["wall_s"]} for m in ms_rows for s in runs.rows]
     threads = sorted({r["threads"] for r in ms_rows})
     data["machine"] = {**machine_info(threads, load=load_start), "microsim_threads": threads}
     return data
@@ -749,10 +557,10 @@ def _header(machine, tools):
 def main(argv=None):
     t_start, load_start = time.perf_counter(), load_average()
     plan = make_plan(_parser().parse_args(argv))
-    tools = find_sumo()
-    sumo = sumo_modes(plan, tools)
+    tools = sumo.find_sumo()
+    runs = sumo_modes(plan, tools)
     ms_rows, behaviour = microsim_modes(plan.cfg, plan.repeats)
-    data = results(plan, tools, sumo, ms_rows, behaviour, load_start)
+    data = results(plan, tools, runs, ms_rows, behaviour, load_start)
     finish(plan.out, "vs_sumo", data, tables(data, plan.cfg), t_start, notes=notes(data),
            header=_header(data["machine"], tools))
     return data

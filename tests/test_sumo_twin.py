@@ -8,7 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from benchmarks import sumo_twin
+from benchmarks import sumo, sumo_twin
+from microsim.config import FollowerStopperParams
+from microsim.params import APPROACH_ZONE
 
 pytestmark = pytest.mark.slow  # make test-fast skips this file
 
@@ -21,8 +23,8 @@ COUNT_KEYS = ("vehicles_final", "vehicles_waiting")
 def _libsumo_reason():
     """None when libsumo and netconvert are usable, else why not."""
     if importlib.util.find_spec("libsumo") is None:
-        return "libsumo is not installed (pip install -e '.[bench]')"
-    return sumo_twin.find_sumo().lib_skip
+        return f"libsumo is not installed ({sumo.INSTALL_HINT})"
+    return sumo.find_sumo().lib_skip
 
 
 @pytest.fixture(autouse=True)
@@ -54,10 +56,11 @@ def test_sumo_twin_quick(tmp_path):
     want = {(f"q{q:g} u{u:g}", m, s) for q, u in CELLS for m, _ in sumo_twin.METHODS for s in labels}
     got = {(r["cell"], r["method"], r["simulator"]) for r in d["rows"]}
     assert got == want and len(d["rows"]) == len(want)
+    # the settings report the model's own constants
+    fs, st = FollowerStopperParams(), d["settings"]
+    assert (st["fs_gap_recovery"], st["fs_amax"], st["approach_zone_m"]) == (fs.c, fs.a_max, APPROACH_ZONE)
     for r in d["rows"]:
         for k in FINITE_KEYS + COUNT_KEYS:
-            if r["simulator"] != TWIN and k in d["microsim_missing_keys"]:
-                continue   # a metric the installed microsim does not report yet: shown as n/a
             assert _finite(r[k]), (r["simulator"], r["method"], k, r[k])
         assert r["outflow_vph_per_lane"] > 0 and r["mean_speed"] > 0 and r["vehicles_final"] > 0
     for r in (r for r in d["rows"] if r["simulator"] == TWIN):
@@ -85,8 +88,8 @@ def test_sumo_twin_reports_missing_sumo(tmp_path, monkeypatch, capsys):
     printed = capsys.readouterr().out
     saved = json.loads((out / "sumo_twin.json").read_text())
     assert saved["skipped"] == d["skipped"] and "libsumo" in saved["skipped"]
-    assert sumo_twin.INSTALL_HINT in saved["skipped"]
-    assert printed.count("SKIPPED sumo_twin") == 1 and sumo_twin.INSTALL_HINT in printed
+    assert sumo.INSTALL_HINT in saved["skipped"]
+    assert printed.count("SKIPPED sumo_twin") == 1 and sumo.INSTALL_HINT in printed
     assert "rows" not in saved
 
 

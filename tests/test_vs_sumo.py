@@ -2,15 +2,15 @@
 import importlib.util
 import json
 import math
+import shutil
 import sys
 
 import pytest
 
-from benchmarks import vs_sumo
+from benchmarks import sumo, vs_sumo
 
 pytestmark = pytest.mark.slow  # make test-fast skips this file
 
-SUMO_MODES = ("sumo binary", "libsumo")
 ROW_KEYS = ("wall_s", "vups", "steps", "vehicle_updates", "vehicles_final", "vehicles_waiting")
 SECTION_KEYS = ("mean_speed", "speed_std", "share_below_1ms", "share_above_8ms")
 
@@ -62,8 +62,8 @@ def test_vs_sumo_quick(tmp_path):
     assert "Speed:" in text and "Behaviour:" in text
     skipped = {s["mode"]: s["reason"] for s in d["skipped"]}
     ran = {r["mode"].split(" (")[0] for r in d["sumo"]}
-    assert ran | set(skipped) == set(SUMO_MODES)   # every SUMO mode either ran or says why not
-    have_sumo = _installed("sumo") or vs_sumo.shutil.which("sumo")
+    assert ran | set(skipped) == set(vs_sumo.SUMO_MODES)   # every SUMO mode either ran or says why not
+    have_sumo = _installed("sumo") or shutil.which("sumo")
     if have_sumo and _installed("libsumo"):
         assert not d["errors"] and not skipped, (d["errors"], skipped)
         assert d["versions"]["sumo_binary"] and d["versions"]["libsumo"]
@@ -88,10 +88,10 @@ def test_vs_sumo_reports_missing_sumo(tmp_path, monkeypatch, capsys):
     for name in ("sumo", "libsumo"):
         monkeypatch.setitem(sys.modules, name, None)   # `import sumo` now raises ImportError
     monkeypatch.delenv("SUMO_HOME", raising=False)
-    monkeypatch.setattr(vs_sumo.shutil, "which", lambda *a, **k: None)
+    monkeypatch.setattr(sumo.shutil, "which", lambda *a, **k: None)   # benchmarks.sumo finds the binaries
     d, text = _run(tmp_path / "bench")
     skipped = {s["mode"]: s["reason"] for s in d["skipped"]}
-    assert set(skipped) == set(SUMO_MODES)
+    assert set(skipped) == set(vs_sumo.SUMO_MODES)
     assert all("not installed" in reason for reason in skipped.values()), skipped
     assert d["sumo"] == [] and d["ratios"] == []
     _check_microsim(d)
