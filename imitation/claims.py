@@ -7,6 +7,7 @@ tolerance within which it holds, the test that applies it, and the formats of it
 from functools import partial
 from typing import Callable, NamedTuple
 
+from imitation.plan import PENETRATIONS
 from microsim.output.table import relative_change
 
 PAPER = {  # docs/model.md section 7, grid averages
@@ -162,7 +163,8 @@ CLAIMS = (
           ("qualitative (Figure 5a)", "{:.1f} ({:.1f} %) vs {:.1f} ({:.1f} %)", None)),
     *(Claim(f"imitated beats baseline {label}", (), partial(_cells_won, sweep), CELLS_LOST, _all_won,
             ("all", "{}/{}", "{}/{}"))
-      for sweep, label in (("penetration", "at 2.5-10 % penetration (cells won)"),
+      for sweep, label in (("penetration", f"at {100 * min(PENETRATIONS):g}-{100 * max(PENETRATIONS):g} % penetration "
+                                           "(cells won)"),
                            ("human_a", "across the humans' a (values won)"),
                            ("lane_change_frequency", "across lane-change frequency (values won)"))),
 )

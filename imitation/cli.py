@@ -6,14 +6,17 @@ import json
 import sys
 from pathlib import Path
 
-from microsim.errors import ConfigError
 from imitation import config as tconfig
-from microsim.cli import tool
+from imitation.plan import STUDY_CELL
+from imitation.run_folder import CHECKPOINT, POLICY, epochs_done
+from microsim import scenarios
 from microsim.batch import engine
 from microsim.batch.runs import build_config, run_one
-from microsim.overrides import flatten, parse_set_args
+from microsim.cli import tool
+from microsim.errors import ConfigError
 from microsim.io import write_json
 from microsim.output.table import render
+from microsim.overrides import flatten, parse_set_args
 
 
 def _train_config(args):
@@ -58,7 +61,7 @@ def cmd_evaluate(args):
 def cmd_demo(args):
     """The short story on one cell: warm it up, baseline against expert, a briefly trained
     imitated policy, then a table and time-space diagrams."""
-    from imitation.dagger import CHECKPOINT, POLICY, train
+    from imitation.dagger import train
     from imitation.evaluate import methods_for
     out = Path(args.out)
     print("0/3 the ring: 22 humans on 260 m form stop-and-go waves; one Follower Stopper AV removes them")
@@ -67,15 +70,15 @@ def cmd_demo(args):
                                      ("ring_fs", ["av.penetration=0.0455", "av.u=4.0", "av.fs.c=0"], "fs"))}
     print(render(["ring", "all human", "one FS AV"],
                  [[k, ring["ring"][k], ring["ring_fs"][k]] for k in ("speed_std", "accel_abs_mean", "mpg")]))
-    cell = build_config("i210")
+    cell = scenarios.get("i210", STUDY_CELL.overrides())
     print(f"\ni210 cell: {cell.inflow.rate:g} veh/h/lane, end speed {cell.road.end_speed:g} m/s; warm-up "
           f"{cell.sim.warmup:g} s (cached after the first run)")
-    print("\n1/3 a briefly trained imitated policy (DAgger on this cell, 12 short epochs)")
-    tcfg = tconfig.build({"dagger.cells": "single", "dagger.initial_rollouts": 4, "dagger.epochs": 12,
-                          "dagger.rollouts_per_epoch": 2, "dagger.steps_per_epoch": 400, "dagger.keep": 0.1})
+    tcfg = tconfig.build({**{f"scenario.{k}": v for k, v in STUDY_CELL.overrides().items()}, "dagger.cells": "single",
+                          "dagger.initial_rollouts": 4, "dagger.epochs": 12, "dagger.rollouts_per_epoch": 2,
+                          "dagger.steps_per_epoch": 400, "dagger.keep": 0.1})
+    print(f"\n1/3 a briefly trained imitated policy (DAgger on this cell, {tcfg.dagger.epochs} short epochs)")
     run = out / "train"
-    done = (run / "progress.json").exists() and json.loads((run / "progress.json").read_text())["epoch"] >= 12
-    if not done:
+    if epochs_done(run) < tcfg.dagger.epochs:
         train(tcfg, run, resume=(run / CHECKPOINT).exists())
     methods = methods_for(cell, {"imitated": run / POLICY})
     print(f"\n2/3 {', '.join(methods)} on the cell, with time-space diagrams")
@@ -85,7 +88,8 @@ def cmd_demo(args):
     rows = [[k] + [res[m].get(k, float("nan")) for m in methods] for k in keys]
     print("\n3/3 results")
     print(render(["metric"] + list(methods), rows,
-                 title=f"one i210 cell, {cell.sim.horizon:g} s after warm-up, 5 % AVs (imitated: briefly trained)"))
+                 title=f"one i210 cell, {cell.sim.horizon:g} s after warm-up, {100 * cell.av.penetration:g} % AVs "
+                       "(imitated: briefly trained)"))
     print(f"time-space diagrams: {', '.join(str(out / m / 'timespace.png') for m in ('ring', 'ring_fs', *methods))}")
 
 

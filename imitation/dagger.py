@@ -32,7 +32,7 @@ from microsim.errors import CheckpointError, ConfigError
 from imitation import config as tconfig
 from imitation.dataset import Dataset, read_chunk, write_chunk
 from imitation.model import MLP, export, make_model
-from imitation.run_folder import CHECKPOINT, POLICY, write_progress
+from imitation.run_folder import CHECKPOINT, POLICY, TRAIN_LOG, write_progress
 from imitation.train_kernel import adam_epoch, mask_key, pack, unpack
 from microsim import scenarios, snapshot
 from microsim.batch import tasks
@@ -296,8 +296,8 @@ class Trainer:
             bar.close()
         out = []
         for m in self.members:
-            write_json(m.out / "train_log.json", {"log": m.log, "rollout_s": t_roll, "train_s": t_train,
-                                                  "group": len(self.members)})
+            write_json(m.out / TRAIN_LOG, {"log": m.log, "rollout_s": t_roll, "train_s": t_train,
+                                           "group": len(self.members)})
             out.append({"epoch": self.epoch, "pairs": m.data.n, "steps": m.data.steps, "rollout_s": t_roll,
                         "train_s": t_train, "policy": str(m.out / POLICY), "log": m.log})
         return out

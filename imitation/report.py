@@ -2,8 +2,9 @@
 its results; the claims and their tolerances live in `imitation.claims`."""
 import numpy as np
 
-from imitation.claims import CLAIMS, verdict
-from imitation.plan import EVAL_HORIZON, HUMAN_A, LC_FREQUENCY, METHODS, PARTS, PENETRATIONS, ROBUST_METHODS
+from imitation.claims import CLAIMS, PAPER, verdict
+from imitation.plan import (DIAGNOSTICS, EVAL_HORIZON, METHODS, PARTS, PENETRATIONS, ROBUST_METHODS, ROLLOUT_HORIZON,
+                            STUDY_CELL, SWEEPS)
 from microsim import scenarios
 from microsim.output import plots
 from microsim.io import atomic
@@ -12,9 +13,9 @@ from microsim.output.table import relative_change, render
 
 ZERO_BASE = 1e-3  # [m/s^2] a baseline |accel| up to this (a noise-free baseline) shows changes as absolute, not in %
 
-DIAGNOSTICS = (("as evaluated (cap, 1200 s)", None), ("no lane changes", "no_lane_changes"),
-               ("no human noise", "no_noise"), ("SUMO's limit semantics (desired)", "desired"),
-               ("approach rule on", "approach"), ("600 s window", "window_600"))
+# the diagnostics table's rows, (title, diagnostic): the study as evaluated, then each diagnostic
+DIAGNOSTIC_ROWS = ((f"as evaluated (cap, {EVAL_HORIZON:g} s)", None),) + tuple(
+    (title, name) for name, (title, _) in DIAGNOSTICS.items())
 
 
 # ---- REPRODUCTION.md ----------------------------------------------------------------------
@@ -31,9 +32,9 @@ def _intro(s, plan):
             + (" (QUICK: a tiny smoke-test version; numbers are not meaningful)" if plan.train_overrides else "")
             + f". Wall time {s['timings_s'].get('total', float('nan')):.0f} s. Evaluations run "
             f"{dict(plan.eval_overrides).get('sim.horizon', EVAL_HORIZON):g} s after the warm-up (the authors' "
-            "evaluation scripts: 3000 steps); DAgger rollouts 600 s. The slow segment acts as in the paper's system "
-            "(`road.limit_model=cap`: IDM keeps v0 = 30 m/s, the limit caps the acceleration after the noise; "
-            "docs/model.md section 4). Energy set-ups: `rav4` (RAV4 2019 v2 for every vehicle) and `paper-code` "
+            f"evaluation scripts: 3000 steps); DAgger rollouts {ROLLOUT_HORIZON:g} s. The slow segment acts as in the "
+            "paper's system (`road.limit_model=cap`: IDM keeps v0 = 30 m/s, the limit caps the acceleration after the "
+            "noise; docs/model.md section 4). Energy set-ups: `rav4` (RAV4 2019 v2 for every vehicle) and `paper-code` "
             "(midsize sedan v1 humans, RAV4 v1 AVs, factor 1.119, as the authors' code). Grid averages over the 27 "
             "(inflow, end speed) cells; ± is the spread (std) over seeds.", ""]
 
@@ -82,7 +83,7 @@ def claim_rows(s):
 
 
 def _ablation_section(ab):
-    return ["", "## Ablation at 2100 veh/h/lane, 5 m/s (paper Figure 5)", ""] + _md_table(
+    return ["", f"## Ablation at {STUDY_CELL.label} (paper Figure 5)", ""] + _md_table(
         ["case", "mpg (paper's def.)", "mpg (ours)", "abs accel (paper's def.)", "speed std",
          "mean AV gap [m]", "p90 AV gap [m]", "AV gaps > 50 m"],
         [[v["title"], _f(v.get("mpg_segments"), "", 2), f"{v['mpg']:.2f}",
@@ -108,7 +109,7 @@ def _closing(s):
 def diagnostic_rows(s):
     M, D = s["methods"], s["diagnostics"]
     rows = []
-    for title, key in DIAGNOSTICS:
+    for title, key in DIAGNOSTIC_ROWS:
         b, e = (M["baseline"], M["expert"]) if key is None else (D.get(f"baseline_{key}"), D.get(f"expert_{key}"))
         if b is None or e is None:
             continue
@@ -139,9 +140,10 @@ def why(s):
         "sqrt(dt)*N(0, 0.3), under Flow's failsafes (hard speed cap, vehicle bounds) and a documented safety bound; "
         "lane changes are MOBIL-like (docs/model.md section 3), not SUMO's LC2013; vehicles enter at 25.5 m/s only "
         "when that is safe; the road is a straight 5-lane highway, not the I-210 network. "
-        f"Our all-human baseline has a mean |accel| of {b[k]:.3f} m/s^2 (paper 0.604) and "
-        f"{b['mpg_segments']:.1f} / {b['mpg_segments_paper_code']:.1f} mpg (rav4 / paper-code set-up, the paper's "
-        f"definition) against the paper's 29.6; the section runs at {b['mean_speed']:.1f} m/s on average "
+        f"Our all-human baseline has a mean |accel| of {b[k]:.3f} m/s^2 "
+        f"(paper {PAPER['baseline', 'accel_abs_mean']:g}) and {b['mpg_segments']:.1f} / "
+        f"{b['mpg_segments_paper_code']:.1f} mpg (rav4 / paper-code set-up, the paper's definition) against the "
+        f"paper's {PAPER['baseline', 'mpg']:g}; the section runs at {b['mean_speed']:.1f} m/s on average "
         f"(speed std {b['speed_std']:.2f} m/s), and the queue just before the slow segment at "
         f"{b['approach_speed']:.2f} m/s. The slow segment's semantics decide the expert's effect: under the "
         f"paper's hard cap the slow segment discharges {b['outflow_vph_per_lane']:.0f} veh/h/lane and the jam runs "
@@ -224,9 +226,9 @@ def robustness_figures(robust, fig):
     """Figure 6: mpg against the baseline [%] over penetration x end speed, the humans' a and the
     lane-change frequency; a box marks the training regime."""
     _penetration_figure(robust["penetration"], fig / "fig6_penetration.png")
-    for name, xs, label, default in (("human_a", HUMAN_A, "humans' IDM a [m/s^2]", 1.3),
-                                     ("lane_change_frequency", LC_FREQUENCY, "lane-change frequency [1/s]", 1.0)):
-        _sweep_figure(robust[name], xs, label, default, fig / f"fig6_{name}.png")
+    for name, label, default in (("human_a", "humans' IDM a [m/s^2]", 1.3),
+                                 ("lane_change_frequency", "lane-change frequency [1/s]", 1.0)):
+        _sweep_figure(robust[name], SWEEPS[name][1], label, default, fig / f"fig6_{name}.png")
 
 
 def _penetration_figure(pen, path):
@@ -250,7 +252,7 @@ def _penetration_figure(pen, path):
         ax.add_patch(Rectangle((PENETRATIONS.index(0.05) - 0.5, -0.5), 1, 3, fill=False, lw=2, ec="k"))
         _annotate(ax, vals)
         fig_.colorbar(im, ax=ax, fraction=0.046)
-    fig_.suptitle("robustness to penetration at 2100 veh/h/lane (box: training regime)")
+    fig_.suptitle(f"robustness to penetration at {STUDY_CELL.inflow:g} veh/h/lane (box: training regime)")
     fig_.tight_layout()
     save_figure(fig_, path)
     plt.close(fig_)
@@ -269,7 +271,7 @@ def _sweep_figure(tab, xs, label, default, path):
     ax.set_xlabel(label)
     ax.add_patch(Rectangle((xs.index(default) - 0.5, -0.5), 1, len(ROBUST_METHODS) - 1, fill=False, lw=2, ec="k"))
     _annotate(ax, vals)
-    ax.set_title(f"mpg vs baseline [%] at 2100 veh/h/lane, 5 m/s (box: training regime)", fontsize=9)
+    ax.set_title(f"mpg vs baseline [%] at {STUDY_CELL.label} (box: training regime)", fontsize=9)
     f2.colorbar(im, ax=ax, fraction=0.046)
     f2.tight_layout()
     save_figure(f2, path)

@@ -5,13 +5,14 @@ Parts, each kept on disk and skipped when done, so a killed run continues where 
 
     train/       DAgger for imitated_history, imitated_current, imitated_no_gap_recovery x seeds
     grid/        27-cell metrics of baseline, expert and every trained policy      (paper Figure 4)
-    ablation/    time-space diagrams and AV gap statistics at 2100 veh/h/lane, 5 m/s (Figure 5)
+    ablation/    time-space diagrams and AV gap statistics at the study cell        (Figure 5)
     robustness/  penetration x end speed, humans' a, lane-change frequency         (Figure 6)
     figures/     Figures 1, 3, 4 and 6 as PNG
     summary.json, REPRODUCTION.md
 
-What runs is `imitation.plan`, how it runs `imitation.study`, the paper's claims with their
-tolerances `imitation.claims`, and the report and figures `imitation.report`.
+What runs is `imitation.plan` (the study cell, methods, sweeps and diagnostics as data), its
+batches and tables `imitation.evaluations`, where and when it runs `imitation.study`, the paper's
+claims with their tolerances `imitation.claims`, and the report and figures `imitation.report`.
 """
 from imitation.plan import Plan
 from imitation.study import Study

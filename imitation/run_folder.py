@@ -9,6 +9,7 @@ from microsim.io import write_json
 CHECKPOINT = "checkpoint.pt"   # the group's parameters, Adam moments, generators (in the group's folder)
 POLICY = "policy.npz"          # the run's latest policy, microsim.policy_file
 PROGRESS = "progress.json"     # {"epoch": epochs done, "epochs": epochs planned}
+TRAIN_LOG = "train_log.json"   # the run's per-epoch log and its group's rollout and training seconds, at the end
 
 
 def write_progress(run_dir, epoch, epochs):

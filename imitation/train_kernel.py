@@ -1,18 +1,18 @@
 """An epoch of minibatch training of one MLP as one compiled call: forward, the mean squared
 error's backward and Adam, step after step (docs/model.md section 6).
 
-torch's autograd and fused Adam on a stacked model did the same work at 0.28 ms per Adam step and
-member in a group of five (1.08 ms alone), for about a million multiply-adds per member-step.
-Here one call runs every step of an epoch with no Python in between: 0.12 ms, and 0.09 ms
-with the activations kept feature-major so that the loops run along the minibatch's rows with
-eight terms at a time (`mac`), which left every result bit for bit as it was
-(benchmarks/RESULTS.md).
+torch's autograd and fused Adam on a stacked model did the same work, about a million
+multiply-adds per member-step, with Python and torch's dispatch around every step. Here one call
+runs every step of an epoch with no Python in between, with the activations kept feature-major
+so that the loops run along the minibatch's rows with eight terms at a time (`mac`), which left
+every result bit for bit as it was (the step now: `benchmarks.train_speed`, benchmarks/RESULTS.md;
+against torch: docs/performance-log.md).
 
 Dropout masks are drawn inside the kernel from a keyed hash, not a stream: unit u of row i at
 Adam step t is kept when splitmix64(key + ((t B + i) H + u) * golden) / 2^64 >= p, H the hidden
 units in all. A mask depends only on (key, t, i, u), so an epoch needs no generator state and a
-resumed run redraws exactly the masks it would have drawn (torch's generator took 93 ms to
-fill an epoch's masks of one run, the kernel 125 ms to train on them).
+resumed run redraws exactly the masks it would have drawn (and torch's generator, filling an
+epoch's masks, cost about as much as the training on them: docs/performance-log.md).
 
 Parameters of one member are one float32 vector `theta`: for each layer l, its weights W_l
 (n_in, n_out) row-major, then its biases b_l (n_out), the layout of `imitation.model.MLP`'s

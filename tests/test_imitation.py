@@ -15,6 +15,7 @@ from imitation import config as tc
 from imitation.dagger import train
 from microsim.errors import CheckpointError
 from imitation.model import export, make_model
+from imitation.run_folder import POLICY, PROGRESS, epochs_done, is_trained, read_progress, write_progress
 
 TINY = {"preset": "highway-1lane", "scenario.sim.warmup": "300", "scenario.sim.horizon": "60",
         "scenario.av.penetration": "0.1", "dagger.initial_rollouts": "3", "dagger.epochs": "4",
@@ -182,6 +183,19 @@ def test_dagger_end_to_end_imitation_error_falls(tmp_path):
     assert (tmp_path / "run" / "policy.npz").exists()
     log = json.loads((tmp_path / "run" / "train_log.json").read_text())
     assert len(log["log"]) == 9
+    assert read_progress(tmp_path / "run") == {"epoch": 8, "epochs": 8}
+
+
+def test_a_run_folder_reports_its_progress(tmp_path):
+    """progress.json is written and read in imitation.run_folder only; a run without one it can read has none."""
+    assert read_progress(tmp_path) is None and epochs_done(tmp_path) == 0
+    write_progress(tmp_path, 3, 5)
+    assert read_progress(tmp_path) == {"epoch": 3, "epochs": 5} and epochs_done(tmp_path) == 3
+    assert not is_trained(tmp_path, 3)  # no policy file yet
+    (tmp_path / POLICY).write_bytes(b"")
+    assert is_trained(tmp_path, 3) and not is_trained(tmp_path, 4)
+    (tmp_path / PROGRESS).write_text('{"epoch": ')  # damaged: none
+    assert read_progress(tmp_path) is None and not is_trained(tmp_path, 0)
 
 
 @pytest.mark.slow

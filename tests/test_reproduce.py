@@ -1,16 +1,34 @@
-"""`imitation reproduce --quick`: a tiny version of every step, end to end, and resumable."""
+"""The study: its plan is dotted overrides that change just what they name; `imitation reproduce
+--quick`, a tiny version of every step, end to end, and resumable."""
 import json
 
 import pytest
 
-from imitation.plan import METHODS, Plan
+from imitation.plan import (DIAGNOSTICS, METHODS, STUDY_CELL, SWEEPS, VARIANTS, Plan, diagnostic_overrides,
+                            sweep_cells)
 from imitation.reproduce import reproduce
 from imitation.study import Study
+from microsim import scenarios
 from microsim.io import write_json
+from microsim.overrides import apply_overrides, flatten, to_dict
 
-pytestmark = pytest.mark.slow  # make test-fast skips this file
+
+def test_the_plan_changes_only_what_it_names():
+    base = scenarios.get("i210", dict(Plan().eval_overrides))
+    changes = [STUDY_CELL.overrides(), *VARIANTS.values(), *(ov for n in SWEEPS for _, _, ov in sweep_cells(n)),
+               *(diagnostic_overrides(n, base.sim.horizon) for n in DIAGNOSTICS)]
+    before = flatten(to_dict(base))
+    for ov in changes:
+        after = flatten(to_dict(apply_overrides(base, ov)))
+        assert {k for k in after if after[k] != before[k]} <= set(ov), ov
+        assert all(after[k] == v for k, v in ov.items()), ov
+    assert [(x, u) for x, u, _ in sweep_cells("human_a")] == [(a, STUDY_CELL.end_speed) for a in SWEEPS["human_a"][1]]
+    # the rollouts' window, and at most half the evaluations' (a quick plan's)
+    assert diagnostic_overrides("window_600", base.sim.horizon) == {"sim.horizon": 600.0}
+    assert diagnostic_overrides("window_600", 120.0) == {"sim.horizon": 60.0}
 
 
+@pytest.mark.slow  # make test-fast skips this one
 def test_quick_reproduction_end_to_end_and_resume(tmp_path):
     out = tmp_path / "rq"
     s = reproduce(out, quick=True, progress=False)
