@@ -13,7 +13,7 @@ from microsim import scenarios
 from microsim.batch import engine
 from microsim.batch.runs import build_config, run_one
 from microsim.cli import tool
-from microsim.errors import ConfigError
+from microsim.errors import ConfigError, DependencyError
 from microsim.io import write_json
 from microsim.output.table import render
 from microsim.overrides import flatten, parse_set_args
@@ -35,8 +35,18 @@ def _train_config(args):
     return tconfig.build(ov)
 
 
+def _need_torch(command):
+    """torch is the [imitation] extra: say so in one line, not a traceback, when it is missing."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise DependencyError(f"imitation {command} needs torch, the [imitation] extra: pip install torch==2.13.0, "
+                              "then pip install -e '.[imitation]' (the CPU build first, so pip takes no CUDA build)") from None
+
+
 def cmd_train(args):
     cfg = _train_config(args)  # validated before torch is imported
+    _need_torch("train")
     from imitation.dagger import train
     out = args.out or f"out/train_seed{cfg.seed}"
     # a ray task of the rollouts takes the run's threads (one batch an epoch)
@@ -61,6 +71,7 @@ def cmd_evaluate(args):
 def cmd_demo(args):
     """The short story on one cell: warm it up, baseline against expert, a briefly trained
     imitated policy, then a table and time-space diagrams."""
+    _need_torch("demo")
     from imitation.dagger import train
     from imitation.evaluate import methods_for
     out = Path(args.out)
@@ -94,6 +105,7 @@ def cmd_demo(args):
 
 
 def cmd_reproduce(args):
+    _need_torch("reproduce")
     from imitation.report import terminal_summary, timings_table
     from imitation.reproduce import reproduce
     out = args.out or ("out/reproduce_quick" if args.quick else "results")

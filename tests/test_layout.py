@@ -139,3 +139,15 @@ def test_the_simulator_and_its_envs_import_without_torch():
             "print('ok')\n")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
+
+
+def test_imitation_without_torch_says_which_extra_in_one_line(tmp_path):
+    import subprocess
+    import sys
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "from imitation.cli import main\n"
+            f"sys.exit(main(['train', '--set', 'dagger.epochs=1', '--out', {str(tmp_path / 'run')!r}]))\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert r.stderr.count("\n") == 1 and "[imitation]" in r.stderr and "torch" in r.stderr, r.stderr
+    assert not (tmp_path / "run").exists()
