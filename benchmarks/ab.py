@@ -3,7 +3,7 @@
     python -m benchmarks.ab --a ../before --b . [--cases ring1k,ring100k,i210] [--rounds 3] [--repeats 5]
     python -m benchmarks.ab --a . --b . --env-b NUMBA_SLP_VECTORIZE=1
 
-This machine's speed drifts between runs minutes apart (benchmarks/RESULTS.md), so two versions
+This machine's speed drifts between runs minutes apart (docs/performance-log.md), so two versions
 are compared within a round: each round runs A's cases, then B's, each version in a fresh
 process (benchmarks/ab_worker.py) with PYTHONPATH at its checkout and its environment. Every
 invocation starts each version from empty numba and warm-up caches of its own (NUMBA_CACHE_DIR

@@ -6,7 +6,7 @@
   call them, use microsim/jit_cache.py's `kernel`: the same options, in a source-keyed folder.
 - error_model "numpy": a float division by zero gives inf or nan, as in numpy, instead of
   raising. numba's default ("python") tests the divisor of every division and branches to an
-  exception; without those tests the noisy ring steps about 3 % faster. No kernel divides by a
+  exception; without those tests the noisy ring steps faster (docs/performance-log.md). No kernel divides by a
   value that can be zero (configs are validated, gaps are floored).
 """
 import numba as nb

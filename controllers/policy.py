@@ -53,11 +53,11 @@ def forward(sizes, weights, biases, x, buf_a, buf_b):
     buffers of at least max(sizes). Each output is its bias plus the inputs' terms in input order,
     as a dot product would sum them; looping over outputs innermost lets LLVM vectorise without
     reordering any sum, and taking the inputs four at a time in that loop (still in order, in a
-    register) quarters the loads and stores of the outputs (the study's policy: about 500 -> 380-450 ns)."""
+    register) quarters the loads and stores of the outputs (docs/performance-log.md)."""
     n_layers = sizes.shape[0] - 1
     for q in range(sizes[0]):
         buf_a[q] = x[q]
-    # unsigned offsets: no wraparound test on each access, which kept LLVM from vectorising (1.4 -> 0.5 us)
+    # unsigned offsets: no wraparound test on each access, which kept LLVM from vectorising (docs/performance-log.md)
     one, two, three, four = np.uint64(1), np.uint64(2), np.uint64(3), np.uint64(4)  # unsigned: int64 * uint64 is a float
     w_off, b_off = np.uint64(0), np.uint64(0)
     src, dst = buf_a, buf_b

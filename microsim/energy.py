@@ -71,7 +71,8 @@ def fuel_rates(c1_human, c1_av, c2_human, c2_av, v, a, is_av, n, out1, out2):
     (coeff_tuples). The humans' loop has no reduction and no choice of coefficients in it, so
     LLVM vectorises it; the AVs are then redone, found one by one (`next_av`): a loop over all
     n with `if is_av[k]` in it is vectorised too, both set-ups' polynomials worked out for every
-    vehicle under a mask, and took 1.25 ns a vehicle with no AV at all (the whole pass 2.4)."""
+    vehicle under a mask, so that every vehicle paid for the AVs even on a road with none (the
+    figures: docs/performance-log.md; the pass now: benchmarks/RESULTS.md, `benchmarks.lane_passes`)."""
     for k in range(n):
         out1[k] = fuel_rate_kernel(c1_human, v[k], a[k])
         out2[k] = fuel_rate_kernel(c2_human, v[k], a[k])

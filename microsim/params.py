@@ -3,7 +3,7 @@ them as arrays, and one `Params` record of scalars that the kernels read once pe
 
 `pack` is the single place that maps a validated ScenarioConfig onto a row. Kernels never see
 a config object. They take `p = read(P, b)`: loading P[b, k] inside the hot loops instead keeps
-LLVM from hoisting anything and measured 8 times slower on the IDM evaluation.
+LLVM from hoisting those loads out of the loops (what it cost the IDM evaluation: docs/performance-log.md).
 """
 from typing import NamedTuple
 

@@ -119,8 +119,8 @@ def uniform_open(s):
 def normal_r(s0, s1, s2, s3):
     """Standard normal variate by the 128-layer ziggurat, on a state in four scalars:
     returns (z, s0', s1', s2', s3'). Only the fast path is here, so it inlines into the
-    caller's loop; the rare rest is a call (measured: 2.3 ns a draw, against 4.7 ns with the
-    whole algorithm inline)."""
+    caller's loop; the rare rest is a call, because the whole algorithm inline made every draw
+    slower (docs/performance-log.md)."""
     u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
     iz = np.int64(u & _U64(127))
     # signed 32-bit abscissa from the top bits, disjoint from the layer bits

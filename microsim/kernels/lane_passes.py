@@ -4,13 +4,13 @@ The step (microsim/kernels/step.py) loads a lane's positions, speeds and AV flag
 slots into the rows of `Work.rows` and `Work.row_flags` (`load`: gathers, or copies where the
 slots are consecutive, as a ring's are), runs the passes below over them, and stores the results
 back (`store`). With lane changes between the accelerations and the move, a lane that fits in one
-run keeps rows of its own across them. Two rules make the passes fast, both measured
-(benchmarks/RESULTS.md):
+run keeps rows of its own across them. Two rules make the passes fast, both measured (the
+figures: docs/performance-log.md; each pass's cost now: benchmarks/RESULTS.md):
 
 - A uniform pass is a loop with no call, no branch on the data (selects only), no reduction,
-  and at most three arrays written, so LLVM vectorises it: IDM took 4.8 ns a vehicle as a
-  scalar loop, 1.8 ns vectorised. The same IDM loop writing four arrays (with the caps) took
-  14.9 ns; more arrays written need more run-time alias checks, the likely cause.
+  and at most three arrays written, so LLVM vectorises it; the scalar loop was far slower. The
+  same IDM loop writing four arrays (with the caps) was slower still than the scalar one; more
+  arrays written need more run-time alias checks, the likely cause.
 - A sequential pass has few live values and its calls only on rare paths. In one big loop, a
   call anywhere (the safety bound, the ziggurat's edge, an AV's controller) makes every
   floating-point value live across it go to the stack: the profile showed the step's sums
@@ -77,8 +77,9 @@ def is_run(order_l, n):
 
 @kernel
 def load(order_l, n, a, b, c, a_l, b_l, c_l):
-    """gather, as unit-stride copies that vectorise when the vehicles sit in consecutive slots
-    (ring 1,000, benchmarks.lane_passes: 0.93 -> 0.45-0.66 ns a vehicle). Returns whether they do, for `store`."""
+    """gather, as unit-stride copies that vectorise when the vehicles sit in consecutive slots, where
+    a gather's indexed loads do not (its cost: `benchmarks.lane_passes`, benchmarks/RESULTS.md).
+    Returns whether they do, for `store`."""
     if not is_run(order_l, n):
         gather(order_l, n, a, b, c, a_l, b_l, c_l)
         return False

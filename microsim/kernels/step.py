@@ -254,7 +254,7 @@ def paper_segments(p, acc, late, m, slots, run_slots, xs, xn, f1, f2, seg):
             k += 1
         return
     for k in range(m):
-        i = np.uint32(slots[k])  # no row view per vehicle: ring 1,000 34.1 -> 37.9 Mvups
+        i = np.uint32(slots[k])  # no row view per vehicle: a view each slowed the ring (docs/performance-log.md)
         d = d_s[i] + (xn[k] - xs[k])
         g1 = g1_s[i] + f1[k] * dt
         g2 = g2_s[i] + f2[k] * dt
@@ -291,13 +291,13 @@ def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
             rec_lane[b, f, i] = -1
 
 
-# not inline="always": inlined into run_batch's prange body it compiled 4 s faster but ran wrong
-# (numba 0.68's parfor lowering; the i210 grid counted no vehicle-updates), benchmarks/RESULTS.md
+# not inline="always": inlined into run_batch's prange body it compiled faster but ran wrong
+# (numba 0.68's parfor lowering; the i210 grid counted no vehicle-updates), docs/performance-log.md
 @kernel
 def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, rs):
     """Advance scenario b by n_steps. The step loop is in here, not around a call per step: the
-    call would pass every array of the state and the buffers each step (measured: about 0.3 us
-    a step, 47 -> 34 ns per update on a 22-vehicle ring)."""
+    call would pass every array of the state and the buffers each step, a fixed cost a step that
+    small scenarios feel most (docs/performance-log.md)."""
     p = read(P, b)
     w = int(p.warmup_steps)
     for _ in range(n_steps):
@@ -340,6 +340,6 @@ def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec, pol, data):
         rs = wk.rng_pad[b, RNG_PAD:RNG_PAD + 4]
         _copy_words(st.rng[b], rs)
         # b is int64 where numba types this body but uint64 in the parallel loop it then lowers, and
-        # run_scenario compiled once for each (the cold compile 42 s; 32 s with the one cast here)
+        # run_scenario compiled once for each; the one cast here leaves one (docs/performance-log.md)
         run_scenario(P, np.uint64(b), st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, rs)
         _copy_words(rs, st.rng[b])

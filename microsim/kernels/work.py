@@ -13,8 +13,8 @@ RNG_PAD = 8  # uint64 words before (and after) each scenario's stream copy in Wo
 
 class Work(NamedTuple):
     """Per-step scratch buffers (B, N); never part of a snapshot. The first five are column views of
-    slot_rec, so that the values of one slot share a cache line (six separate arrays measured
-    27 against 42 Mvups on `i210`, lane changes knocked out)."""
+    slot_rec, so that the values of one slot share a cache line: one line a vehicle, not six
+    (six separate arrays were measured slower: docs/performance-log.md)."""
     a_cmd: np.ndarray    # float64 commanded noise-free acceleration [m/s^2]
     a_raw: np.ndarray    # float64 raw command before noise and failsafes (the paper's |accel|) [m/s^2]
     noise: np.ndarray    # float64 this step's noise [m/s^2]
