@@ -48,9 +48,9 @@ def git_revision(root=None):
     root = Path(__file__).resolve().parent.parent if root is None else Path(root)
     try:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
-        # the committed benchmark output itself is not the code measured: a refresh rewrites it
+        # outputs are not the code measured: a refresh rewrites the benchmarks' own, a study its results/
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
-                                ":!benchmarks/results", ":!benchmarks/RESULTS.md"], cwd=root,
+                                ":!benchmarks/results", ":!benchmarks/RESULTS.md", ":!results"], cwd=root,
                                capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return None, None
