@@ -373,18 +373,76 @@ def vs_sumo(d):
 TWIN_COLUMNS = (("outflow [veh/h/lane]", "outflow_vph_per_lane"), ("mean v [m/s]", "mean_speed"),
                 ("std v [m/s]", "speed_std"), ("|a| paper's [m/s²]", "accel_abs_mean_paper"), ("mpg", "mpg"),
                 ("lane changes / veh-km", "lane_changes_per_vkm"))
+NET_COLUMNS = (("outflow [veh/h/lane]", "outflow_vph_per_lane"), ("mean v [m/s]", "mean_speed"),
+               ("std v [m/s]", "speed_std"), ("|a| paper's [m/s²]", "accel_abs_mean_paper"),
+               ("lane changes / km / h", "lane_changes_per_km_h"), ("stuck", "vehicles_stuck"),
+               ("lane-end waits", "lane_end_waits"))
+NET_SIMULATORS = ("SUMO twin", "SUMO twin, speed factor", "microsim")   # the rows shown of each cell
+NET_DIFFS = (("twin_vs_microsim", "SUMO twin − microsim"),
+             ("speed_factor_vs_twin", "speed factor − no speed factor"))   # (networks key, the row's label)
+
+
+def net_case(e):
+    return e["preset"] if e["cell"] == e["preset"] else f"{e['preset']} {e['cell']}"
+
+
+def mean_spread(st):
+    """A mean over the seeds ± half their spread (max - min)."""
+    if not st or not valid(st.get("mean")):
+        return NA
+    return num(st["mean"]) + (f" ± {num(st['spread'] / 2)}" if len(st.get("values", [])) > 1 else "")
+
+
+def diff(c):
+    """A difference of two means, in bold where larger than the larger seed spread of the two."""
+    if not c or not valid(c.get("diff")):
+        return NA
+    text = ("+" if c["diff"] > 0 else "") + num(c["diff"])
+    return f"**{text}**" if c.get("beyond") else text
+
+
+def sumo_twin_networks(d, sumo):
+    nets = d["networks"]
+    cases = "; ".join(f"{c['preset']}{'' if c['cell'] == c['preset'] else ' ' + c['cell']}: "
+                      f"[{num(c['control_range_m'][0])}, {num(c['control_range_m'][1])}) m, {num(c['horizon_s'])} s "
+                      f"after {num(c['warmup_s'])} s" for c in d.get("cases", []))
+    body = [[net_case(e), e["method"], sim, *(mean_spread(e["stats"][sim].get(k)) for _, k in NET_COLUMNS)]
+            for e in nets for sim in NET_SIMULATORS if sim in e["stats"]]
+    out = block(f"The networks in {sumo} (LC2013, Flow-style control in Python) and in microsim, seeds "
+                f"{', '.join(str(s) for s in d.get('seeds', []))}: the mean over the seeds ± half their spread (max "
+                f"- min), over the control range and window ({cases}); lane changes anywhere on the road per km of "
+                "road per hour; stuck: at a lane's end for 60 s at the window's end:",
+                ["case", "method", "simulator", *(c for c, _ in NET_COLUMNS)], body, left=3)
+    body = [[net_case(e), e["method"], label, *(diff(e[key][k]) for _, k in NET_COLUMNS)]
+            for e in nets for key, label in NET_DIFFS if e.get(key)]
+    out += block("Differences of the means, in bold where larger than the larger seed spread of the two (why, with "
+                 "each side's lane use from the file's .txt: docs/benchmarks.md, \"The networks: why the simulators "
+                 "differ\"):", ["case", "method", "difference", *(c for c, _ in NET_COLUMNS)], body, left=3)
+    errors = d.get("microsim_errors") or {}
+    return out + ([" ".join(f"microsim failed on {p}: {e.splitlines()[-1] if e else e}." for p, e in errors.items()),
+                   ""] if errors else [])
 
 
 def sumo_twin(d):
     if d.get("skipped"):
         return [f"The run measured nothing: {d['skipped']}.", ""]
+    sumo = ((d.get("versions") or {}).get("libsumo_api") or [None, "SUMO"])[1]
+    if d.get("networks"):
+        return sumo_twin_networks(d, sumo)
     body = [[r["cell"], r["method"], r["simulator"], *(num(r.get(k)) for _, k in TWIN_COLUMNS)]
             for r in d.get("rows", [])]
-    sumo = ((d.get("versions") or {}).get("libsumo_api") or [None, "SUMO"])[1]
     return block(f"The study's cells in {sumo} (LC2013, Flow-style control in Python) and in microsim: control range "
                  f"over the {num(d.get('horizon_s'))} s after a {num(d.get('warmup_s'))} s warm-up, seed "
                  f"{d.get('seed', NA)}, lane changes {'on' if d.get('lane_changes', True) else 'off'}:",
                  ["cell", "method", "simulator", *(c for c, _ in TWIN_COLUMNS)], body, left=3)
+
+
+def sumo_twin_flags(d):
+    """The twin's own record of its flags; older files: lane changes and seed."""
+    if "flags" in d:
+        return quick(d) + list(d["flags"])
+    lane = ["--no-lane-change"] if d.get("lane_changes") is False else []
+    return quick(d) + lane + option("--seed", d.get("seed"), 0)
 
 
 def by_round(xs, digits):
@@ -459,9 +517,9 @@ BENCHES = (
           lambda d: quick(d) + option("--threads", d.get("local_threads"), 2) + option("--batch", d.get("batch"), 27),
           needs="ray"),
     Bench("vs_sumo", "Against SUMO", 3, vs_sumo, needs="bench"),
-    Bench("sumo_twin", "A Flow-style SUMO twin of the study", 8, sumo_twin,
-          lambda d: quick(d) + (["--no-lane-change"] if d.get("lane_changes") is False else [])
-          + option("--seed", d.get("seed"), 0), needs="bench"),
+    Bench("sumo_twin", "A Flow-style SUMO twin of the study", 10, sumo_twin, sumo_twin_flags,
+          default=("--preset", "i210-network,merge,lane-drop", "--cells", "2100:5", "--seeds", "0,1,2",
+                   "--speed-factor"), needs="bench"),
     Bench("ab", "A/B of the step", 3, ab, ab_flags, default=("--a", ".", "--b", "."),
           after="then `rm -r DIR/ab_jit`, its compile caches"),
     Bench("state_hashes", "Bit-identity fingerprint", 1, state_hashes),

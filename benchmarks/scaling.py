@@ -33,7 +33,7 @@ from microsim.overrides import apply_overrides
 from microsim.energy import COEFFS, setup_arrays
 from microsim.kernels import step as K
 from microsim.modes import RoadKind
-from microsim.params import pack, read
+from microsim.params import GEO, pack, read
 from microsim.simulate import Stepper, set_threads, simulate, warm_states
 from microsim.state import copy_state, make_state
 from microsim.output.table import render
@@ -183,22 +183,25 @@ class _Phases:
     def step(self, times):
         st, wk, pol, data, L, pc = self.st, self.wk, self.pol, self.data, self.n_lanes, time.perf_counter
         for b in range(st.x.shape[0]):
-            p = read(self.P, b)
+            p, geo = read(self.P, b), self.P[b, GEO:]
             s = int(st.step[b])
             ev = s >= int(p.warmup_steps)
             t1 = pc()
-            K.advance_lanes(p, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, True, False)
+            K.advance_lanes(p, geo, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, True, False)
             t2 = pc()
             if p.lc_on > 0.0:
-                K.lane_changes(p, b, st, wk, L, st.rng[b])
+                K.lane_changes(p, geo, b, st, wk, L, st.rng[b])
             t3 = pc()
-            K.advance_lanes(p, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, False, True)
+            K.advance_lanes(p, geo, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, False, True)
             t4 = pc()
             t5 = t6 = t4
             if int(p.road_kind) != RoadKind.RING:
                 K.exits(p, b, st, L, ev)
                 t5 = pc()
-                K.inflow(p, b, st, L, (s + 1) * p.dt, ev, st.rng[b])
+                if p.geo > 0.0:
+                    K.inflow_lanes(p, geo, b, st, L, (s + 1) * p.dt, ev, st.rng[b])
+                else:
+                    K.inflow(p, b, st, L, (s + 1) * p.dt, ev, st.rng[b])
                 t6 = pc()
             st.step[b] = s + 1
             for name, dt in zip(PHASES, (t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):

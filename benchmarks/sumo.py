@@ -5,6 +5,7 @@ docs/benchmarks.md describes the scenario and SUMO's semantics.
 """
 import contextlib
 import importlib
+import math
 import os
 import shutil
 import subprocess
@@ -17,16 +18,21 @@ from typing import NamedTuple
 
 import numpy as np
 
+from microsim import geometry
+
 MAX_DEPART_DELAY = 60.0   # [s] SUMO drops a vehicle that waited this long to enter; bounds the backlog
 LEADER_RANGE = 2000.0     # [m] Flow's subscribeLeader distance
 SPEED_MODE = 32           # [-] SUMO speed mode "all checks off": SUMO applies the commanded speed as given
 LC_MODE_HUMAN = 1621      # [-] SUMO's default lane-change mode (LC2013 strategic/cooperative/speed gain/keep right)
 LC_MODE_NONE = 0          # [-] no lane changes
+LC_MODE_STRATEGIC = 513   # [-] strategic changes only (bits 0-1: 1), respecting others' gaps (bits 8-9: 2)
 SLOW_DOWN_S = 1e-3        # [s] slowDown duration: shorter than a step, so the speed is reached within it
 STATE_PRECISION = 12      # [digits] of positions and speeds in a saved state (SUMO's default is 2)
 MAIN_EDGE = "main"        # edge id of the road before the slow segment
 SLOW_EDGE = "slow"        # edge id of the slow segment
+SEGMENT_EDGE = "seg{}"    # edge id of segment k of a road of segments (road.segments)
 VTYPE = "human"           # vType id of every vehicle
+SPEED_FACTOR_FLOW = "normc(1,0.1,0.2,2)"   # the authors' vType speedFactor (docs/flow_networks.json)
 INSTALL_HINT = "pip install -e '.[bench]'"
 SUMO_HINT = "pip install eclipse-sumo, or put SUMO's bin on PATH or set SUMO_HOME"
 NETCONVERT_TIMEOUT_S = 300.0   # [s]
@@ -130,93 +136,184 @@ class Scenario(NamedTuple):
     limits: dict              # edge id -> speed limit [m/s]
     max_depart_delay: float   # SUMO's --max-depart-delay [s]
     end: float                # end of the run: warm-up + horizon [s]
+    first: dict = None        # edge id -> the road's index of the edge's SUMO lane 0 [-]
+    lane_ends: dict = None    # edge id -> per SUMO lane, where its lane ends, +inf if it runs to the road's end [m]
+    slow: str = None          # edge id of the slow segment, None without one
+
+
+class Edge(NamedTuple):
+    """One SUMO edge: a segment of the road (the straight road: `main` and `slow`)."""
+    id: str
+    start: float    # [m]
+    end: float      # [m]
+    limit: float    # speed limit [m/s]
+    lanes: int      # [-]
+    first: int      # the road's index of the edge's SUMO lane 0 (its rightmost) [-]
+    ramp: float     # on-ramp inflow into SUMO lane 0 at the edge's start [veh/h], 0 without a ramp
+
+    @property
+    def last(self):
+        return self.first + self.lanes - 1
 
 
 def _fmt(v):
     return f"{float(v):.10g}"
 
 
-def _cuts(road):
-    """(edge id, start [m], end [m], speed limit [m/s]) of the road's edges."""
-    cuts = [(MAIN_EDGE, 0.0, road.slow_start, road.speed_limit)]
-    if road.slow_length > 0.0:
-        cuts.append((SLOW_EDGE, road.slow_start, road.length, road.end_speed))
-    return cuts
+def road_edges(road):
+    """The Edges of the road: one per segment of road.segments (ids seg0, seg1, ...; positions the
+    running sums of the lengths, as geometry.layout), else `main` and the slow segment's `slow`."""
+    if not road.segments:
+        edges = [Edge(MAIN_EDGE, 0.0, road.slow_start, road.speed_limit, road.lanes, 0, 0.0)]
+        if road.slow_length > 0.0:
+            edges.append(Edge(SLOW_EDGE, road.slow_start, road.length, road.end_speed, road.lanes, 0, 0.0))
+        return edges
+    edges, start = [], 0.0
+    for k, s in enumerate(geometry.parse(road.segments)):
+        end = start + s.length
+        limit = road.end_speed if s.limit != s.limit else s.limit   # nan: the slow segment
+        edges.append(Edge(SEGMENT_EDGE.format(k), start, end, limit, s.lanes, s.first, s.ramp))
+        start = end
+    return edges
 
 
-def _write_network(folder, cuts, lanes, tools):
-    """Nodes and edges as plain XML, then netconvert; checks the edges' lengths. Returns the net file."""
-    nodes = [0.0] + [c[2] for c in cuts]
+def lane_links(edges):
+    """(from edge, its SUMO lane, to edge, its SUMO lane) of every lane that goes on from one edge to
+    the next: the same road index on both. A lane that ends has none; an added lane none from behind."""
+    return [(a.id, l - a.first, b.id, l - b.first) for a, b in zip(edges, edges[1:])
+            for l in range(max(a.first, b.first), min(a.last, b.last) + 1)]
+
+
+def lane_ends(road, edges):
+    """edge id -> per SUMO lane, the end E of its road lane's interval (docs/model.md section 4) [m]."""
+    lay = road.layout()
+    out = {}
+    for e in edges:
+        ends = []
+        for l in range(e.first, e.last + 1):
+            iv = [E for S, E in lay.intervals[l] if S <= e.start < E]
+            ends.append(iv[0] if iv else math.inf)
+        out[e.id] = tuple(ends)
+    return out
+
+
+def _write_network(folder, edges, tools, links=None):
+    """Nodes and edges as plain XML (and, with links, the lane-to-lane connections), then netconvert;
+    checks the edges' lengths and that the connections are exactly `links`. Returns the net file."""
+    nodes = [0.0] + [e.end for e in edges]
     (folder / "road.nod.xml").write_text(
         "<nodes>\n" + "".join(f'    <node id="n{k}" x="{_fmt(x)}" y="0" type="priority"/>\n'
                               for k, x in enumerate(nodes)) + "</nodes>\n")
     (folder / "road.edg.xml").write_text(
         "<edges>\n" + "".join(
-            f'    <edge id="{eid}" from="n{k}" to="n{k + 1}" numLanes="{lanes}" speed="{_fmt(v)}" '
-            f'length="{_fmt(b - a)}" spreadType="center"/>\n' for k, (eid, a, b, v) in enumerate(cuts)) + "</edges>\n")
+            f'    <edge id="{e.id}" from="n{k}" to="n{k + 1}" numLanes="{e.lanes}" speed="{_fmt(e.limit)}" '
+            f'length="{_fmt(e.end - e.start)}" spreadType="center"/>\n' for k, e in enumerate(edges)) + "</edges>\n")
     net = folder / "road.net.xml"
     cmd = [tools.netconvert, "--node-files", str(folder / "road.nod.xml"), "--edge-files", str(folder / "road.edg.xml"),
            "--output-file", str(net), "--no-internal-links", "true", "--no-turnarounds", "true",
            "--offset.disable-normalization", "true", "--no-warnings", "true"]
+    if links is not None:
+        (folder / "road.con.xml").write_text(
+            "<connections>\n" + "".join(f'    <connection from="{a}" to="{b}" fromLane="{i}" toLane="{j}"/>\n'
+                                        for a, i, b, j in links) + "</connections>\n")
+        cmd += ["--connection-files", str(folder / "road.con.xml")]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=NETCONVERT_TIMEOUT_S, env=sumo_env(tools))
     if done.returncode != 0 or not net.exists():
         raise RuntimeError(f"netconvert failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
+    root = ET.parse(net).getroot()
     lengths = {e.get("id"): float(e.find("lane").get("length"))
-               for e in ET.parse(net).getroot().iter("edge") if e.get("function") != "internal"}
-    for eid, a, b, _ in cuts:
-        if abs(lengths[eid] - (b - a)) > LENGTH_TOL:
-            raise RuntimeError(f"netconvert made edge {eid} {lengths[eid]} m long, expected {b - a} m")
+               for e in root.iter("edge") if e.get("function") != "internal"}
+    for e in edges:
+        if abs(lengths[e.id] - (e.end - e.start)) > LENGTH_TOL:
+            raise RuntimeError(f"netconvert made edge {e.id} {lengths[e.id]} m long, expected {e.end - e.start} m")
+    if links is not None:
+        built = sorted((c.get("from"), int(c.get("fromLane")), c.get("to"), int(c.get("toLane")))
+                       for c in root.iter("connection") if not c.get("from").startswith(":"))
+        if built != sorted(links):
+            raise RuntimeError(f"netconvert connected the lanes {built}, expected {sorted(links)}")
     return net
 
 
-def _vtype(cfg):
-    """The IDM vType of every vehicle (docs/benchmarks.md)."""
+def _vtype(cfg, speed_factor=None):
+    """The IDM vType of every vehicle (docs/benchmarks.md); speed_factor a SUMO distribution such as
+    SPEED_FACTOR_FLOW instead of every vehicle's factor 1."""
     idm, veh = cfg.idm, cfg.vehicle
+    factor = 'speedFactor="1" speedDev="0"' if speed_factor is None else f'speedFactor="{speed_factor}"'
     return (f'    <vType id="{VTYPE}" vClass="passenger" carFollowModel="IDM" laneChangeModel="LC2013" '
             f'accel="{_fmt(idm.a)}" decel="{_fmt(idm.b)}" emergencyDecel="{_fmt(veh.emergency_decel)}" '
             f'tau="{_fmt(idm.T)}" minGap="{_fmt(idm.s0)}" delta="{_fmt(idm.delta)}" stepping="{_fmt(cfg.sim.dt)}" '
-            f'length="{_fmt(veh.length)}" maxSpeed="{_fmt(idm.v0)}" speedFactor="1" speedDev="0" sigma="0" '
+            f'length="{_fmt(veh.length)}" maxSpeed="{_fmt(idm.v0)}" {factor} sigma="0" '
             f'collisionMinGapFactor="0"/>\n')
 
 
-def _flows(cfg, end):
-    """One <flow> per lane, the lanes staggered as microsim's deterministic inflow."""
-    inflow, lanes = cfg.inflow, cfg.road.lanes
-    if inflow.rate <= 0:
-        return ""
-    headway = 3600.0 / inflow.rate   # [s]
+def _period(rate, headways):
+    """SUMO's flow period: the headway [s], or exponential headways at rate [veh/h]."""
+    return _fmt(3600.0 / rate) if headways == "deterministic" else f"exp({_fmt(rate / 3600.0)})"
+
+
+def _flows(cfg, end, edges):
+    """One <flow> per lane of the first edge, the lanes staggered as microsim's deterministic inflow,
+    then one per on-ramp on its edge's SUMO lane 0 (route ramp<k>), half a headway in."""
+    inflow = cfg.inflow
     deterministic = inflow.headways == "deterministic"
-    period = _fmt(headway) if deterministic else f"exp({_fmt(inflow.rate / 3600.0)})"
     out = ""
-    for l in range(lanes):
-        begin = headway * (l + 0.5) / lanes if deterministic else 0.0
-        out += (f'    <flow id="lane{l}" type="{VTYPE}" route="road" begin="{_fmt(begin)}" end="{_fmt(end)}" '
-                f'period="{period}" departLane="{l}" departPos="0" departSpeed="{_fmt(inflow.depart_speed)}"/>\n')
+    e0 = edges[0]
+    if inflow.rate > 0:
+        headway = 3600.0 / inflow.rate   # [s]
+        for k in range(e0.lanes):
+            l = e0.first + k
+            begin = headway * (k + 0.5) / e0.lanes if deterministic else 0.0
+            out += (f'    <flow id="lane{l}" type="{VTYPE}" route="road" begin="{_fmt(begin)}" end="{_fmt(end)}" '
+                    f'period="{_period(inflow.rate, inflow.headways)}" departLane="{k}" departPos="0" '
+                    f'departSpeed="{_fmt(inflow.depart_speed)}"/>\n')
+    for k, e in enumerate(edges):
+        if e.ramp > 0:
+            begin = 0.5 * 3600.0 / e.ramp if deterministic else 0.0
+            out += (f'    <flow id="ramp{k}" type="{VTYPE}" route="ramp{k}" begin="{_fmt(begin)}" end="{_fmt(end)}" '
+                    f'period="{_period(e.ramp, inflow.headways)}" departLane="0" departPos="0" '
+                    f'departSpeed="{_fmt(inflow.ramp_speed)}"/>\n')
     return out
 
 
-def sumo_scenario(cfg, folder, tools, max_depart_delay=MAX_DEPART_DELAY):
-    """Write the preset as SUMO plain XML and build the net with netconvert: a Scenario."""
+def _routes(edges):
+    """The route of the main inflow, then one per on-ramp from its edge on."""
+    ids = [e.id for e in edges]
+    out = f'    <route id="road" edges="{" ".join(ids)}"/>\n'
+    out += "".join(f'    <route id="ramp{k}" edges="{" ".join(ids[k:])}"/>\n'
+                   for k, e in enumerate(edges) if e.ramp > 0)
+    return out
+
+
+def routes_xml(cfg, edges, end, speed_factor=None):
+    """The routes file: the vType, the routes and the flows, to `end` [s]."""
+    return "<routes>\n" + _vtype(cfg, speed_factor) + _routes(edges) + _flows(cfg, end, edges) + "</routes>\n"
+
+
+def sumo_scenario(cfg, folder, tools, max_depart_delay=MAX_DEPART_DELAY, speed_factor=None):
+    """Write the preset as SUMO plain XML and build the net with netconvert: a Scenario. A road of
+    segments has one edge per segment, its lanes connected by road index (docs/benchmarks.md)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    cuts = _cuts(cfg.road)
-    net = _write_network(folder, cuts, cfg.road.lanes, tools)
+    edges = road_edges(cfg.road)
+    net = _write_network(folder, edges, tools, lane_links(edges) if cfg.road.segments else None)
     end = cfg.sim.warmup + cfg.sim.horizon
-    edges = [c[0] for c in cuts]
     routes = folder / "road.rou.xml"
-    routes.write_text("<routes>\n" + _vtype(cfg) + f'    <route id="road" edges="{" ".join(edges)}"/>\n'
-                      + _flows(cfg, end) + "</routes>\n")
-    return Scenario(net=str(net), routes=str(routes), folder=str(folder), edges=edges,
-                    offsets={eid: a for eid, a, _, _ in cuts}, limits={eid: v for eid, _, _, v in cuts},
-                    max_depart_delay=max_depart_delay, end=end)
+    routes.write_text(routes_xml(cfg, edges, end, speed_factor))
+    slow = edges[-1].id if cfg.road.slow_start < cfg.road.length else None
+    return Scenario(net=str(net), routes=str(routes), folder=str(folder), edges=[e.id for e in edges],
+                    offsets={e.id: e.start for e in edges}, limits={e.id: e.limit for e in edges},
+                    max_depart_delay=max_depart_delay, end=end, first={e.id: e.first for e in edges},
+                    lane_ends=lane_ends(cfg.road, edges), slow=slow)
 
 
 # ---- options, and what SUMO writes ---------------------------------------------------------
 
-def sumo_options(cfg, scen, stats_file, seed=0):
-    """Command-line options shared by the binary and libsumo runs."""
+def sumo_options(cfg, scen, stats_file, seed=0, state=None):
+    """Command-line options shared by the binary and libsumo runs; with a saved state, the run starts
+    from it (--load-state, --begin at its time cfg.sim.warmup)."""
+    begin = ["--begin", "0"] if state is None else ["--begin", _fmt(cfg.sim.warmup), "--load-state", str(state)]
     return ["--net-file", scen.net, "--route-files", scen.routes,
-            "--begin", "0", "--end", _fmt(scen.end),
+            *begin, "--end", _fmt(scen.end),
             "--step-length", _fmt(cfg.sim.dt), "--step-method.ballistic", "true",
             "--time-to-teleport", "-1", "--max-depart-delay", _fmt(scen.max_depart_delay),
             "--seed", str(seed), "--no-step-log", "true", "--no-warnings", "true",
@@ -338,12 +435,13 @@ class Fleet(NamedTuple):
     index: dict             # id -> row
     v: np.ndarray           # speed [m/s]
     x: np.ndarray           # front bumper position from the road's start [m]
-    lane: np.ndarray        # lane index [-]
+    lane: np.ndarray        # the road's lane index (SUMO's index on the edge + the edge's first) [-]
     limit: np.ndarray       # speed limit of the vehicle's edge [m/s]
     on_slow: np.ndarray     # on the slow edge [-]
     has_leader: np.ndarray  # a leader within LEADER_RANGE [-]
     gap: np.ndarray         # bumper-to-bumper gap to the leader, 0 without one [m]
     v_lead: np.ndarray      # leader's speed, 0 without one [m/s]
+    lane_end: np.ndarray    # where the vehicle's lane ends, +inf if it runs to the road's end [m]
 
 
 def _subscribed(ls, offsets):
@@ -391,8 +489,11 @@ def read_fleet(ls, scen, min_gap):
     x = (np.fromiter((o[ls.VAR_LANEPOSITION] for o in obs), np.float64, n)
          + np.fromiter((scen.offsets[r] for r in roads), np.float64, n))
     limit = np.fromiter((scen.limits[r] for r in roads), np.float64, n)
-    on_slow = np.fromiter((r == SLOW_EDGE for r in roads), bool, n)
-    lane = np.fromiter((o[ls.VAR_LANE_INDEX] for o in obs), np.int64, n)
+    on_slow = np.fromiter((r == scen.slow for r in roads), bool, n)
+    sumo_lane = [o[ls.VAR_LANE_INDEX] for o in obs]
+    first, ends = scen.first or {}, scen.lane_ends or {}
+    lane = np.fromiter((j + first.get(r, 0) for j, r in zip(sumo_lane, roads)), np.int64, n)
+    lane_end = np.fromiter((ends[r][j] if r in ends else math.inf for j, r in zip(sumo_lane, roads)), np.float64, n)
     index = {vid: j for j, vid in enumerate(ids)}
     has, gap, v_lead = _leaders(ls, obs, index, v, min_gap)
-    return Fleet(ids, index, v, x, lane, limit, on_slow, has, gap, v_lead)
+    return Fleet(ids, index, v, x, lane, limit, on_slow, has, gap, v_lead, lane_end)

@@ -1,14 +1,18 @@
 """A Flow-style SUMO twin of the study: SUMO moves and lane-changes the vehicles, Python computes their accelerations.
 
-    python -m benchmarks.sumo_twin [--out DIR] [--cells 2100:5,2100:6,2100:7] [--warmup S]
-                                   [--horizon S] [--seed N] [--quick] [--no-lane-change] [--keep]
+    python -m benchmarks.sumo_twin [--out DIR] [--preset i210|i210-network|merge|lane-drop[,...]]
+                                   [--cells 2100:5,2100:6,2100:7] [--warmup S] [--horizon S]
+                                   [--seed N | --seeds 0,1,...] [--speed-factor] [--quick]
+                                   [--no-lane-change] [--no-microsim] [--keep]
 
-The study's cells run in SUMO (LC2013 lane changes, SUMO's insertion and leader search) under
-the paper's controllers and Flow's failsafes, beside microsim on the same cells; SUMO is reached
-through benchmarks/sumo.py. docs/benchmarks.md describes the control, the failsafes, SUMO's
-modes and the metrics. Writes DIR/sumo_twin.json and DIR/sumo_twin.txt (default DIR:
-out/bench); without libsumo or netconvert it says what to install, writes the `skipped` reason
-and exits 0.
+Each preset's cells (merge and lane-drop: one, the preset itself) run in SUMO (LC2013 lane
+changes, SUMO's insertion and leader search) under the paper's controllers and Flow's
+failsafes, beside microsim on the same cells and seeds; SUMO is reached through
+benchmarks/sumo.py, which builds a road of segments as one edge per segment. With
+--speed-factor every SUMO cell runs once more with the authors' vType speedFactor.
+docs/benchmarks.md describes the control, the failsafes, SUMO's modes and the metrics. Writes
+DIR/sumo_twin.json and DIR/sumo_twin.txt (default DIR: out/bench); without libsumo or
+netconvert it says what to install, writes the `skipped` reason and exits 0.
 """
 import argparse
 import math
@@ -33,24 +37,32 @@ from microsim.config import FollowerStopperParams, IDMParams
 from microsim.io import write_json, write_text
 from microsim.jit_cache import kernel
 from microsim.kernels.boundaries import AV_CREDIT_EPS
+from microsim.kernels.lane_ends import STOPPED
 from microsim.kernels.step import SEGMENT_EPS_GAL, SEGMENT_M, SEGMENT_MPG_MAX
 from microsim.output.table import render
 from microsim.params import APPROACH_ZONE
 from microsim.simulate import simulate
 
-PRESET = "i210"
+PRESET = "i210"            # the default preset
+GRID_PRESETS = ("i210", "i210-network")   # presets whose cells are (inflow, end speed) pairs of the study's grid
+PRESETS = GRID_PRESETS + ("merge", "lane-drop")   # the others run one cell: the preset itself
 DEFAULT_CELLS = ((2100.0, 5.0), (2100.0, 6.0), (2100.0, 7.0))  # (inflow [veh/h/lane], end speed [m/s])
-DEFAULT_HORIZON = 1200.0   # [s] the authors' evaluation window (3000 steps)
+DEFAULT_HORIZON = 1200.0   # [s] the authors' evaluation window on the I-210 presets (3000 steps)
 QUICK = dict(warmup=120.0, horizon=60.0, cells=((1000.0, 5.0),))  # smoke test, seconds of wall time: [s], [s], cells
 METHODS = (("baseline", "idm"), ("expert", "expert"))  # (name, microsim av.controller)
+TWIN, TWIN_SF = "SUMO twin", "SUMO twin, speed factor"   # the SUMO rows' simulator labels
+NETWORK_KEYS = ("outflow_vph_per_lane", "mean_speed", "speed_std", "accel_abs_mean_paper", "accel_abs_mean",
+                "lane_changes_per_km_h", "vehicles_stuck", "lane_end_waits")  # the networks summary's metrics
 SPEED_TOL = 1e-6           # [m/s] a speed read back further than this from the command was changed by SUMO
 BAR_EVERY = 250            # [steps] between updates of the progress bar
+ROUNDING = 1e-9            # [-] a difference of two means within this share of them is rounding, not beyond the spread
 
 # microsim metrics shown, in table order, then the checks kept beside them (lane_changes_per_vkm is derived)
 MICROSIM_KEYS = ("outflow_vph_per_lane", "mean_speed", "speed_std", "approach_speed", "accel_abs_mean_paper",
                  "accel_abs_mean", "mpg", "mpg_segments", "lane_changes", "distance_m", "vehicles_final",
-                 "vehicles_waiting")
-MICROSIM_CHECKS = ("collisions", "safety_interventions", "safety_hard_stops", "av_share", "vehicle_steps_control_range")
+                 "vehicles_waiting", "vehicles_stuck", "lane_end_waits")
+MICROSIM_CHECKS = ("collisions", "safety_interventions", "safety_hard_stops", "av_share", "vehicle_steps_control_range",
+                   "vehicles_entered", "vehicles_exited")
 
 
 # ---- driving: the controllers and Flow's failsafes, vectorised over the vehicles of a step ----
@@ -68,6 +80,9 @@ class Driving:
     ctrl_start: float          # control range start [m]
     ctrl_end: float            # control range end = slow segment start [m]
     penetration: float         # AV share [-]
+    mandatory: float           # within this of its lane's end an AV drives as a human [m]
+    length: float              # vehicle length [m]
+    stuck_after: float         # a vehicle stopped at its lane's end this long is stuck [s]
 
     @classmethod
     def of(cls, cfg):
@@ -75,7 +90,8 @@ class Driving:
         x0, x1 = cfg.control_range()
         return cls(dt=cfg.sim.dt, idm=cfg.idm, fs=cfg.av.fs, a_min=veh.accel_min, a_max=veh.accel_max,
                    b_safe=-veh.accel_min, u=cfg.road.end_speed, ctrl_start=x0, ctrl_end=x1,
-                   penetration=cfg.av.penetration)
+                   penetration=cfg.av.penetration, mandatory=cfg.lane_change.mandatory_distance,
+                   length=veh.length, stuck_after=cfg.lane_change.stuck_after)
 
 
 @kernel
@@ -162,6 +178,10 @@ class Window:
     slow_violations: int = 0          # vehicle-steps on the slow edge above max(limit, v + a_min dt) [-]
     safe_caps: int = 0                # vehicle-steps whose safe velocity bound the applied command, whole road [-]
     exits: int = 0                    # arrivals at the downstream end [-]
+    entered: int = 0                  # departures [-]
+    vehicles_start: int = 0           # on the road at the window's start [-]
+    lane_end_waits: int = 0           # vehicle-steps stopped at a lane's end (microsim's lane_end_waits) [-]
+    use: object = None                # LaneUse of the window's readings, None to skip
     collisions: int = 0               # SUMO's colliding vehicles, summed over steps, whole road [-]
     seg_sum: float = 0.0              # recorded 50 m segment mpg values [mile/gal]
     seg_n: int = 0                    # [-]
@@ -201,6 +221,9 @@ class Window:
         self.dist_m += float(dist[was_ctrl].sum())
         changed = fleet.lane[seen] != prev.lane[q]
         self.lc_all += int(changed.sum())
+        self.lane_end_waits += int(at_lane_end(fleet, self.drv).sum())
+        if self.use is not None:
+            self.use.add(fleet.x, fleet.lane, fleet.v)
         self.lc_ctrl += int((changed & was_ctrl).sum())
         v_now = fleet.v[seen]
         self.overrides += int((np.abs(v_now - prev.v_next[q]) > SPEED_TOL).sum())
@@ -236,7 +259,7 @@ class Window:
         var = max(self.s_v2 / n - mean * mean, 0.0) if n else math.nan
         km = self.dist_m / 1000.0
         return {
-            "outflow_vph_per_lane": self.exits / cfg.sim.horizon * 3600.0 / cfg.road.lanes,
+            "outflow_vph_per_lane": self.exits / cfg.sim.horizon * 3600.0 / cfg.road.inflow_lanes,
             "mean_speed": mean,
             "speed_std": math.sqrt(var),
             "approach_speed": self.s_appr / self.n_appr if self.n_appr else math.nan,
@@ -248,6 +271,8 @@ class Window:
             "lane_changes": self.lc_all,
             "lane_changes_control_range": self.lc_ctrl,
             "lane_changes_per_vkm": self.lc_all / km if km > 0 else math.nan,
+            "lane_changes_per_km_h": lane_changes_per_km_h(self.lc_all, cfg),
+            "lane_end_waits": self.lane_end_waits,
             "distance_m": self.dist_m,
             "fuel_g": self.fuel_g,
             "vehicle_steps_control_range": n,
@@ -257,10 +282,51 @@ class Window:
             "slow_limit_violations": self.slow_violations,
             "safe_velocity_caps": self.safe_caps,
             "vehicles_exited": self.exits,
+            "vehicles_entered": self.entered,
+            "vehicles_start": self.vehicles_start,
         }
 
 
+class LaneUse:
+    """Vehicles and their mean speed in each lane of each edge (the front bumper's), summed over readings."""
+
+    def __init__(self, edges, starts, lanes):
+        self.edges, self.starts = list(edges), np.asarray(starts, np.float64)
+        self.n = np.zeros((len(self.edges), lanes))
+        self.sv = np.zeros((len(self.edges), lanes))
+        self.readings = 0
+
+    def add(self, front, lane, v):
+        k = np.clip(np.searchsorted(self.starts, front, side="right") - 1, 0, len(self.edges) - 1)
+        np.add.at(self.n, (k, lane), 1.0)
+        np.add.at(self.sv, (k, lane), v)
+        self.readings += 1
+
+    def summary(self):
+        """{"edges", "vehicles": per edge and lane the mean count [-], "speed": their mean speed [m/s], None
+        where nobody was}."""
+        r = max(self.readings, 1)
+        speed = [[float(sv / n) if n else None for n, sv in zip(rn, rs)] for rn, rs in zip(self.n, self.sv)]
+        return {"edges": self.edges, "vehicles": (self.n / r).round(3).tolist(), "speed": speed}
+
+
+def lane_changes_per_km_h(changes, cfg):
+    """Lane changes anywhere on the road in the window per km of road per hour [1/(km h)]."""
+    return changes / (cfg.road.length / 1000.0) / (cfg.sim.horizon / 3600.0)
+
+
+def at_lane_end(fleet, drv):
+    """The vehicles waiting at their lane's end: stopped (below STOPPED) with the front within one
+    vehicle length of it (microsim.kernels.lane_ends.waits) [-]."""
+    return (fleet.v < STOPPED) & (fleet.lane_end - fleet.x <= drv.length)
+
+
 # ---- the libsumo session -------------------------------------------------------------------
+
+def has_lane_ends(scen):
+    """Whether a lane of the scenario's road ends before the road's end."""
+    return any(e < math.inf for ends in (scen.lane_ends or {}).values() for e in ends)
+
 
 class Session:
     """One libsumo run of one cell: warm-up, saved state, then one window per method."""
@@ -270,16 +336,20 @@ class Session:
         self.drv = Driving.of(cfg)
         self.min_gap = ls.vehicletype.getMinGap(sumo.VTYPE)   # SUMO's leader distance leaves it out [m]
         self.lc_human = sumo.LC_MODE_HUMAN if lane_change else sumo.LC_MODE_NONE
+        self.lane_ends = has_lane_ends(scen)
+        self.lc_av = lc_mode_av(self.lane_ends)
         self.avs = set()
         self.credit = None          # per-lane AV credit of the inflow, None = no AVs
         self.fs_on = False
         self.collisions_total = 0
+        self.wait = {}              # id -> time stopped at its lane's end without a break [s]
+        self.wait_saved = {}        # the same at the saved warm-up state
 
     # vehicles and their modes
 
     def make_av(self, vid):
         self.avs.add(vid)
-        self.ls.vehicle.setLaneChangeMode(vid, sumo.LC_MODE_NONE)
+        self.ls.vehicle.setLaneChangeMode(vid, self.lc_av)
 
     def count(self, credit, vid):
         """A lane's AV credit after one more vehicle, which becomes an AV when the credit reaches one
@@ -294,11 +364,15 @@ class Session:
         sumo.control_vehicle(self.ls, vid, self.lc_human)
         if self.credit is not None:
             lane = self.ls.vehicle.getLaneIndex(vid)
+            if self.scen.first:
+                lane += self.scen.first[self.ls.vehicle.getRoadID(vid)]
             self.credit[lane] = self.count(self.credit[lane], vid)
 
     def restart(self):
-        """After loadState: no AVs yet, and TraCI's subscriptions and modes, which are gone, given back."""
+        """In a session started from the saved state: no AVs yet, every vehicle subscribed and given its
+        modes (TraCI's are not in the state), the lane-end waits as they were at the saved state."""
         self.avs, self.credit, self.fs_on = set(), None, False
+        self.wait = dict(self.wait_saved)
         sumo.subscribe_departures(self.ls)
         for vid in self.ls.vehicle.getIDList():
             sumo.control_vehicle(self.ls, vid, self.lc_human)
@@ -321,28 +395,55 @@ class Session:
     def read(self):
         return sumo.read_fleet(self.ls, self.scen, self.min_gap)
 
+    def track_waits(self, fleet):
+        """Each vehicle at its lane's end waits dt longer, any other starts again from 0."""
+        if not self.lane_ends:
+            return
+        dt, old = self.drv.dt, self.wait
+        self.wait = {vid: old.get(vid, 0.0) + dt for vid in np.asarray(fleet.ids, object)[at_lane_end(fleet, self.drv)]}
+
+    def stuck(self):
+        """Vehicles on the road that have waited at their lane's end for stuck_after or longer [-]."""
+        on = set(self.ls.vehicle.getIDList())
+        return sum(1 for vid, w in self.wait.items() if vid in on and w >= self.drv.stuck_after - 1e-9)
+
     # stepping
 
     def command(self, fleet, rng):
-        """(raw command, noise-free command after failsafes, applied next speed, AV mask, safe-velocity mask)."""
+        """(raw command, noise-free command after failsafes, applied next speed, AV mask, safe-velocity mask).
+
+        A lane's end is a standing leader at E (docs/model.md section 4): the raw IDM is the smaller of
+        the two, and the safe velocity is bounded by a stop there; an AV within `mandatory` of its
+        lane's end drives as a human (without noise) inside the control range."""
         d, i = self.drv, self.drv.idm
         n = len(fleet.ids)
         raw = np.empty(n)
         idm_batch(fleet.v, fleet.has_leader, fleet.v_lead, fleet.gap, i.v0, i.T, i.a, i.b, i.delta, i.s0, raw)
+        ends = np.flatnonzero(fleet.lane_end < math.inf)
+        d_end = fleet.lane_end[ends] - fleet.x[ends]   # [m] front bumper to the lane's end
+        if ends.size:
+            r_end = np.empty(ends.size)
+            idm_batch(fleet.v[ends], np.ones(ends.size, bool), np.zeros(ends.size), d_end, i.v0, i.T, i.a, i.b,
+                      i.delta, i.s0, r_end)
+            raw[ends] = np.minimum(raw[ends], r_end)
         is_av = np.fromiter((vid in self.avs for vid in fleet.ids), bool, n) if self.avs else np.zeros(n, bool)
-        fs = is_av & (fleet.x >= d.ctrl_start) & (fleet.x < d.ctrl_end) if self.fs_on else np.zeros(n, bool)
+        ctrl_av = is_av & (fleet.x >= d.ctrl_start) & (fleet.x < d.ctrl_end) if self.fs_on else np.zeros(n, bool)
+        fs = ctrl_av.copy()
+        fs[ends[d_end <= d.mandatory]] = False
         if fs.any():
             raw[fs] = expert_commands(fleet, fs, d)
         noise = rng.normal(0.0, i.noise, n) * math.sqrt(d.dt) if i.noise > 0 else np.zeros(n)
-        noise[fs] = 0.0
+        noise[ctrl_av] = 0.0
         v_safe = safe_speed(fleet.v, fleet.has_leader, fleet.gap, fleet.v_lead, d.dt, d.b_safe)
+        if ends.size:
+            v_safe[ends] = np.minimum(v_safe[ends], safe_speed(fleet.v[ends], True, d_end, 0.0, d.dt, d.b_safe))
         a_applied, capped = failsafes(raw + noise, fleet.v, fleet.limit, v_safe, d)
         a_clean, _ = failsafes(raw, fleet.v, fleet.limit, v_safe, d)
         v_next = np.maximum(fleet.v + a_applied * d.dt, 0.0)
         return raw, a_clean, v_next, is_av, capped
 
     def step(self, window):
-        """SUMO's step, the new vehicles taken over, the arrivals and collisions counted."""
+        """SUMO's step, the new vehicles taken over, the departures, arrivals and collisions counted."""
         ls = self.ls
         ls.simulationStep()
         departed, arrived = sumo.departures(ls)
@@ -352,6 +453,7 @@ class Session:
         self.collisions_total += hits
         if window is not None:
             window.exits += len(arrived)
+            window.entered += len(departed)
             window.collisions += hits
 
     def run(self, n_steps, rng, window=None, first_step=0, desc=""):
@@ -362,6 +464,7 @@ class Session:
         bar = _bar(n_steps, desc)
         for k in range(n_steps):
             fleet = self.read()
+            self.track_waits(fleet)
             if prev is not None:
                 window.after(fleet, prev)
             raw, a_clean, v_next, is_av, capped = self.command(fleet, rng)
@@ -375,8 +478,15 @@ class Session:
         if bar is not None:
             bar.close()
         if window is not None and prev is not None:
-            window.after(self.read(), prev)
+            fleet = self.read()
+            self.track_waits(fleet)
+            window.after(fleet, prev)
         return window
+
+
+def lc_mode_av(lane_ends):
+    """The AVs' lane-change mode: none, or strategic changes only where a lane ends (they must leave it)."""
+    return sumo.LC_MODE_STRATEGIC if lane_ends else sumo.LC_MODE_NONE
 
 
 def _bar(total, desc):
@@ -387,39 +497,78 @@ def _bar(total, desc):
     return tqdm(total=total, desc=desc, unit="step", leave=False, dynamic_ncols=True)
 
 
-def twin_config(q, u, warmup, horizon, seed):
-    return scenarios.get(PRESET, {"inflow.rate": float(q), "road.end_speed": float(u), "sim.warmup": float(warmup),
+class Case(NamedTuple):
+    """One cell of one preset."""
+    preset: str       # scenarios preset
+    q: float          # inflow [veh/h/lane]
+    u: float          # end speed [m/s]
+    warmup: float     # [s]
+    horizon: float    # [s]
+
+    @property
+    def name(self):
+        return _cell_name(self.q, self.u) if self.preset in GRID_PRESETS else self.preset
+
+
+def twin_config(q, u, warmup, horizon, seed, preset=PRESET):
+    return scenarios.get(preset, {"inflow.rate": float(q), "road.end_speed": float(u), "sim.warmup": float(warmup),
                                   "sim.horizon": float(horizon), "sim.seed": int(seed)})
+
+
+def case_config(case, seed):
+    return twin_config(case.q, case.u, case.warmup, case.horizon, seed, case.preset)
 
 
 def _cell_name(q, u):
     return f"q{q:g} u{u:g}"
 
 
-def _window(s, cfg, seed, method, state, sumo_log):
-    """One method's evaluation window from the saved warm-up: (its Window, AVs placed)."""
+def _start(tools, options, sumo_log):
     with sumo.quiet_stdout(sumo_log):
-        s.ls.simulation.loadState(str(state))
-    s.restart()
-    n_av = s.place_avs(np.random.default_rng([seed, 1])) if method == "expert" else 0
-    win = Window(s.drv, cfg.road.end_speed, cfg.energy.setup)
-    s.run(cfg.sim.horizon_steps, np.random.default_rng([seed, 2]), win, first_step=cfg.sim.warmup_steps,
-          desc=f"{_cell_name(cfg.inflow.rate, cfg.road.end_speed)} {method}")
-    return win, n_av
+        sumo.start_libsumo(tools, options)
 
 
-def _run_methods(s, cfg, seed, state, sumo_log, warm, t_start):
+def _close(ls, sumo_log):
+    with sumo.quiet_stdout(sumo_log):
+        ls.close()
+
+
+def _window(s, tools, cfg, seed, method, state, folder, name):
+    """One method's evaluation window in a libsumo session started from the saved warm-up: (its Window,
+    AVs placed). A fresh session, not loadState in the warm-up's: after a second loadState in one
+    session SUMO 1.28 can leave a vehicle that a flow inserts at the state's time standing at its
+    departure point (measured on lane-drop: its speed never applied, the window's numbers changed)."""
+    sumo_log = folder / "sumo.log"
+    _start(tools, sumo.sumo_options(cfg, s.scen, folder / f"statistics_{method}.xml", seed, state), sumo_log)
+    try:
+        s.restart()
+        n_av = s.place_avs(np.random.default_rng([seed, 1])) if method == "expert" else 0
+        win = Window(s.drv, cfg.road.end_speed, cfg.energy.setup)
+        win.vehicles_start = s.ls.vehicle.getIDCount()
+        win.use = LaneUse(s.scen.edges, [s.scen.offsets[e] for e in s.scen.edges], cfg.road.lanes)
+        s.run(cfg.sim.horizon_steps, np.random.default_rng([seed, 2]), win, first_step=cfg.sim.warmup_steps,
+              desc=f"{name} {method}")
+        vehicles = sumo.on_road(s.ls)
+        stuck = s.stuck()
+    finally:
+        _close(s.ls, sumo_log)
+    return win, n_av, vehicles, stuck
+
+
+def _run_methods(s, tools, cfg, seed, state, folder, warm, t_start, name):
     """Every method's window from the saved warm-up: (row dict per method, wall seconds per method).
     warm: what the rows report of the end of the warm-up."""
-    name, H = _cell_name(cfg.inflow.rate, cfg.road.end_speed), cfg.sim.horizon_steps
+    H = cfg.sim.horizon_steps
     rows, phases = {}, {}
     for method, _ in METHODS:
         t0 = time.perf_counter()
-        win, n_av = _window(s, cfg, seed, method, state, sumo_log)
+        win, n_av, (on_road, waiting), stuck = _window(s, tools, cfg, seed, method, state, folder, name)
         wall = time.perf_counter() - t0
         phases[f"{method}_s"] = wall
         row = win.summary(cfg)
-        row["vehicles_final"], row["vehicles_waiting"] = sumo.on_road(s.ls)
+        row["lane_use"] = win.use.summary()
+        row["vehicles_final"], row["vehicles_waiting"], row["vehicles_stuck"] = on_road, waiting, stuck
+        row["conserved"] = row["vehicles_start"] + row["vehicles_entered"] == row["vehicles_exited"] + on_road
         row.update({"avs_placed": n_av, "avs_total": len(s.avs), "wall_s": wall, **warm})
         rows[method] = row
         log(f"[{time.perf_counter() - t_start:7.1f} s] {name}: {method} {cfg.sim.horizon:g} s ({H} steps) in "
@@ -428,16 +577,16 @@ def _run_methods(s, cfg, seed, state, sumo_log, warm, t_start):
     return rows, phases
 
 
-def run_cell(tools, cfg, seed, folder, lane_change, t_start):
-    """Warm-up once, then baseline and expert from the saved state: (row per method, phase walls, Scenario)."""
+def run_cell(tools, cfg, seed, folder, lane_change, t_start, name=None, speed_factor=None):
+    """Warm-up once and save the state, then baseline and expert each from it: (row per method, phase
+    walls, Scenario). speed_factor: the vType's speedFactor distribution (sumo.SPEED_FACTOR_FLOW), None for 1."""
     ls = tools.libsumo
     folder = Path(folder)
-    scen = sumo.sumo_scenario(cfg, folder, tools)
+    scen = sumo.sumo_scenario(cfg, folder, tools, speed_factor=speed_factor)
     state, sumo_log = folder / "warmup_state.xml", folder / "sumo.log"
-    opts = sumo.sumo_options(cfg, scen, folder / "statistics.xml", seed) + sumo.state_options()
-    name, w = _cell_name(cfg.inflow.rate, cfg.road.end_speed), cfg.sim.warmup_steps
-    with sumo.quiet_stdout(sumo_log):
-        sumo.start_libsumo(tools, opts)
+    name = name or _cell_name(cfg.inflow.rate, cfg.road.end_speed)
+    w = cfg.sim.warmup_steps
+    _start(tools, sumo.sumo_options(cfg, scen, folder / "statistics.xml", seed) + sumo.state_options(), sumo_log)
     try:
         s = Session(ls, cfg, scen, lane_change)
         sumo.subscribe_departures(ls)
@@ -448,57 +597,88 @@ def run_cell(tools, cfg, seed, folder, lane_change, t_start):
         warm = {"vehicles_end_of_warmup": on_road, "waiting_end_of_warmup": waiting,
                 "collisions_warmup": s.collisions_total}
         ls.simulation.saveState(str(state))
-        log(f"[{time.perf_counter() - t_start:7.1f} s] {name}: warm-up {cfg.sim.warmup:g} s ({w} steps) in "
-            f"{warmup_s:.1f} s; {on_road} on the road, {waiting} waiting")
-        rows, phases = _run_methods(s, cfg, seed, state, sumo_log, warm, t_start)
+        s.wait_saved = dict(s.wait)
     finally:
-        with sumo.quiet_stdout(sumo_log):
-            ls.close()
+        _close(ls, sumo_log)
+    log(f"[{time.perf_counter() - t_start:7.1f} s] {name}: warm-up {cfg.sim.warmup:g} s ({w} steps) in "
+        f"{warmup_s:.1f} s; {on_road} on the road, {waiting} waiting")
+    rows, phases = _run_methods(s, tools, cfg, seed, state, folder, warm, t_start, name)
     return rows, {"warmup_s": warmup_s, **phases}, scen
 
 
 # ---- microsim ------------------------------------------------------------------------------
 
-def microsim_variants(lane_change):
-    """(label, extra overrides) of the microsim runs: the preset's model, and the same with the
-    approach rule switched to the other setting."""
+def microsim_variants(lane_change, preset=PRESET):
+    """(label, extra overrides) of the microsim runs: the preset's model, and, on a road with a slow
+    segment (which the approach rule anticipates), the same with the approach rule switched."""
     base = {} if lane_change else {"lane_change.enabled": False}
-    flip = not scenarios.get(PRESET).road.approach
+    road = scenarios.get(preset).road
+    if road.slow_start >= road.length:
+        return [("microsim", base)]
+    flip = not road.approach
     return [("microsim", base), (f"microsim, approach {'on' if flip else 'off'}", {**base, "road.approach": flip})]
 
 
-def microsim_model():
+def microsim_model(preset=PRESET):
     """The preset's longitudinal settings that the twin's semantics depend on."""
-    r = scenarios.get(PRESET).road
+    r = scenarios.get(preset).road
     return {"limit_model": r.limit_model, "approach": r.approach}
 
 
-def _microsim_row(m, ov):
+def _microsim_row(m, ov, cfg):
     row = {k: m[k] for k in MICROSIM_KEYS}
     dist = m["distance_m"]
     row["lane_changes_per_vkm"] = m["lane_changes"] / (dist / 1000.0) if dist else None
+    row["lane_changes_per_km_h"] = lane_changes_per_km_h(m["lane_changes"], cfg)
     row.update({k: m[k] for k in MICROSIM_CHECKS})
+    row["conserved"] = m["vehicles_entered"] == m["vehicles_exited"] + m["vehicles_final"]
     row["overrides"] = ov
     return row
 
 
-def run_microsim(cells, warmup, horizon, seed, lane_change):
-    """Every (variant, cell, method) in one batch on one thread: (rows keyed by (cell, method, label), timings)."""
-    jobs, configs = [], []
-    for label, extra in microsim_variants(lane_change):
-        for q, u in cells:
-            for method, controller in METHODS:
-                ov = {"inflow.rate": float(q), "road.end_speed": float(u), "sim.horizon": float(horizon),
-                      "sim.warmup": float(warmup), "sim.seed": int(seed), "av.controller": controller, **extra}
-                configs.append(scenarios.get(PRESET, ov))
-                jobs.append(((q, u), method, label, ov))
-    t0 = time.perf_counter()
-    res = simulate(configs, threads=1)
-    wall = time.perf_counter() - t0
-    rows = {(cell, method, label): _microsim_row(m, ov) for (cell, method, label, ov), m in zip(jobs, res.metrics)}
-    info = {"wall_s": wall, "warmup_wall_s": res.warmup_wall_s, "eval_wall_s": res.wall_s,
-            "compile_s": res.compile_s, "warmups_cached": res.warmups_cached, "batch": len(configs), "threads": 1}
-    return rows, info
+def microsim_lane_use(cfg):
+    """LaneUse of one microsim run's window, from its recorded frames (every sim.record_every)."""
+    res = simulate([cfg], threads=1, record=True)
+    tr = res.trajectories[0]
+    edges = sumo.road_edges(cfg.road)
+    use = LaneUse([e.id for e in edges], [e.start for e in edges], cfg.road.lanes)
+    for f in range(len(tr.t)):
+        on = tr.lane[f] >= 0
+        use.add(tr.x[f, on] + cfg.vehicle.length, tr.lane[f, on].astype(np.int64), tr.v[f, on])
+    return use.summary()
+
+
+def run_microsim(cases, seeds, lane_change):
+    """Every (variant, cell, seed, method), one batch a preset on one thread: (rows keyed by (preset,
+    cell, method, label, seed), timings by preset, errors by preset)."""
+    rows, info, errors = {}, {}, {}
+    for preset in dict.fromkeys(c.preset for c in cases):
+        jobs, configs = [], []
+        for label, extra in microsim_variants(lane_change, preset):
+            for case in (c for c in cases if c.preset == preset):
+                for seed in seeds:
+                    for method, controller in METHODS:
+                        ov = {"inflow.rate": float(case.q), "road.end_speed": float(case.u),
+                              "sim.horizon": float(case.horizon), "sim.warmup": float(case.warmup),
+                              "sim.seed": int(seed), "av.controller": controller, **extra}
+                        configs.append(scenarios.get(preset, ov))
+                        jobs.append((case.name, method, label, seed, ov))
+        t0 = time.perf_counter()
+        try:
+            res = simulate(configs, threads=1)
+        except Exception as e:   # the SUMO rows are kept; the JSON says why microsim's are missing
+            errors[preset] = f"{type(e).__name__}: {e}"
+            log(f"microsim failed on {preset}: {errors[preset]}")
+            continue
+        wall = time.perf_counter() - t0
+        for (name, method, label, seed, ov), m, cfg in zip(jobs, res.metrics, configs):
+            rows[(preset, name, method, label, seed)] = row = _microsim_row(m, ov, cfg)
+            if label == "microsim" and seed == seeds[0]:   # one seed's lane use beside the twin's (one run each)
+                row["lane_use"] = microsim_lane_use(cfg)
+        info[preset] = {"wall_s": wall, "warmup_wall_s": res.warmup_wall_s, "eval_wall_s": res.wall_s,
+                        "compile_s": res.compile_s, "warmups_cached": res.warmups_cached, "batch": len(configs),
+                        "threads": 1}
+    return rows, info, errors
 
 
 # ---- tables --------------------------------------------------------------------------------
@@ -506,31 +686,116 @@ def run_microsim(cells, warmup, horizon, seed, lane_change):
 COLUMNS = (("outflow vph/lane", "outflow_vph_per_lane", 0), ("mean v", "mean_speed", 2), ("std v", "speed_std", 2),
            ("approach v", "approach_speed", 2), ("|a| paper", "accel_abs_mean_paper", 3),
            ("|a| ours", "accel_abs_mean", 3), ("mpg", "mpg", 2), ("mpg seg", "mpg_segments", 2),
-           ("LC/veh-km", "lane_changes_per_vkm", 3), ("on road", "vehicles_final", 0),
-           ("waiting", "vehicles_waiting", 0))
+           ("LC/veh-km", "lane_changes_per_vkm", 3), ("LC/km/h", "lane_changes_per_km_h", 1),
+           ("on road", "vehicles_final", 0), ("waiting", "vehicles_waiting", 0), ("stuck", "vehicles_stuck", 0),
+           ("end waits", "lane_end_waits", 0))
 
 
-def comparison_table(rows, cfg_example, lane_change):
-    body = [[r["cell"], r["method"], r["simulator"]] + [fmt_value(r[k], d) for _, k, d in COLUMNS] for r in rows]
-    return render(["cell", "method", "simulator"] + [c[0] for c in COLUMNS], body,
-                  title=(f"SUMO twin (LC2013, Flow-style control in Python) vs microsim: control range "
-                         f"[{cfg_example.road.entry_length:g}, {cfg_example.road.slow_start:g}) m over the "
-                         f"{cfg_example.sim.horizon:g} s after a {cfg_example.sim.warmup:g} s warm-up"
-                         f"{'' if lane_change else ', lane changes off on both sides'} "
-                         "(speeds m/s, |a| m/s^2, mpg mile/gal; waiting: SUMO's backlog after --max-depart-delay "
-                         "drops, microsim's never-dropped queue)"))
+def case_label(preset, cell):
+    return f"{preset} {cell}" if preset in GRID_PRESETS else preset
+
+
+def comparison_table(rows, cases, lane_change):
+    body = [[case_label(r["preset"], r["cell"]), r["method"], r["simulator"], r["seed"]]
+            + [fmt_value(r[k], d) for _, k, d in COLUMNS] for r in rows]
+    windows = "; ".join(f"{case_label(c.preset, c.name)}: [{a:g}, {b:g}) m, {c.horizon:g} s after {c.warmup:g} s"
+                        for c, (a, b) in ((c, case_config(c, 0).control_range()) for c in cases))
+    return render(["case", "method", "simulator", "seed"] + [c[0] for c in COLUMNS], body,
+                  title=(f"SUMO twin (LC2013, Flow-style control in Python) vs microsim over the control range "
+                         f"({windows}){'' if lane_change else ', lane changes off on both sides'} "
+                         "(speeds m/s, |a| m/s^2, mpg mile/gal, LC/km/h: lane changes per km of road per hour; "
+                         "waiting: SUMO's backlog after --max-depart-delay drops, microsim's never-dropped queue)"))
 
 
 def checks_table(twin_rows, b_safe):
-    body = [[r["cell"], r["method"], fmt_value(r["avs_total"]), fmt_value(r["av_share"], 3),
-             fmt_value(r["collisions_warmup"]), fmt_value(r["collisions"]), fmt_value(r["sumo_overrides"]),
-             fmt_value(r["slow_limit_violations"]), fmt_value(r["safe_velocity_caps"]), fmt_value(r["lane_changes"]),
-             fmt_value(r["wall_s"], 1)] for r in twin_rows]
-    return render(["cell", "method", "AVs", "AV share", "collis. warm-up", "collis. window", "SUMO overrides",
-                   "slow-limit viol.", "safe-v caps", "lane chg", "wall s"], body,
+    body = [[case_label(r["preset"], r["cell"]), r["method"], r["simulator"], r["seed"], fmt_value(r["avs_total"]),
+             fmt_value(r["av_share"], 3), fmt_value(r["collisions_warmup"]), fmt_value(r["collisions"]),
+             fmt_value(r["sumo_overrides"]), fmt_value(r["slow_limit_violations"]), fmt_value(r["safe_velocity_caps"]),
+             fmt_value(r["lane_changes"]), fmt_value(r["conserved"]), fmt_value(r["wall_s"], 1)] for r in twin_rows]
+    return render(["case", "method", "simulator", "seed", "AVs", "AV share", "collis. warm-up", "collis. window",
+                   "SUMO overrides", "slow-limit viol.", "safe-v caps", "lane chg", "conserved", "wall s"], body,
                   title=("SUMO twin checks (window unless noted; overrides: speeds SUMO did not apply as "
                          f"commanded; slow-limit viol.: on the slow edge above max(end speed, v - {b_safe:g} dt); "
-                         "safe-v caps: vehicle-steps bound by safe_velocity)"))
+                         "safe-v caps: vehicle-steps bound by safe_velocity; conserved: on the road at the start "
+                         "+ entered = exited + on the road at the end)"))
+
+
+def _spread(values):
+    """Mean and spread (max - min) over the seeds of the finite values."""
+    vals = [float(v) for v in values if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)]
+    if not vals:
+        return {"mean": None, "spread": None, "values": []}
+    return {"mean": sum(vals) / len(vals), "spread": max(vals) - min(vals), "values": vals}
+
+
+def compare(a, b):
+    """metric -> a's mean minus b's, the larger of the two seed spreads, and whether the difference
+    exceeds it; None without both."""
+    if a is None or b is None:
+        return None
+    out = {}
+    for k in NETWORK_KEYS:
+        if a[k]["mean"] is None or b[k]["mean"] is None:
+            out[k] = {"diff": None, "spread": None, "beyond": None}
+            continue
+        d, spread = a[k]["mean"] - b[k]["mean"], max(a[k]["spread"], b[k]["spread"])
+        scale = max(1.0, abs(a[k]["mean"]), abs(b[k]["mean"]))
+        out[k] = {"diff": d, "spread": spread, "beyond": abs(d) > spread + ROUNDING * scale}
+    return out
+
+
+def network_summary(rows):
+    """Per (preset, cell, method): each simulator's mean and seed spread of NETWORK_KEYS, the twin
+    against microsim and the twin with the speed factor against the twin without it."""
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["preset"], r["cell"], r["method"]), {}).setdefault(r["simulator"], []).append(r)
+    out = []
+    for (preset, cell, method), sims in groups.items():
+        stats = {sim: {k: _spread([r.get(k) for r in rs]) for k in NETWORK_KEYS} for sim, rs in sims.items()}
+        out.append({"preset": preset, "cell": cell, "method": method,
+                    "seeds": sorted({r["seed"] for rs in sims.values() for r in rs}), "stats": stats,
+                    "twin_vs_microsim": compare(stats.get(TWIN), stats.get("microsim")),
+                    "speed_factor_vs_twin": compare(stats.get(TWIN_SF), stats.get(TWIN))})
+    return out
+
+
+def networks_table(summary):
+    def cell(st):
+        if st["mean"] is None:
+            return "-"
+        return f"{st['mean']:.2f}" if not st["values"] or len(st["values"]) < 2 else \
+            f"{st['mean']:.2f} ±{st['spread'] / 2:.2f}"
+    body = []
+    for e in summary:
+        for sim, st in e["stats"].items():
+            body.append([case_label(e["preset"], e["cell"]), e["method"], sim] + [cell(st[k]) for k in NETWORK_KEYS])
+        for what, cmp in (("twin - microsim", e["twin_vs_microsim"]),
+                          ("speed factor - twin", e["speed_factor_vs_twin"])):
+            if cmp:
+                body.append([case_label(e["preset"], e["cell"]), e["method"], what]
+                            + [("-" if c["diff"] is None else f"{c['diff']:+.2f}{' *' if c['beyond'] else ''}")
+                               for c in (cmp[k] for k in NETWORK_KEYS)])
+    return render(["case", "method", "simulator"] + list(NETWORK_KEYS), body,
+                  title="Networks: mean ±half the spread over the seeds; differences of the means, * where larger "
+                        "than the larger seed spread (max - min) of the two")
+
+
+def lane_use_table(rows, seed):
+    """Each edge's mean vehicles a lane (and their mean speed) over the window, the twin's and microsim's
+    rows of one seed."""
+    shown = [r for r in rows if r["seed"] == seed and "lane_use" in r and r["simulator"] in (TWIN, "microsim")]
+    lanes = max((len(r["lane_use"]["vehicles"][0]) for r in shown), default=0)
+    body = []
+    for r in shown:
+        u = r["lane_use"]
+        for e, ns, vs in zip(u["edges"], u["vehicles"], u["speed"]):
+            cells = ["-" if v is None else f"{n:.1f} @ {v:.1f}" for n, v in zip(ns, vs)]
+            body.append([case_label(r["preset"], r["cell"]), r["method"], r["simulator"], e]
+                        + cells + [""] * (lanes - len(cells)))
+    return render(["case", "method", "simulator", "edge"] + [f"lane {l}" for l in range(lanes)], body,
+                  title=f"Lane use, seed {seed}: mean vehicles in each lane of each edge (by the front bumper) @ "
+                        "their mean speed [m/s] over the window; lane 0 the rightmost")
 
 
 # ---- main ----------------------------------------------------------------------------------
@@ -549,18 +814,52 @@ def parse_cells(text):
     return tuple(cells)
 
 
+def parse_presets(text):
+    """'i210-network,merge' -> ('i210-network', 'merge'); each one of PRESETS."""
+    names = tuple(t.strip() for t in text.split(","))
+    bad = [n for n in names if n not in PRESETS]
+    if bad or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"--preset {text!r}: a comma-separated list of distinct presets among "
+                                         f"{', '.join(PRESETS)}")
+    return names
+
+
+def parse_seeds(text):
+    """'0,1,2' -> (0, 1, 2)."""
+    try:
+        seeds = tuple(int(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds {text!r} must be whole numbers, e.g. 0,1") from None
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"--seeds {text!r} repeats a seed")
+    return seeds
+
+
 def _parser():
     ap = parser(__doc__.splitlines()[0], repeats_help=None, threads=False,
                 quick_help=(f"tiny run for the smoke test (warm-up {QUICK['warmup']:g} s, "
-                            f"horizon {QUICK['horizon']:g} s, one cell at 1000 veh/h/lane)"))
+                            f"horizon {QUICK['horizon']:g} s, one cell at 1000 veh/h/lane on the I-210 presets)"))
+    ap.add_argument("--preset", type=parse_presets, default=(PRESET,),
+                    help=f"preset or comma-separated presets among {', '.join(PRESETS)} (default {PRESET}); "
+                         "merge and lane-drop run one cell, the preset itself")
     ap.add_argument("--cells", type=parse_cells, default=None,
-                    help="INFLOW:END_SPEED,... [veh/h/lane:m/s] (default 2100:5,2100:6,2100:7; quick 1000:5)")
-    ap.add_argument("--warmup", type=float, default=None, help="warm-up [s] (default: the preset's 3600; quick 120)")
+                    help="INFLOW:END_SPEED,... [veh/h/lane:m/s] of the I-210 presets (default 2100:5,2100:6,2100:7; "
+                         "quick 1000:5)")
+    ap.add_argument("--warmup", type=float, default=None,
+                    help="warm-up [s] (default: the preset's, 3600 on the I-210 presets; quick 120)")
     ap.add_argument("--horizon", type=float, default=None,
-                    help=f"evaluation window [s] (default {DEFAULT_HORIZON:g}; quick {QUICK['horizon']:g})")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the noise, the AV offsets, SUMO and microsim")
+                    help=f"evaluation window [s] (default {DEFAULT_HORIZON:g} on the I-210 presets, the preset's "
+                         f"own elsewhere; quick {QUICK['horizon']:g})")
+    ap.add_argument("--seed", type=int, default=None, help="seed of the noise, the AV offsets, SUMO and microsim "
+                                                           "(default 0)")
+    ap.add_argument("--seeds", type=parse_seeds, default=None, help="several seeds, e.g. 0,1 (each cell runs once "
+                                                                    "a seed; the tables give the spread)")
+    ap.add_argument("--speed-factor", action="store_true",
+                    help=f"run every SUMO cell once more with the authors' vType speedFactor={sumo.SPEED_FACTOR_FLOW}")
     ap.add_argument("--no-lane-change", action="store_true",
-                    help="no lane changes on either side (LC mode 0 in SUMO, lane_change.enabled=false in microsim)")
+                    help="no lane changes on either side (LC mode 0 in SUMO, lane_change.enabled=false in microsim); "
+                         "only on roads whose lanes all run to the end")
+    ap.add_argument("--no-microsim", action="store_true", help="the SUMO twin only")
     ap.add_argument("--keep", action="store_true",
                     help="keep the SUMO files (network, state, log) in DIR/sumo_twin_files")
     return ap
@@ -569,24 +868,62 @@ def _parser():
 @dataclass(frozen=True)
 class Plan:
     """What one run measures, from the command line."""
-    cells: tuple        # ((inflow [veh/h/lane], end speed [m/s]), ...)
-    warmup: float       # [s]
-    horizon: float      # [s]
-    seed: int           # [-]
+    presets: tuple      # preset names
+    cells: tuple        # --cells ((inflow [veh/h/lane], end speed [m/s]), ...), None for the defaults
+    warmup: float       # --warmup [s], None for the defaults
+    horizon: float      # --horizon [s], None for the defaults
+    seeds: tuple        # [-]
     lane_change: bool   # lane changes on both sides [-]
     quick: bool         # the smoke-test sizes (QUICK) [-]
     out: Path           # output directory
     keep: bool          # keep the SUMO files in out/sumo_twin_files [-]
+    speed_factor: bool = False   # run the SUMO cells with the authors' speed factor as well [-]
+    microsim: bool = True        # run microsim beside the twin [-]
+
+    def cases(self):
+        """Every preset's cells with their warm-up and window (QUICK or the defaults where a flag is not given)."""
+        out = []
+        for preset in self.presets:
+            base = scenarios.get(preset)
+            grid = preset in GRID_PRESETS
+            if self.quick:
+                warmup, horizon = QUICK["warmup"], QUICK["horizon"]
+            else:
+                warmup, horizon = base.sim.warmup, DEFAULT_HORIZON if grid else base.sim.horizon
+            warmup = self.warmup if self.warmup is not None else warmup
+            horizon = self.horizon if self.horizon is not None else horizon
+            cells = (self.cells or (QUICK["cells"] if self.quick else DEFAULT_CELLS)) if grid else \
+                ((base.inflow.rate, base.road.end_speed),)
+            out += [Case(preset, float(q), float(u), float(warmup), float(horizon)) for q, u in cells]
+        return out
+
+    def flags(self):
+        """The flags, other than --out and --quick, that make this plan."""
+        f = [] if self.presets == (PRESET,) else ["--preset", ",".join(self.presets)]
+        f += [] if self.cells is None else ["--cells", ",".join(f"{q:g}:{u:g}" for q, u in self.cells)]
+        f += [] if self.warmup is None else ["--warmup", f"{self.warmup:g}"]
+        f += [] if self.horizon is None else ["--horizon", f"{self.horizon:g}"]
+        f += [] if self.seeds == (0,) else ["--seeds", ",".join(str(s) for s in self.seeds)]
+        f += ["--speed-factor"] if self.speed_factor else []
+        f += [] if self.lane_change else ["--no-lane-change"]
+        f += [] if self.microsim else ["--no-microsim"]
+        return f
 
 
-def make_plan(args, base):
-    """The Plan of a parsed command line: QUICK or the defaults where a flag is not given."""
-    sizes = QUICK if args.quick else dict(warmup=base.sim.warmup, horizon=DEFAULT_HORIZON, cells=DEFAULT_CELLS)
-    return Plan(cells=args.cells or sizes["cells"],
-                warmup=args.warmup if args.warmup is not None else sizes["warmup"],
-                horizon=args.horizon if args.horizon is not None else sizes["horizon"],
-                seed=args.seed, lane_change=not args.no_lane_change, quick=args.quick, out=Path(args.out),
-                keep=args.keep)
+def make_plan(args, ap=None):
+    """The Plan of a parsed command line."""
+    if args.seed is not None and args.seeds is not None:
+        (ap or _parser()).error("give --seed or --seeds, not both")
+    seeds = args.seeds or ((args.seed if args.seed is not None else 0),)
+    if args.no_lane_change:
+        ends = [p for p in args.preset if any(e < math.inf for ivs in scenarios.get(p).road.layout().intervals
+                                              for _, e in ivs)]
+        if ends:
+            (ap or _parser()).error(f"--no-lane-change: the lanes of {', '.join(ends)} end, and their vehicles "
+                                    "must change to go on")
+    return Plan(presets=args.preset, cells=args.cells, warmup=args.warmup, horizon=args.horizon, seeds=seeds,
+                lane_change=not args.no_lane_change, quick=args.quick, out=Path(args.out), keep=args.keep,
+                speed_factor=args.speed_factor, microsim=not args.no_microsim)
 
 
 def _lc_mode_human(plan):
@@ -595,45 +932,65 @@ def _lc_mode_human(plan):
 
 def settings(plan, base):
     """The JSON's settings: SUMO's modes and options, and the model constants the twin reads."""
+    lane_ends = {p: any(e < math.inf for ivs in scenarios.get(p).road.layout().intervals for _, e in ivs)
+                 for p in plan.presets}
     return {"speed_mode": sumo.SPEED_MODE, "lane_change_mode_human": _lc_mode_human(plan),
-            "lane_change_mode_av": sumo.LC_MODE_NONE, "slow_down_s": sumo.SLOW_DOWN_S,
+            "lane_change_mode_av": {p: lc_mode_av(e) for p, e in lane_ends.items()},
+            "slow_down_s": sumo.SLOW_DOWN_S,
             "leader_range_m": sumo.LEADER_RANGE, "max_depart_delay_s": sumo.MAX_DEPART_DELAY,
             "fs_gap_recovery": base.av.fs.c, "fs_amax": base.av.fs.a_max,
             "fuel_model": fuel_model(base.energy.setup), "energy_setup": base.energy.setup,
             "approach_zone_m": APPROACH_ZONE, "state_precision": sumo.STATE_PRECISION,
             "speed_tolerance_ms": SPEED_TOL, "safe_velocity_decel": -base.vehicle.accel_min,
-            "failsafes": ["obey_speed_limit", "safe_velocity (a stop at -accel_min fits)",
-                          "clip [accel_min, accel_max]"]}
+            "speed_factor": sumo.SPEED_FACTOR_FLOW if plan.speed_factor else None,
+            "failsafes": ["obey_speed_limit", "safe_velocity (a stop at -accel_min fits, behind the leader and "
+                          "before the lane's end)", "clip [accel_min, accel_max]"]}
 
 
-def run_twin(plan, tools, t_start):
-    """Every cell in SUMO: (rows keyed by (cell, method), one record per libsumo session)."""
+def _variants(plan):
+    """(simulator label, vType speedFactor) of the SUMO runs of each cell."""
+    return [(TWIN, None)] + ([(TWIN_SF, sumo.SPEED_FACTOR_FLOW)] if plan.speed_factor else [])
+
+
+def run_twin(plan, cases, tools, t_start):
+    """Every cell, seed and SUMO variant: (rows keyed by (preset, cell, method, label, seed), one record
+    per libsumo session)."""
     keep = plan.out / "sumo_twin_files" if plan.keep else None
     tmp = Path(tempfile.mkdtemp(prefix="sumo_twin_"))
     twin, sumo_runs = {}, []
     try:
-        for q, u in plan.cells:
-            cfg = twin_config(q, u, plan.warmup, plan.horizon, plan.seed)
-            folder = (keep or tmp) / f"q{q:g}_u{u:g}"
-            rows, phases, scen = run_cell(tools, cfg, plan.seed, folder, plan.lane_change, t_start)
-            twin.update({((q, u), method): row for method, row in rows.items()})
-            sumo_runs.append({"cell": [q, u], "phases_s": phases, "edges": scen.edges,
-                              "offsets": scen.offsets, "end_s": scen.end,
-                              "sumo_log_tail": sumo.log_tail(folder / "sumo.log")})
+        for case in cases:
+            for seed in plan.seeds:
+                for label, factor in _variants(plan):
+                    cfg = case_config(case, seed)
+                    tag = f"{case.preset}_{case.name.replace(' ', '_')}_s{seed}" + ("_sf" if factor else "")
+                    folder = (keep or tmp) / tag
+                    name = f"{case_label(case.preset, case.name)} seed {seed}" + (" speed factor" if factor else "")
+                    rows, phases, scen = run_cell(tools, cfg, seed, folder, plan.lane_change, t_start, name, factor)
+                    twin.update({(case.preset, case.name, method, label, seed): row for method, row in rows.items()})
+                    sumo_runs.append({"preset": case.preset, "cell": case.name, "seed": seed, "simulator": label,
+                                      "phases_s": phases, "edges": scen.edges, "offsets": scen.offsets,
+                                      "first_lane": scen.first, "end_s": scen.end,
+                                      "sumo_log_tail": sumo.log_tail(folder / "sumo.log")})
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return twin, sumo_runs
 
 
-def table_rows(plan, twin, ms_rows):
-    """The rows of both tables: per cell and method, the twin's, then each microsim variant's."""
+def table_rows(plan, cases, twin, ms_rows):
+    """The rows of the tables: per cell, method and seed, the twin's (and with the speed factor), then
+    each microsim variant's that ran."""
     rows = []
-    labels = [label for label, _ in microsim_variants(plan.lane_change)]
-    for q, u in plan.cells:
+    for case in cases:
+        labels = [label for label, _ in microsim_variants(plan.lane_change, case.preset)] if plan.microsim else []
         for method, _ in METHODS:
-            head = {"cell": _cell_name(q, u), "inflow": q, "end_speed": u, "method": method}
-            rows.append({**head, "simulator": "SUMO twin", **twin[((q, u), method)]})
-            rows.extend({**head, "simulator": label, **ms_rows[((q, u), method, label)]} for label in labels)
+            for seed in plan.seeds:
+                head = {"preset": case.preset, "cell": case.name, "inflow": case.q, "end_speed": case.u,
+                        "method": method, "seed": seed}
+                key = (case.preset, case.name, method)
+                rows.extend({**head, "simulator": label, **twin[key + (label, seed)]} for label, _ in _variants(plan))
+                rows.extend({**head, "simulator": label, **ms_rows[key + (label, seed)]} for label in labels
+                            if key + (label, seed) in ms_rows)
     return rows
 
 
@@ -645,47 +1002,69 @@ def _skip(out, data, reason):
     return data
 
 
-def _notes(plan, tools, sumo_wall, ms_wall):
-    model = microsim_model()
-    return [f"{tools.versions['libsumo_api'][1]} via libsumo, speed mode {sumo.SPEED_MODE}, "
-            f"lane-change mode {_lc_mode_human(plan)} (humans) / {sumo.LC_MODE_NONE} (AVs); "
-            f"SUMO phases {sumo_wall:.1f} s, microsim {ms_wall:.1f} s",
-            f"microsim rows: the preset's road.limit_model={model['limit_model']}, "
-            f"road.approach={model['approach']}; the twin is Flow's: hard cap, no approach rule"]
+def _notes(plan, tools, sumo_wall, ms_info, ms_errors):
+    models = "; ".join(f"{p}: road.limit_model={m['limit_model']}, road.approach={m['approach']}"
+                       for p, m in ((p, microsim_model(p)) for p in plan.presets))
+    notes = [f"{tools.versions['libsumo_api'][1]} via libsumo, speed mode {sumo.SPEED_MODE}, "
+             f"lane-change mode {_lc_mode_human(plan)} (humans) / {sumo.LC_MODE_NONE} (AVs; "
+             f"{sumo.LC_MODE_STRATEGIC}, strategic only, where lanes end); SUMO phases {sumo_wall:.1f} s, "
+             f"microsim {sum(i['wall_s'] for i in ms_info.values()):.1f} s",
+             f"microsim rows: the preset's {models}; the twin is Flow's: hard cap, no approach rule"]
+    notes += [f"microsim failed on {p}: {e}" for p, e in ms_errors.items()]
+    return notes
+
+
+def _case_record(case):
+    cfg = case_config(case, 0)
+    return {"preset": case.preset, "cell": case.name, "inflow": case.q, "end_speed": case.u,
+            "warmup_s": case.warmup, "horizon_s": case.horizon, "dt_s": cfg.sim.dt, "road_length_m": cfg.road.length,
+            "inflow_lanes": cfg.road.inflow_lanes, "control_range_m": list(cfg.control_range())}
 
 
 def main(argv=None):
-    args = _parser().parse_args(argv)
+    ap = _parser()
+    args = ap.parse_args(argv)
     t_start = time.perf_counter()
-    base = scenarios.get(PRESET)
-    plan = make_plan(args, base)
-    data = {"benchmark": "sumo_twin", "quick": plan.quick, "scenario": PRESET, "cells": [list(c) for c in plan.cells],
-            "warmup_s": plan.warmup, "horizon_s": plan.horizon, "dt_s": base.sim.dt, "seed": plan.seed,
-            "lane_changes": plan.lane_change,
+    plan = make_plan(args, ap)
+    cases = plan.cases()
+    base = scenarios.get(plan.presets[0])
+    data = {"benchmark": "sumo_twin", "quick": plan.quick, "scenario": plan.presets[0], "presets": list(plan.presets),
+            "cells": [[c.q, c.u] for c in cases if c.preset == plan.presets[0]],
+            "cases": [_case_record(c) for c in cases],
+            "warmup_s": cases[0].warmup, "horizon_s": cases[0].horizon, "dt_s": base.sim.dt, "seed": plan.seeds[0],
+            "seeds": list(plan.seeds), "speed_factor": sumo.SPEED_FACTOR_FLOW if plan.speed_factor else None,
+            "lane_changes": plan.lane_change, "flags": plan.flags(),
             "units": {"speeds": "m/s", "accel": "m/s^2", "mpg": "mile/gal", "outflow_vph_per_lane": "veh/h/lane",
-                      "lane_changes_per_vkm": "lane changes per control-range vehicle-km", "distance_m": "m",
+                      "lane_changes_per_vkm": "lane changes per control-range vehicle-km",
+                      "lane_changes_per_km_h": "lane changes anywhere on the road in the window, per km of road "
+                                               "per hour", "spread": "max - min over the seeds", "distance_m": "m",
                       "wall_s": "s"}}
     tools = sumo.find_sumo()
     data["versions"] = tools.versions
     if tools.lib_skip:
         return _skip(plan.out, data, f"install SUMO and libsumo with {sumo.INSTALL_HINT} ({tools.lib_skip})")
     data["settings"] = settings(plan, base)
-    twin, sumo_runs = run_twin(plan, tools, t_start)
+    twin, sumo_runs = run_twin(plan, cases, tools, t_start)
     sumo_wall = sum(sum(r["phases_s"].values()) for r in sumo_runs)
-    log(f"[{time.perf_counter() - t_start:7.1f} s] SUMO twin done: {sumo_wall:.1f} s; running microsim "
-        f"({len(plan.cells)} cells x {len(METHODS)} methods x {len(microsim_variants(plan.lane_change))} variants, "
-        "1 thread) ...")
-    ms_rows, ms_info = run_microsim(plan.cells, plan.warmup, plan.horizon, plan.seed, plan.lane_change)
-    log(f"[{time.perf_counter() - t_start:7.1f} s] microsim done: {ms_info['wall_s']:.1f} s "
-        f"(warm-up loop {ms_info['warmup_wall_s']:.1f} s, window {ms_info['eval_wall_s']:.1f} s, "
-        f"compile {ms_info['compile_s']:.1f} s, {ms_info['warmups_cached']} warm-ups cached)")
-    rows = table_rows(plan, twin, ms_rows)
-    data.update({"rows": rows, "sumo_runs": sumo_runs, "sumo_wall_s": sumo_wall, "microsim": ms_info,
-                 "microsim_model": microsim_model(), "machine": machine_info([1])})
-    example = twin_config(*plan.cells[0], plan.warmup, plan.horizon, plan.seed)
-    tables = [comparison_table(rows, example, plan.lane_change),
-              checks_table([r for r in rows if r["simulator"] == "SUMO twin"], -base.vehicle.accel_min)]
-    finish(plan.out, "sumo_twin", data, tables, t_start, notes=_notes(plan, tools, sumo_wall, ms_info["wall_s"]))
+    ms_rows, ms_info, ms_errors = {}, {}, {}
+    if plan.microsim:
+        log(f"[{time.perf_counter() - t_start:7.1f} s] SUMO twin done: {sumo_wall:.1f} s; running microsim "
+            f"({len(cases)} cells x {len(plan.seeds)} seeds x {len(METHODS)} methods, 1 thread) ...")
+        ms_rows, ms_info, ms_errors = run_microsim(cases, plan.seeds, plan.lane_change)
+        for p, i in ms_info.items():
+            log(f"[{time.perf_counter() - t_start:7.1f} s] microsim {p} done: {i['wall_s']:.1f} s "
+                f"(warm-up loop {i['warmup_wall_s']:.1f} s, window {i['eval_wall_s']:.1f} s, "
+                f"compile {i['compile_s']:.1f} s, {i['warmups_cached']} warm-ups cached)")
+    rows = table_rows(plan, cases, twin, ms_rows)
+    summary = network_summary(rows)
+    data.update({"rows": rows, "networks": summary, "sumo_runs": sumo_runs, "sumo_wall_s": sumo_wall,
+                 "microsim": ms_info, "microsim_errors": ms_errors,
+                 "microsim_model": {p: microsim_model(p) for p in plan.presets}, "machine": machine_info([1])})
+    tables = [comparison_table(rows, cases, plan.lane_change),
+              checks_table([r for r in rows if r["simulator"] in (TWIN, TWIN_SF)], -base.vehicle.accel_min),
+              networks_table(summary), lane_use_table(rows, plan.seeds[0])]
+    finish(plan.out, "sumo_twin", data, tables, t_start,
+           notes=_notes(plan, tools, sumo_wall, ms_info, ms_errors))
     return data
 
 

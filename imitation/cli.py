@@ -81,8 +81,8 @@ def cmd_demo(args):
                                      ("ring_fs", ["av.penetration=0.0455", "av.u=4.0", "av.fs.c=0"], "fs"))}
     print(render(["ring", "all human", "one FS AV"],
                  [[k, ring["ring"][k], ring["ring_fs"][k]] for k in ("speed_std", "accel_abs_mean", "mpg")]))
-    cell = scenarios.get("i210", STUDY_CELL.overrides())
-    print(f"\ni210 cell: {cell.inflow.rate:g} veh/h/lane, end speed {cell.road.end_speed:g} m/s; warm-up "
+    cell = scenarios.get(tconfig.ROAD, STUDY_CELL.overrides())
+    print(f"\n{cell.name} cell: {cell.inflow.rate:g} veh/h/lane, end speed {cell.road.end_speed:g} m/s; warm-up "
           f"{cell.sim.warmup:g} s (cached after the first run)")
     tcfg = tconfig.build({**{f"scenario.{k}": v for k, v in STUDY_CELL.overrides().items()}, "dagger.cells": "single",
                           "dagger.initial_rollouts": 4, "dagger.epochs": 12, "dagger.rollouts_per_epoch": 2,
@@ -99,7 +99,7 @@ def cmd_demo(args):
     rows = [[k] + [res[m].get(k, float("nan")) for m in methods] for k in keys]
     print("\n3/3 results")
     print(render(["metric"] + list(methods), rows,
-                 title=f"one i210 cell, {cell.sim.horizon:g} s after warm-up, {100 * cell.av.penetration:g} % AVs "
+                 title=f"one {cell.name} cell, {cell.sim.horizon:g} s after warm-up, {100 * cell.av.penetration:g} % AVs "
                        "(imitated: briefly trained)"))
     print(f"time-space diagrams: {', '.join(str(out / m / 'timespace.png') for m in ('ring', 'ring_fs', *methods))}")
 
@@ -142,7 +142,7 @@ def main(argv=None):
     e = sub.add_parser("evaluate", help="evaluate policy files beside the baseline and the expert")
     e.add_argument("policy", nargs="+", help="one or more policy files (on the grid: evaluated in one batch)")
     e.add_argument("--grid", action="store_true", help="all 27 (inflow, end speed) cells")
-    e.add_argument("--scenario", default="i210")
+    e.add_argument("--scenario", default=tconfig.ROAD, help=f"preset (default {tconfig.ROAD}, the study's road)")
     e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     e.add_argument("--seed", type=int)
     e.add_argument("--out")

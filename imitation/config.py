@@ -52,10 +52,13 @@ class DaggerConfig:
         check_choice("cells", self.cells, ("grid", "single"))
 
 
+ROAD = "i210-network"  # the study's road: the authors' I-210 subnetwork (docs/model.md section 4)
+
+
 @dataclass(frozen=True)
 class TrainConfig:
-    preset: str = "i210"           # scenario preset the rollouts run on
-    scenario: ScenarioConfig = field(default_factory=lambda: scenarios.get("i210"))
+    preset: str = ROAD             # scenario preset the rollouts run on
+    scenario: ScenarioConfig = field(default_factory=lambda: scenarios.get(ROAD))
     seed: int = 0                  # seeds cells, rollouts, initial weights and minibatches [-]
     threads: int = 2               # numba and torch threads; 0 = all cores [-]
     model: ModelConfig = field(default_factory=ModelConfig)

@@ -2,6 +2,7 @@
 from dataclasses import replace
 from pathlib import Path
 
+from imitation.config import ROAD
 from microsim import policy_file, scenarios
 from microsim.batch.runs import run_methods_grid, run_one
 
@@ -35,7 +36,7 @@ def policy_names(paths):
 def evaluate(paths, cfg=None, grid=False, out="out/evaluate", threads=None, quiet=False):
     """Metrics (and figures) of the policy file(s) at `paths` against baseline and expert; on the grid,
     policies of one observation spec run as one batch."""
-    cfg = cfg or scenarios.get("i210")
+    cfg = cfg or scenarios.get(ROAD)
     methods = methods_for(cfg, policy_names(paths))
     if grid:
         return run_methods_grid(methods, out, threads, quiet)

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from imitation import config as tconfig
 from microsim import scenarios
 
+ROAD = tconfig.ROAD  # the preset every part of the study runs on
+
 REFERENCES = {"baseline": "idm", "expert": "expert"}  # method: the AVs' controller ("idm": all human)
 VARIANTS = {  # imitated method: its scenario as dotted overrides, in training and evaluation
     "imitated_history": {"obs.history": 5, "av.fs.c": 0.001},        # history N [steps], gap recovery c [1/(m s)]
@@ -58,6 +60,7 @@ DIAGNOSTICS = {  # one thing changed, name: (the report's title, the change as d
     "desired": ("SUMO's limit semantics (desired)", {"road.limit_model": "desired"}),  # the paper's: cap
     "approach": ("approach rule on", {"road.approach": True}),
     "window_600": ("600 s window", {"sim.horizon": ROLLOUT_HORIZON}),  # the evaluations': EVAL_HORIZON
+    "straight_road": ("the straight road (preset i210)", {"road.segments": "", "road.lanes": 5}),  # the study's: ROAD
 }
 
 PARTS = ("warmups", "train", "grid", "ablation", "robustness", "diagnostics", "figures")  # timings.json's wall parts

@@ -8,7 +8,8 @@ from imitation.plan import (DIAGNOSTICS, EVAL_HORIZON, METHODS, PARTS, PENETRATI
 from microsim import scenarios
 from microsim.output import plots
 from microsim.io import atomic
-from microsim.output.heatmaps import ACCEL, ACCEL_PAPER, MPG, MPG_PAPER, OUTFLOW, compare_heatmap, grid_values, marks
+from microsim.output.heatmaps import (ACCEL, ACCEL_PAPER, MPG, MPG_PAPER, OUTFLOW, compare_heatmap, grid_values,
+                                      lane_stretches, marks)
 from microsim.output.table import relative_change, render
 
 ZERO_BASE = 1e-3  # [m/s^2] a baseline |accel| up to this (a noise-free baseline) shows changes as absolute, not in %
@@ -135,11 +136,15 @@ def why(s):
     da = lambda new, old: relative_change(new[k], old[k])
     bd, ed = D["baseline_desired"], D["expert_desired"]
     bl, el = D["baseline_no_lane_changes"], D["expert_no_lane_changes"]
+    bs, es = D["baseline_straight_road"], D["expert_straight_road"]
     return (
         "This simulator is not SUMO: humans are IDM with the paper's parameters and acceleration noise "
         "sqrt(dt)*N(0, 0.3), under Flow's failsafes (hard speed cap, vehicle bounds) and a documented safety bound; "
-        "lane changes are MOBIL-like (docs/model.md section 3), not SUMO's LC2013; vehicles enter at 25.5 m/s only "
-        "when that is safe; the road is a straight 5-lane highway, not the I-210 network. "
+        "lane changes are MOBIL-like (docs/model.md section 3), not SUMO's LC2013, with mandatory changes and "
+        "cooperation where a lane ends; vehicles enter at 25.5 m/s only when that is safe. The road is the "
+        "authors' I-210 subnetwork (5 lanes, the on-ramp and off-ramp auxiliary lanes and the 6-lane slow edge, "
+        "docs/model.md section 4); on the straight 5-lane road instead (the diagnostics' last row) the baseline's "
+        f"|accel| is {bs[k]:.3f} m/s^2 and the expert changes it by {da(es, bs):+.1f} %. "
         f"Our all-human baseline has a mean |accel| of {b[k]:.3f} m/s^2 "
         f"(paper {PAPER['baseline', 'accel_abs_mean']:g}) and {b['mpg_segments']:.1f} / "
         f"{b['mpg_segments_paper_code']:.1f} mpg (rav4 / paper-code set-up, the paper's definition) against the "
@@ -197,7 +202,7 @@ def timings_table(timings):
 
 def timespace(traj, cfg, path, title):
     """A time-space diagram with the section's start and the slow segment marked (paper Figures 1 and 5)."""
-    plots.timespace(traj, path, title, marks(cfg))
+    plots.timespace(traj, path, title, marks(cfg), intervals=lane_stretches(cfg))
 
 
 def figures(out, grid, robust):

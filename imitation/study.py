@@ -10,7 +10,7 @@ from pathlib import Path
 from imitation import config as tconfig
 from imitation import report
 from imitation.evaluations import Ablation, Grid, Robustness, diagnostic_pairs, method_averages
-from imitation.plan import PARTS, VARIANTS, train_config, train_overrides
+from imitation.plan import PARTS, ROAD, VARIANTS, train_config, train_overrides
 from imitation.run_folder import CHECKPOINT, POLICY, TRAIN_LOG, epochs_done, is_trained
 from microsim import scenarios
 from microsim.batch import tasks
@@ -76,7 +76,7 @@ class Study:
         self.out, self.plan, self.progress = Path(out), plan, progress
         # where the evaluations' batches and, on another engine than local, the training groups run
         self.engine = engine if engine is not None else LocalEngine(plan.threads)
-        self.base = scenarios.get("i210", dict(plan.eval_overrides))  # every evaluation's scenario
+        self.base = scenarios.get(ROAD, dict(plan.eval_overrides))  # every evaluation's scenario
         path = self.out / "timings.json"
         # wall seconds each part took when it actually ran, accumulated over resumed invocations
         self.timings = json.loads(path.read_text()) if path.exists() else {}

@@ -29,8 +29,9 @@ SEG_MPG_RAV4 = 22       # sum of the recorded 50 m segment mpg values below 100,
 SEG_N_RAV4 = 23         # number of those values [-]
 SEG_MPG_PAPER = 24      # the same, set-up "paper-code" [mile/gal]
 SEG_N_PAPER = 25        # [-]
+LANE_END_WAITS = 26     # vehicle-steps stopped at a lane's end, waiting for a gap (roads of segments) [-]
 
-NACC = 26  # columns [-]
+NACC = 27  # columns [-]
 # the column names in column order (for tables and the oracle test)
 NAMES = tuple(sorted((n for n, v in dict(globals()).items() if n.isupper() and n != "NACC" and isinstance(v, int)),
                      key=globals().get))

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field, replace
 import math
 
 from controllers import follower_stopper as FS
+from microsim import geometry
 from microsim.errors import ConfigError, check_choice, check_range
 from microsim.modes import Controller, Headways, LimitModel, RoadKind
 
@@ -93,26 +94,82 @@ class RoadConfig:
     # vehicle bounds; "desired" is SUMO's native IDM, v0 = min(idm.v0, limit).
     limit_model: str = "cap"
     approach: bool = False         # anticipate the slow segment: never exceed sqrt(u^2 + 2 b d) at distance d before it (Flow had no such rule)
+    # An open road as segments LENGTH:LANES:FIRST:LIMIT[:RAMP], entry first, comma-separated (docs/model.md
+    # section 4, microsim/geometry.py); "" is the straight road of the lengths above with `lanes` lanes.
+    segments: str = ""
 
     def __post_init__(self):
         check_choice("kind", self.kind, ROAD_KINDS)
         check_choice("limit_model", self.limit_model, LIMIT_MODELS)
-        check_range("lanes", self.lanes, 1, 16)
+        check_range("lanes", self.lanes, 1, geometry.MAX_LANES)
         check_range("speed_limit", self.speed_limit, 0.0, 100.0, lo_open=True)
         check_range("end_speed", self.end_speed, 0.0, self.speed_limit, lo_open=True)
         check_range("entry_length", self.entry_length, 0.0, 1e5)
         check_range("section_length", self.section_length, 1.0, 1e6)
         check_range("slow_length", self.slow_length, 0.0, self.section_length, hi_open=True)
+        if not self.segments:
+            return
+        if self.kind == "ring":
+            raise ConfigError(f"segments={self.segments!r} applies to open roads; allowed with kind='ring': '' "
+                              "(a ring has no segments)", "segments")
+        try:
+            lay = self.layout()
+            geometry.check_intervals(self.segments, lay)
+        except ConfigError as e:
+            # geometry names the dotted key (road.segments); here the field is named alone, as every other
+            # field of this class, and the scenario adds "road." in front (ConfigError.within)
+            msg = str(e)
+            if msg.startswith(geometry.KEY + "="):
+                raise ConfigError("segments" + msg[len(geometry.KEY):], "segments") from None
+            raise
+        if lay.lanes != self.lanes:
+            raise ConfigError(f"lanes={self.lanes} does not match segments, whose lanes run 0..{lay.lanes - 1}; "
+                              f"allowed: {lay.lanes} (the largest FIRST + LANES)", "lanes")
+        for name in ("entry_length", "section_length", "slow_length"):
+            if getattr(self, name) != getattr(RoadConfig, name):
+                raise ConfigError(f"{name}={getattr(self, name)!r} applies to the straight road; with segments the "
+                                  f"entry zone is the first segment and the slow one the last; allowed: the default "
+                                  f"{getattr(RoadConfig, name):g}", name)
+        limits = [v for _, v in lay.limits]
+        if self.speed_limit != limits[0]:
+            raise ConfigError(f"speed_limit={self.speed_limit!r} does not match segments, whose first LIMIT is "
+                              f"{limits[0]:g} m/s; allowed: {limits[0]:g}", "speed_limit")
+        if self.end_speed > max(limits):
+            raise ConfigError(f"end_speed={self.end_speed!r} is out of range; allowed (0, {max(limits):g}], the "
+                              "segments' highest limit", "end_speed")
+
+    def layout(self):
+        """The road's geometry.Layout: the segments', or the straight road's."""
+        if self.segments:
+            return geometry.layout(geometry.parse(self.segments))
+        slow = self.entry_length + self.section_length - self.slow_length
+        return geometry.Layout(self.entry_length + self.section_length, self.lanes, self.entry_length, slow,
+                               (((0.0, math.inf),),) * self.lanes, ((0.0, self.speed_limit),),
+                               tuple(range(self.lanes)), ())
 
     @property
     def length(self):
         """Total open-road length from the entry point to the exit [m]."""
+        if self.segments:
+            return self.layout().length
         return self.entry_length + self.section_length
 
     @property
+    def entry_end(self):
+        """End of the entry zone, where the control range starts [m]."""
+        return self.layout().entry_end if self.segments else self.entry_length
+
+    @property
     def slow_start(self):
-        """Position where the slow segment starts [m]."""
+        """Position where the slow segment starts (the road's end without one) [m]."""
+        if self.segments:
+            return self.layout().slow_start
         return self.length - self.slow_length
+
+    @property
+    def inflow_lanes(self):
+        """How many lanes the main inflow feeds (the first segment's): outflow_vph_per_lane's divisor [-]."""
+        return len(self.layout().inflow_lanes) if self.segments else self.lanes
 
 
 @dataclass(frozen=True)
@@ -140,6 +197,13 @@ class LaneChangeParams:
     threshold: float = 0.1         # MOBIL delta_a_th [m/s^2]
     safe_decel: float = 4.0        # MOBIL b_safe: largest deceleration imposed on the new follower [m/s^2]
     keep_right_bias: float = 0.2   # added to the threshold to the left, taken off it to the right [m/s^2]
+    # lanes that end (docs/model.md section 4): within this distance of its lane's end a vehicle must change
+    mandatory_distance: float = 100.0  # [m]
+    urgency: float = 1.0           # incentive added at the lane's end, growing linearly from the distance above [m/s^2]
+    stuck_after: float = 60.0      # a vehicle stopped at its lane's end this long counts in vehicles_stuck [s]
+    # discretionary changes may enter a lane that ends; false (as SUMO's LC2013 does in the SUMO twin,
+    # docs/benchmarks.md): only a vehicle already in such a lane uses it, until it must leave
+    into_ending: bool = False
 
     def __post_init__(self):
         check_range("frequency", self.frequency, 0.0, 100.0)
@@ -147,6 +211,10 @@ class LaneChangeParams:
         check_range("threshold", self.threshold, 0.0, 10.0)
         check_range("safe_decel", self.safe_decel, 0.0, 20.0, lo_open=True)
         check_range("keep_right_bias", self.keep_right_bias, 0.0, 10.0)
+        check_range("mandatory_distance", self.mandatory_distance, 0.0, 1e4, lo_open=True)
+        check_range("urgency", self.urgency, 0.0, 20.0)
+        check_range("stuck_after", self.stuck_after, 0.0, 1e6, lo_open=True)
+        check_choice("into_ending", self.into_ending, (True, False))
 
 
 @dataclass(frozen=True)
@@ -154,11 +222,13 @@ class InflowConfig:
     rate: float = 2100.0           # demand per lane [veh/h/lane]
     depart_speed: float = 25.5     # speed at insertion (the original's) [m/s]
     headways: str = "deterministic"  # "deterministic" (SUMO-like, lanes staggered) or "poisson"
+    ramp_speed: float = 15.0       # speed at insertion from an on-ramp (road.segments' RAMP) [m/s]
 
     def __post_init__(self):
         check_range("rate", self.rate, 0.0, 10000.0)
         check_range("depart_speed", self.depart_speed, 0.0, 100.0)
         check_choice("headways", self.headways, HEADWAYS)
+        check_range("ramp_speed", self.ramp_speed, 0.0, 100.0)
 
 
 @dataclass(frozen=True)
@@ -235,6 +305,16 @@ class ScenarioConfig:
     energy: EnergyConfig = field(default_factory=EnergyConfig)
 
     def __post_init__(self):
+        if self.road.segments and not self.is_ring:
+            lay = self.road.layout()
+            entries = [(lane, 0.0, "the inflow") for lane in lay.inflow_lanes]
+            entries += [(lane, start, "the on-ramp") for lane, start, _ in lay.ramps]
+            for lane, start, what in entries:  # a vehicle entering must fit in the stretch it enters
+                end = next(e for s, e in lay.intervals[lane] if s == start)
+                if end - start <= self.vehicle.length:
+                    raise ConfigError(f"road.segments={self.road.segments!r} gives {what} at {start:g} m a lane {lane} "
+                                      f"of {end - start:g} m; allowed: longer than vehicle.length="
+                                      f"{self.vehicle.length:g} m", "road.segments")
         every = self.obs.every / self.sim.dt
         if abs(every - round(every)) > 1e-9 or round(every) < 1:
             raise ConfigError(f"obs.every={self.obs.every:g} must be a whole number (at least 1) of "
@@ -265,7 +345,7 @@ class ScenarioConfig:
         """[start, end) positions where AVs use their controller and metrics are taken [m]."""
         if self.is_ring:
             return 0.0, self.ring.length
-        return self.road.entry_length, self.road.slow_start
+        return self.road.entry_end, self.road.slow_start
 
     def with_controller(self, controller, policy=""):
         """The same scenario with its AVs run by `controller` ("idm" is the all-human baseline); a

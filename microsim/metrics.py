@@ -17,11 +17,11 @@ GRID_KEYS = ("mpg", "mpg_paper_code", "mpg_segments", "mpg_segments_paper_code",
              "accel_abs_mean_realized", "mean_speed", "speed_std", "approach_speed", "outflow_vph_per_lane")
 
 
-def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting, steps=0, updates_before=0.0):
+def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting, steps=0, updates_before=0.0, vehicles_stuck=0):
     """The metrics of one scenario from its accumulator row: the one place that builds the dict of
     the metrics contract (docs/architecture.md). `steps` is the evaluation window's length and
     `updates_before` the VEH_UPDATES accumulator at its start, so `vehicle_updates` counts the
-    window's vehicle-updates only."""
+    window's vehicle-updates only; `vehicles_stuck` those stopped at a lane's end for lane_change.stuck_after."""
     n = acc[ACC.VEH_STEPS]
     mean_v = acc[ACC.SUM_V] / n if n > 0 else float("nan")
     var_v = max(acc[ACC.SUM_V2] / n - mean_v * mean_v, 0.0) if n > 0 else float("nan")
@@ -38,6 +38,8 @@ def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting, steps=0, update
         "av_share": acc[ACC.AV_STEPS] / n if n > 0 else float("nan"),
         "vehicles_final": int(vehicles_final),
         "vehicles_waiting": int(vehicles_waiting),
+        "vehicles_stuck": int(vehicles_stuck),
+        "lane_end_waits": int(acc[ACC.LANE_END_WAITS]),
         "collisions": int(acc[ACC.COLLISIONS]),
         "safety_interventions": int(acc[ACC.SAFETY]),
         "safety_hard_stops": int(acc[ACC.HARD_STOPS]),
@@ -58,7 +60,7 @@ def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting, steps=0, update
     m["mpg_segments_paper_code"] = m["mpg_segments_by_setup"]["paper-code"]
     m["mpg_segments_recorded"] = int(acc[SEGMENT_COLUMNS[cfg.energy.setup] + 1])
     if not cfg.is_ring:
-        m["outflow_vph_per_lane"] = acc[ACC.EXITS] / cfg.sim.horizon * 3600.0 / cfg.road.lanes
+        m["outflow_vph_per_lane"] = acc[ACC.EXITS] / cfg.sim.horizon * 3600.0 / cfg.road.inflow_lanes
         n_appr = acc[ACC.N_APPROACH]
         m["approach_speed"] = acc[ACC.SUM_V_APPROACH] / n_appr if n_appr > 0 else float("nan")
     m["steps"] = int(steps)

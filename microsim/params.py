@@ -11,6 +11,7 @@ import numba
 import numpy as np
 
 from microsim.modes import Controller, Headways, LimitModel, RoadKind
+from microsim import geometry
 from microsim.energy import SETUP_NAMES, setup_arrays
 
 APPROACH_ZONE = 200.0  # [m] the stretch before the slow segment whose mean speed is the `approach_speed` metric
@@ -68,6 +69,18 @@ _FIELDS = (  # (name, meaning [unit]); the order is the row's column order
     ("gal_rav4", "gallons per gram of fuel, set-up rav4 [gal/g]"),
     ("gal_paper", "gallons per gram, set-up paper-code [gal/g]"),
     ("policy_index", "index of the scenario's policy among the batch's KernelPolicies [-]"),
+    ("geo", "1 if the road is made of segments (road.segments), whose layout follows the scalars [-]"),
+    ("lim_x1", "from here on the posted limit is lim_v1, +inf if it never changes (then lim_x2, lim_x3) [m]"),
+    ("lim_v1", "the posted limit from lim_x1 [m/s]"),
+    ("lim_x2", "second change of the posted limit [m]"),
+    ("lim_v2", "the posted limit from lim_x2 [m/s]"),
+    ("lim_x3", "third change of the posted limit [m]"),
+    ("lim_v3", "the posted limit from lim_x3 [m/s]"),
+    ("ramp_speed", "insertion speed from an on-ramp [m/s]"),
+    ("lc_mand", "distance to a lane's end within which a vehicle must change [m]"),
+    ("lc_urgency", "incentive added at a lane's end [m/s^2]"),
+    ("stuck_after", "time stopped at a lane's end that counts as stuck [s]"),
+    ("lc_into_end", "1 if discretionary changes may enter a lane that ends [-]"),
 )
 
 # the record of one scenario's parameters, every field a float64 (flags 0/1, modes as their codes)
@@ -76,6 +89,8 @@ Params.__doc__ = "One scenario's parameters:\n" + "\n".join(f"    {n}: {what}" f
 
 NAMES = Params._fields
 NPARAM = len(NAMES)
+GEO = NPARAM  # the road's layout (microsim/geometry.py, GEO_COLS columns) follows the scalars in a row
+ROW = GEO + geometry.GEO_COLS
 INDEX = {n: i for i, n in enumerate(NAMES)}
 
 
@@ -98,6 +113,9 @@ def pack(cfg, collect=0.0, salt=0, policy=0):
     r, idm, veh, lc, inf, av, fs = cfg.road, cfg.idm, cfg.vehicle, cfg.lane_change, cfg.inflow, cfg.av, cfg.av.fs
     ring = cfg.is_ring
     c0, c1 = cfg.control_range()
+    lay = None if ring else r.layout()
+    changes = list(lay.limits[1:]) if lay else []
+    lim = [changes[k] if k < len(changes) else (np.inf, r.speed_limit) for k in range(geometry.MAX_LIMITS)]
     _, gal_per_g = setup_arrays()
     vals = Params(
         v0=idm.v0, T=idm.T, a=idm.a, b=idm.b, delta=idm.delta, s0=idm.s0, noise=idm.noise,
@@ -115,10 +133,19 @@ def pack(cfg, collect=0.0, salt=0, policy=0):
         dt=cfg.sim.dt, warmup_steps=float(cfg.sim.warmup_steps),
         hist_every=float(round(cfg.obs.every / cfg.sim.dt)), collect=float(collect > 0), keep=float(collect),
         salt=float(int(salt) % 2**52),
-        limit_model=float(LimitModel.of(r.limit_model)), approach=float(r.approach),
+        limit_model=float(LimitModel.of(r.limit_model)),
+        approach=float(r.approach and not (r.segments and r.slow_start >= r.length)),  # a road of segments without a slow one: none to approach
         approach_start=np.inf if ring else r.slow_start - APPROACH_ZONE,
         half_step=float(cfg.sim.warmup_steps + cfg.sim.horizon_steps // 2),
         gal_rav4=gal_per_g[SETUP_NAMES.index("rav4")], gal_paper=gal_per_g[SETUP_NAMES.index("paper-code")],
         policy_index=float(policy),
+        geo=float(bool(r.segments) and not ring),
+        lim_x1=lim[0][0], lim_v1=lim[0][1], lim_x2=lim[1][0], lim_v2=lim[1][1], lim_x3=lim[2][0], lim_v3=lim[2][1],
+        ramp_speed=inf.ramp_speed, lc_mand=lc.mandatory_distance, lc_urgency=lc.urgency, stuck_after=lc.stuck_after,
+        lc_into_end=float(lc.into_ending),
     )
-    return np.array(vals, dtype=np.float64)
+    if ring:
+        layout = geometry.uniform(r.lanes, 0.0, ring=True)
+    else:
+        layout = geometry.pack(lay, inf.rate)
+    return np.concatenate([np.array(vals, dtype=np.float64), layout])

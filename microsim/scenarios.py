@@ -2,11 +2,25 @@
 from dataclasses import replace
 
 from microsim.errors import ConfigError
-from microsim.config import InflowConfig, LaneChangeParams, RingConfig, RoadConfig, ScenarioConfig, SimConfig
+from microsim.config import (AVConfig, IDMParams, InflowConfig, LaneChangeParams, RingConfig, RoadConfig,
+                             ScenarioConfig, SimConfig)
 from microsim.overrides import apply_overrides
 
 GRID_INFLOWS = tuple(range(1900, 2301, 50))   # [veh/h/lane]
 GRID_END_SPEEDS = (5.0, 6.0, 7.0)             # [m/s]
+
+# Roads of segments, LENGTH:LANES:FIRST:LIMIT[:RAMP] (microsim/geometry.py), from Flow's network files
+# (docs/flow_networks.json names each file and commit; docs/model.md section 4 draws them):
+# - the authors' I-210 subnetwork (Flow's i210_with_ghost_cell_with_downstream.xml as il-traffic used it):
+#   the ghost edge, then each edge with the junction after it, the through lanes 1..5 and lane 0 on the
+#   on-ramp and off-ramp auxiliary edges and the slow edge (no ramp traffic, as the authors ran it)
+I210_NETWORK = ("573.08:5:1:30,61.89:5:1:29.06,702.22:5:1:29.06,92.33:6:0:29.06,250.94:5:1:29.06,"
+                "92.29:6:0:29.06,594.22:5:1:29.06,100:6:0:end")
+# - Flow's merge (merge0: pre-merge 500 m, merge_length 100 m): the ramp's last 100 m run beside the
+#   highway as an added right lane ending at the merge point (600.1 m), then the 122.5 m after it
+MERGE = "500.1:1:1:30,100:2:0:30:100,122.5:1:1:30"
+# - Flow's bottleneck (scaling 1): 4 lanes to 550 m, then 2 (the outer two end), then 1 from 830 m to 985 m
+LANE_DROP = "550:4:0:23,280:2:1:23,155:1:1:23"
 
 # duplicates: the presets are data of the same shape, spelled out so each reads as a whole
 _PRESETS = {
@@ -27,6 +41,36 @@ _PRESETS = {
             road=RoadConfig(kind="highway", lanes=5, end_speed=5.0),
             inflow=InflowConfig(rate=2100.0),
             sim=SimConfig(dt=0.4, warmup=3600.0, horizon=600.0, record_every=1.2),
+        ),
+    ),
+    "i210-network": (
+        "the authors' I-210 subnetwork (Flow's template): 5 lanes with 6-lane auxiliary stretches and the 6-lane slow edge",
+        lambda: ScenarioConfig(
+            name="i210-network",
+            road=RoadConfig(kind="highway", lanes=6, end_speed=5.0, segments=I210_NETWORK),
+            inflow=InflowConfig(rate=2100.0),
+            sim=SimConfig(dt=0.4, warmup=3600.0, horizon=600.0, record_every=1.2),
+        ),
+    ),
+    "merge": (
+        "Flow's merge benchmark: one highway lane, an on-ramp's 100 m added lane joining it at 600 m",
+        lambda: ScenarioConfig(
+            name="merge",
+            road=RoadConfig(kind="highway", lanes=2, segments=MERGE),
+            idm=IDMParams(noise=0.2),
+            inflow=InflowConfig(rate=2000.0, depart_speed=10.0, ramp_speed=7.5),
+            av=AVConfig(penetration=0.1),
+            sim=SimConfig(dt=0.5, warmup=300.0, horizon=750.0, record_every=1.0),
+        ),
+    ),
+    "lane-drop": (
+        "Flow's bottleneck: 4 lanes drop to 2 at 550 m and to 1 at 830 m, 23 m/s",
+        lambda: ScenarioConfig(
+            name="lane-drop",
+            road=RoadConfig(kind="highway", lanes=4, speed_limit=23.0, segments=LANE_DROP),
+            inflow=InflowConfig(rate=575.0, depart_speed=10.0),
+            av=AVConfig(penetration=0.1),
+            sim=SimConfig(dt=0.5, warmup=300.0, horizon=750.0, record_every=1.0),
         ),
     ),
     "highway-1lane": (

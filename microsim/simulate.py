@@ -281,8 +281,9 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
         bar.close()
     metrics = []
     for b, c in enumerate(configs):
+        stuck = (state.wait[b] >= c.lane_change.stuck_after) & state.active[b]
         metrics.append(scenario_metrics(state.acc[b], c, state.active[b].sum(), state.waiting[b].sum(), H,
-                                        updates_before[b]))
+                                        updates_before[b], stuck.sum()))
     trajs = []
     if every:
         length = c0.ring.length if c0.is_ring else c0.road.length

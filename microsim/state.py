@@ -28,6 +28,7 @@ Fields (B scenarios, L lanes, N vehicle slots per scenario):
                                     ring, the count of insertions before it on an open road [-]
     placed       (B,)      bool     the end-of-warm-up AV placement has run (at the start of the first
                                     window step, or earlier by an external caller: microsim.external)
+    wait         (B, N)    float64  time the vehicle has been stopped at its lane's end, 0 elsewhere [s]
 
 The step's scratch buffers (`Work`) belong to the kernels: microsim/kernels/work.py.
 """
@@ -61,6 +62,7 @@ class State(NamedTuple):
     seg: np.ndarray
     vid: np.ndarray
     placed: np.ndarray
+    wait: np.ndarray
 
 
 class Data(NamedTuple):
@@ -99,7 +101,7 @@ def empty_state(batch, lanes, capacity, history=0):
         next_arrival=np.zeros((B, L)), waiting=np.zeros((B, L), np.int64), av_credit=np.zeros((B, L)),
         acc=np.zeros((B, A.NACC)),
         hist=np.zeros((B, N, history, 3)), hist_n=np.zeros((B, N), np.int64), seg=np.zeros((B, 3, N)),
-        vid=np.zeros((B, N), np.int64), placed=np.zeros(B, np.bool_),
+        vid=np.zeros((B, N), np.int64), placed=np.zeros(B, np.bool_), wait=np.zeros((B, N)),
     )
 
 
@@ -142,9 +144,19 @@ def _place_ring(st, b, c):
 
 
 def _stagger_inflow(st, b, c):
-    if c.inflow.rate <= 0:
+    """Each inflow lane's first arrival: the main inflow's k-th lane at headway*(k + 0.5)/lanes, an
+    on-ramp's at half its headway; +inf where nothing enters (docs/model.md section 4)."""
+    if c.road.segments:
         st.next_arrival[b, :] = np.inf
+        lay = c.road.layout()
+        for lane, _, rate in lay.ramps:
+            st.next_arrival[b, lane] = 0.5 * (3600.0 / rate)
+        lanes = lay.inflow_lanes
+    else:
+        lanes = tuple(range(c.road.lanes))
+    if c.inflow.rate <= 0:
+        st.next_arrival[b, list(lanes)] = np.inf
         return
     headway = 3600.0 / c.inflow.rate
-    for lane in range(c.road.lanes):
-        st.next_arrival[b, lane] = headway * (lane + 0.5) / c.road.lanes
+    for k, lane in enumerate(lanes):
+        st.next_arrival[b, lane] = headway * (k + 0.5) / len(lanes)

@@ -54,9 +54,9 @@ def compute_accelerations(st, wk, P, lanes):
     from controllers import policy
     from microsim.energy import COEFFS, setup_arrays
     from microsim.kernels.step import advance_lanes
-    from microsim.params import read
+    from microsim.params import GEO, read
     from microsim.state import no_data
     p = read(P, 0)
-    advance_lanes(p, 0, int(st.step[0]), st, wk, lanes, st.rng[0], policy.empty(), no_data(1), setup_arrays()[0], COEFFS,
-          True, False)
+    advance_lanes(p, P[0, GEO:], 0, int(st.step[0]), st, wk, lanes, st.rng[0], policy.empty(), no_data(1),
+                  setup_arrays()[0], COEFFS, True, False)
     return p

@@ -2,15 +2,21 @@
 
 A case is a preset plus dotted overrides, built through `microsim.scenarios.get` exactly as
 `--set` builds them, so an invalid combination raises ConfigError: a refusal, counted, never a
-failure. A valid case is run from its initial state in a few chunks of steps (warm-up and
-window), and after each chunk the checker asserts, on the raw arrays:
+failure. An open road is the straight one (its lengths drawn), the preset's own segments, or a drawn
+`road.segments` text: 1-6 segments, lanes added and dropped on either side, on-ramps, a slow last
+segment, now and then a draw the parser refuses. A valid case is run from its initial state in a
+few chunks of steps (warm-up and window), and after each chunk the checker asserts, on the raw
+arrays:
 
 - positions and speeds of active vehicles are finite, speeds never negative;
 - no vehicle overlaps its leader in the same lane (leaders found by sorting positions, not from
   the kernel's lane lists, which are checked separately), across a ring's seam too, not even of
   rounding depth;
+- on an open road every vehicle lies inside an interval [S, E) of its lane (roads of segments,
+  docs/model.md section 4): S <= x and x + length <= E, so none passes a lane's end; a vehicle
+  waits (State.wait) only stopped at its lane's end;
 - vehicles are conserved: initial + ENTERED = EXITED + on the road; queues never negative and,
-  with deterministic headways, every arrival is on the road or waiting;
+  with deterministic headways, every arrival (main inflow and on-ramps) is on the road or waiting;
 - the COLLISIONS accumulator stays 0, counters never decrease;
 - every metric is finite, except the ones whose denominator measured nothing (see `check_metrics`).
 
@@ -70,6 +76,16 @@ OBS_EVERY_FREE_S = (0.1, 5.0) # a free history interval, drawn rarely: mostly re
 OBS_HISTORY = (0, 6)          # [-]
 LC_FREQ = (0.0, 10.0)         # lane reconsiderations [1/s]
 FS_U = (0.0, 30.0)            # desired speed of the fs controller [m/s]
+# drawn roads of segments (road.segments)
+N_SEGMENTS = (1, 6)           # [-]
+SEGMENT_M = (30.0, 600.0)     # length of a segment [m]
+SEGMENT_LANES = 4             # lanes 0..3: at most 4 [-]
+LIMIT_MS = (5.0, 35.0)        # a segment's posted limit [m/s]
+RAMP_VPH = (50.0, 2000.0)     # an on-ramp's inflow [veh/h]
+RAMP_SPEED = (0.0, 30.0)      # insertion speed from an on-ramp [m/s]
+MANDATORY_M = (10.0, 400.0)   # lane_change.mandatory_distance [m]
+URGENCY = (0.0, 3.0)          # lane_change.urgency [m/s^2]
+STUCK_S = (1.0, 60.0)         # lane_change.stuck_after [s]
 # the rest of the model, each left at the preset's value in about half the cases
 OPTIONAL = {
     "idm.v0": (1.0, 40.0),                  # [m/s]
@@ -160,10 +176,25 @@ def ring_presets():
     return frozenset(n for n in scenarios.names() if scenarios.get(n).is_ring)
 
 
+@lru_cache(maxsize=1)
+def open_presets():
+    return tuple(n for n in scenarios.names() if n not in ring_presets())
+
+
+@lru_cache(maxsize=None)
+def preset_road(preset):
+    """The preset's RoadConfig: its segments ("" for the straight road) and its speed limit."""
+    return scenarios.get(preset).road
+
+
+STRAIGHT, OWN, DRAWN = "straight", "own", "drawn"  # an open road's geometry
+
+
 @st.composite
-def cases(draw):
-    """A whole scenario: preset, geometry, time grid, traffic, controller, lane changes."""
-    preset = draw(st.sampled_from(scenarios.names()))
+def cases(draw, geometry=None):
+    """A whole scenario: preset, geometry, time grid, traffic, controller, lane changes.
+    geometry=DRAWN asks for an open road of drawn segments."""
+    preset = draw(st.sampled_from(open_presets() if geometry == DRAWN else scenarios.names()))
     ring = preset in ring_presets()
     ov = {}
     dt = draw(_floats(*DT_S))
@@ -171,7 +202,11 @@ def cases(draw):
     ov["sim.warmup"] = draw(_floats(*WARMUP_S))
     ov["sim.horizon"] = draw(_floats(*HORIZON_S))
     ov["sim.seed"] = draw(st.integers(0, 2**32))
-    ov["road.lanes"] = draw(st.integers(*LANES))
+    if not ring and geometry is None:
+        own = preset_road(preset).segments
+        geometry = draw(st.sampled_from((STRAIGHT, OWN, DRAWN) if own else (STRAIGHT, DRAWN)))
+    if ring or geometry == STRAIGHT:
+        ov["road.lanes"] = draw(st.integers(*LANES))
     ov["idm.noise"] = draw(_floats(*NOISE))
     ov["road.limit_model"] = draw(st.sampled_from(LIMIT_MODELS))
     ov["road.approach"] = draw(st.booleans())
@@ -181,7 +216,7 @@ def cases(draw):
     if ring:
         _ring(draw, ov, 5.0 if length is None else length)
     else:
-        _highway(draw, ov)
+        _highway(draw, ov, preset, geometry)
     _observations(draw, ov, dt)
     _controller(draw, ov)
     for key, (lo, hi) in OPTIONAL.items():
@@ -201,12 +236,23 @@ def _ring(draw, ov, length):
     ov["ring.perturbation"] = draw(st.just(0.0) | _floats(-0.9, 0.9))  # refused where it would overlap
 
 
-def _highway(draw, ov):
-    section = draw(_floats(*SECTION_M))
-    ov["road.entry_length"] = draw(_floats(*ENTRY_M))
-    ov["road.section_length"] = section
-    ov["road.slow_length"] = section * draw(_floats(0.0, 0.99))
-    ov["road.end_speed"] = draw(_floats(*END_SPEED))
+def _highway(draw, ov, preset, geometry):
+    limit = preset_road(preset).speed_limit
+    if geometry == STRAIGHT:
+        if preset_road(preset).segments:
+            ov["road.segments"] = ""  # the preset's road made straight
+        section = draw(_floats(*SECTION_M))
+        ov["road.entry_length"] = draw(_floats(*ENTRY_M))
+        ov["road.section_length"] = section
+        ov["road.slow_length"] = section * draw(_floats(0.0, 0.99))
+    else:
+        if geometry == DRAWN:
+            text, lanes, limit = draw(road_segments())
+            ov["road.segments"] = text
+            ov["road.lanes"] = lanes + 1 if _seldom(draw) else lanes  # seldom one too many: refused
+            ov["road.speed_limit"] = limit
+        _lane_ends(draw, ov)
+    ov["road.end_speed"] = draw(_floats(END_SPEED[0], min(END_SPEED[1], limit)))
     ov["inflow.rate"] = draw(_floats(*INFLOW_VPH))
     ov["inflow.headways"] = draw(st.sampled_from(HEADWAYS))
     depart = draw(_maybe(_floats(*DEPART_SPEED)))
@@ -216,6 +262,70 @@ def _highway(draw, ov):
     freq = draw(_maybe(_floats(*LC_FREQ)))
     if freq is not None:
         ov["lane_change.frequency"] = freq
+
+
+def _lane_ends(draw, ov):
+    """The keys of lane ends and on-ramps, each left at its default in about half the cases."""
+    for key, (lo, hi) in (("inflow.ramp_speed", RAMP_SPEED), ("lane_change.mandatory_distance", MANDATORY_M),
+                          ("lane_change.urgency", URGENCY), ("lane_change.stuck_after", STUCK_S)):
+        value = draw(_maybe(_floats(lo, hi)))
+        if value is not None:
+            ov[key] = value
+    into_ending = draw(_maybe(st.booleans()))
+    if into_ending is not None:
+        ov["lane_change.into_ending"] = into_ending
+
+
+def _one_in(draw, n):
+    """True in about one case in n, or more often: hypothesis favours the bound 0."""
+    return draw(st.integers(0, n - 1)) == 0
+
+
+def _seldom(draw, n=60):
+    """True in about one draw in n: a value inside the range, which hypothesis does not favour (for
+    the draws of every segment that the parser refuses, which would otherwise refuse most roads)."""
+    return draw(st.integers(0, n - 1)) == n // 2 + 1
+
+
+@st.composite
+def road_segments(draw):
+    """(road.segments text, its lanes, its first numeric limit): 1-6 segments of 30-600 m on lanes 0..3,
+    each keeping, adding or dropping a lane on either side of the one before, with now and then an
+    on-ramp feeding a lane added on the right that no other inflow feeds, a change of limit, a slow
+    last segment. Rarely a segment jumps anywhere, a ramp lands where none is allowed, a lone slow
+    segment: draws the parser may refuse, which count as refusals."""
+    n = draw(st.integers(*N_SEGMENTS))
+    top = SEGMENT_LANES - 1
+    lo = draw(st.integers(0, top))
+    hi = draw(st.integers(lo, top))
+    limit = first_limit = round(draw(_floats(*LIMIT_MS)), 2)
+    fed = set(range(lo, hi + 1))  # a lane takes one inflow: the main one, or one ramp's
+    parts = []
+    for k in range(n):
+        added_right = False
+        if k > 0:
+            if _seldom(draw):  # anywhere, maybe sharing no lane with the previous segment
+                lo = draw(st.integers(0, top))
+                hi = draw(st.integers(lo, top))
+            else:
+                right = draw(st.sampled_from(("keep", "add", "drop")))
+                left = draw(st.sampled_from(("keep", "add", "drop")))
+                lo2 = max(0, lo - 1 if right == "add" else lo + 1 if right == "drop" else lo)
+                hi2 = min(top, hi + 1 if left == "add" else hi - 1 if left == "drop" else hi)
+                if lo2 <= hi2 and lo2 <= hi and hi2 >= lo:  # else every lane dropped: keep them
+                    added_right = lo2 < lo
+                    lo, hi = lo2, hi2
+            if _one_in(draw, 4):
+                limit = round(draw(_floats(*LIMIT_MS)), 2)
+        length = round(draw(_floats(*SEGMENT_M)), 2)
+        slow = k == n - 1 and (n > 1 or _rarely(draw)) and _one_in(draw, 4)
+        fields = [repr(length), str(hi - lo + 1), str(lo), "end" if slow else repr(limit)]
+        if (added_right and lo not in fed and not _one_in(draw, 3)) or _seldom(draw):
+            fields.append(repr(round(draw(_floats(*RAMP_VPH)), 1)))
+            fed.add(lo)
+        parts.append(":".join(fields))
+    lanes = max(int(p.split(":")[1]) + int(p.split(":")[2]) for p in parts)
+    return ",".join(parts), lanes, first_limit
 
 
 def _observations(draw, ov, dt):
@@ -315,6 +425,10 @@ def _count_coverage(coverage, cfg, state):
     for name, col in COVERAGE.items():
         coverage[name] = coverage.get(name, 0) + int(acc[col] > 0)
     coverage["queues"] = coverage.get("queues", 0) + int(state.waiting[0].sum() > 0)
+    segments = bool(cfg.road.segments) and not cfg.is_ring
+    coverage["roads of segments"] = coverage.get("roads of segments", 0) + int(segments)
+    coverage["on-ramps"] = coverage.get("on-ramps", 0) + int(not cfg.is_ring and bool(cfg.road.layout().ramps))
+    coverage["lane-end waits"] = coverage.get("lane-end waits", 0) + int(acc[ACC.LANE_END_WAITS] > 0)
     coverage["policy AV-steps"] = coverage.get("policy AV-steps", 0) + int(
         cfg.av.controller == "policy" and acc[ACC.AV_STEPS] > 0)
 
@@ -345,6 +459,8 @@ def check_state(cfg, state, start, where, prev):
     for l in range(cfg.road.lanes):
         _check_lane(cfg, state, l, where)
     _check_slots(state, where)
+    if not cfg.is_ring:
+        _check_intervals(cfg, state, where)
     _check_conservation(cfg, state, start, where)
     acc = state.acc[0].copy()
     ensure(np.isfinite(acc).all(), where, "non-finite accumulator")
@@ -383,6 +499,51 @@ def _check_lane(cfg, state, l, where):
     ensure((np.diff(x[listed]) < 0.0).all(), where, f"lane {l}: the lane list is not sorted front first")
 
 
+@lru_cache(maxsize=64)
+def lane_intervals(road):
+    """Per lane, the arrays (S, E) of its intervals, S increasing (E = +inf to the road's end)."""
+    return tuple((np.array([s for s, _ in ivs]), np.array([e for _, e in ivs])) for ivs in road.layout().intervals)
+
+
+@lru_cache(maxsize=64)
+def lane_rates(road, rate):
+    """Each lane's inflow [veh/h]: the main inflow on the first segment's lanes, a ramp's own on its lane."""
+    lay = road.layout()
+    q = np.zeros(road.lanes)
+    q[list(lay.inflow_lanes)] = rate
+    for l, _, ramp in lay.ramps:
+        q[l] = ramp
+    return q
+
+
+def _check_intervals(cfg, state, where):
+    """Every vehicle inside an interval [S, E) of its lane, S <= x and E - length - x >= 0 (x + length
+    <= E, as the gap the overlap check and the kernel compute); a wait only stopped at a lane's end."""
+    x, v, lane, active, wait = state.x[0], state.v[0], state.lane[0], state.active[0], state.wait[0]
+    length = cfg.vehicle.length
+    ensure(np.isfinite(wait[active]).all() and (wait[active] >= 0.0).all(), where, "negative or non-finite wait")
+    ends = np.full(x.shape, np.inf)
+    for l, (S, E) in enumerate(lane_intervals(cfg.road)):
+        idx = np.flatnonzero(active & (lane == l))
+        if not len(idx):
+            continue
+        j = np.searchsorted(S, x[idx], side="right") - 1
+        inside = (j >= 0) & (x[idx] < E[np.maximum(j, 0)])
+        if not inside.all():
+            i = idx[~inside][0]
+            ensure(False, where, f"lane {l}: slot {i} at x={float(x[i])!r}, where the lane does not exist "
+                                 f"(its intervals {[(float(a), float(b)) for a, b in zip(S, E)]})")
+        e = E[j]
+        gap = e - length - x[idx]
+        k = int(np.argmin(gap))
+        ensure(gap[k] >= 0.0, where, f"lane {l}: slot {idx[k]} at x={float(x[idx[k]])!r} passes its lane's end "
+                                     f"at {float(e[k])!r} (gap {gap[k]:.3g} m)")
+        ends[idx] = e
+    waits = active & (wait > 0.0)
+    at_end = (ends < np.inf) & (v < 0.1) & (ends - (x + length) <= length)
+    ensure(at_end[waits].all(), where, "a vehicle waits away from its lane's end")
+
+
 def _check_slots(state, where):
     free = state.free[0, :state.n_free[0]]
     N = state.x.shape[1]
@@ -399,19 +560,23 @@ def _check_conservation(cfg, state, start, where):
     if cfg.is_ring:
         ensure(entered == 0 and exited == 0 and waiting.sum() == 0, where, "a ring gained or lost vehicles")
         return
-    rate = cfg.inflow.rate
-    if rate <= 0.0:
+    # each lane's own inflow: the main one on the first segment's lanes, an on-ramp's on its lane
+    rates = lane_rates(cfg.road, cfg.inflow.rate)
+    fed = rates > 0.0
+    ensure((waiting[~fed] == 0).all(), where, f"a queue on a lane without inflow {waiting.tolist()}")
+    if not fed.any():
         ensure(entered == 0 and waiting.sum() == 0, where, "vehicles arrived with no inflow")
         return
     # every arrival up to the step's end time has been taken in (the kernel's own clock expression)
     t = int(state.step[0]) * cfg.sim.dt
     ensure((state.next_arrival[0] > t).all(), where, f"an arrival is overdue at t={t:g} s")
     if cfg.inflow.headways == "deterministic":
-        # each lane's clock advanced by one headway per arrival; a tiny rate has an infinite
-        # headway and a clock that never moved
+        # each lane's clock advanced by one of its headways per arrival; a tiny rate has an infinite
+        # headway and a clock that never moved, a lane without inflow one that stays at +inf
         na, na0 = state.next_arrival[0], start.next_arrival
         moved = na != na0
-        arrivals = np.rint((na[moved] - na0[moved]) / (3600.0 / rate)).sum()
+        ensure(not (moved & ~fed).any(), where, "the clock of a lane without inflow moved")
+        arrivals = np.rint((na[moved] - na0[moved]) / (3600.0 / rates[moved])).sum()
         ensure(arrivals == entered + waiting.sum(), where,
                f"{arrivals:g} arrivals != entered {entered:g} + waiting {int(waiting.sum())}")
 
@@ -431,7 +596,7 @@ def _check_conservation(cfg, state, start, where):
 NAN_IFF_NOTHING = ("mean_speed", "speed_std", "accel_abs_mean", "accel_abs_mean_realized", "av_share")
 COUNTS = ("vehicle_steps_control_range", "vehicles_final", "vehicles_waiting", "collisions", "safety_interventions",
           "safety_hard_stops", "lane_changes", "lane_change_conflicts", "vehicle_updates", "vehicles_entered",
-          "vehicles_exited", "mpg_segments_recorded")
+          "vehicles_exited", "mpg_segments_recorded", "vehicles_stuck", "lane_end_waits")
 FUEL = {"rav4": ACC.FUEL_RAV4, "paper-code": ACC.FUEL_PAPER}
 SEGMENTS = {"rav4": ACC.SEG_N_RAV4, "paper-code": ACC.SEG_N_PAPER}
 
@@ -448,7 +613,8 @@ def _nan_iff(m, key, empty, where):
 def check_metrics(cfg, state, where):
     """The metrics of the accumulator row as it stands, against the NaN rules above."""
     acc = state.acc[0]
-    m = scenario_metrics(acc, cfg, state.active[0].sum(), state.waiting[0].sum())
+    stuck = ((state.wait[0] >= cfg.lane_change.stuck_after) & state.active[0]).sum()
+    m = scenario_metrics(acc, cfg, state.active[0].sum(), state.waiting[0].sum(), vehicles_stuck=stuck)
     n = acc[ACC.VEH_STEPS]
     ensure((acc[ACC.EVAL_STEPS] > 0) == (n > 0), where, "EVAL_STEPS > 0 must mean vehicle-steps were evaluated")
     for key in NAN_IFF_NOTHING:
@@ -467,6 +633,10 @@ def check_metrics(cfg, state, where):
     for key in COUNTS:
         ensure(isinstance(m[key], int) and m[key] >= 0, where, f"count {key}={m[key]!r}")
     ensure(m["collisions"] == 0, where, "collisions metric != 0")
+    if cfg.is_ring or all(e == math.inf for ivs in cfg.road.layout().intervals for _, e in ivs):
+        # no lane ends anywhere: nobody waits at one
+        ensure(m["lane_end_waits"] == 0 and m["vehicles_stuck"] == 0 and not state.wait[0].any(), where,
+               "a wait at a lane's end on a road without one")
     if cfg.is_ring:
         ensure("outflow_vph_per_lane" not in m and "approach_speed" not in m, where, "open-road metric on a ring")
     else:

@@ -17,8 +17,9 @@ from the table of docs/model.md section 7 rather than imported. Only the scalar 
 The step is one plain function per phase of docs/architecture.md ("Phases of one step"), each
 taking its inputs as arguments, and `reference_step` calls them in the kernel's order:
 `place_avs` (0, at the warm-up step), `lane_orders` (1), `accelerations` (2),
-`lane_change_proposals` and `apply_lane_changes` (3), `move` and `paper_metrics` (4), `exits`
-and `inflow` (5, open roads).
+`lane_change_proposals` (`lane_change_proposals_geo` on a road of segments) and
+`apply_lane_changes` (3), `move` and `paper_metrics` (4), `exits` and `inflow` (`inflow_segments`)
+(5, open roads).
 
 Semantics mirrored from the kernels where docs/model.md leaves a choice (each is a decision of
 the kernels, documented in their docstrings):
@@ -38,9 +39,33 @@ the kernels, documented in their docstrings):
   one where the safety bound intervened, and the speed at the start of the step. The paper's
   |accel| reads the raw command (before noise and failsafes); its segment mpg gathers each
   evaluated vehicle's distance and fuel in the order the vehicles are integrated.
+- On a road of segments (each pinned down in docs/model.md's "Road geometry" paragraph): whether a
+  leader is in its follower's interval is judged by where it was before the step, also in the
+  safety bound; the second step of the bound, behind the lane's end, starts again from the applied
+  acceleration; MOBIL's accelerations, also an AV changer's own and AVs' as followers, are human
+  commands under the lane ends of their intervals, a follower's present one making room for a
+  changer if it does; an insertion's leader is the most upstream vehicle of the interval it
+  enters; the wait timer is judged after the step.
 
-Not covered: the learned-policy controller (refused below) and the AV observation history and
-data collection (State.hist, hist_n), which never feed back into the dynamics of the others.
+Roads of segments (`road.segments`, docs/model.md section 4, "Road geometry"): each lane's
+intervals [S, E) and inflow are read from the packed row's layout block (after the scalars,
+`microsim.params.GEO`); `segment_layout` works the same out from the `road.segments` text on its
+own, and a test checks that the two agree. On such a road (the `geo` flag of the row) a leader
+counts only within its follower's interval, the lane's end is a standing obstacle in the IDM and
+in the safety bound, vehicles within `lane_change.mandatory_distance` of their lane's end must
+change (the urgency formula), discretionary changes keep out of the closer half of a target's
+mandatory zone (and, with lane_change.into_ending off, out of lanes that end), humans make room
+for the vehicles that must change (`cooperation`), AVs that must change drive as humans, the
+on-ramps insert behind the last vehicle of the interval they enter, and the wait timer
+(State.wait) and LANE_END_WAITS are kept.
+Every vehicle must lie inside its lane's interval; the reference asserts it whenever it looks one
+up. The posted limit is piecewise on every road (lim_x1..3, lim_v1..3 of the row; +inf, unused, on
+a straight road and a ring).
+
+Not covered: the learned-policy controller (refused below), the external controller, and the AV
+observation history and data collection (State.hist, hist_n), which never feed back into the
+dynamics of the others; the wait timer's use at the end of a run (`vehicles_stuck`, read off
+State.wait by microsim.simulate).
 
 Usage::
 
@@ -56,6 +81,7 @@ import numpy as np
 from controllers.follower_stopper import NO_LEADER_GAP
 from controllers.idm import GAP_FLOOR
 from microsim import accumulators as ACC
+from microsim import geometry as GEO  # only the column layout of the packed row's road block
 from microsim import params as PP
 from microsim.modes import Controller, Headways, LimitModel, RoadKind
 from microsim.kernels.boundaries import AV_CREDIT_EPS
@@ -121,6 +147,7 @@ class RefState:
     av_credit: np.ndarray
     acc: np.ndarray
     seg: np.ndarray  # (N, 3) open fuel segment per slot: distance [m], fuel rav4 [g], fuel paper-code [g]
+    wait: np.ndarray  # (N,) time stopped at the lane's end [s]
     hard_stop_ties: int = 0  # hard-stop classifications decided by rounding (see HARD_STOP_TIE_RTOL)
 
     def copy(self):
@@ -143,6 +170,7 @@ def from_state(st, b):
         next_arrival=st.next_arrival[b].astype(np.float64).copy(), waiting=st.waiting[b].astype(np.int64).copy(),
         av_credit=st.av_credit[b].astype(np.float64).copy(), acc=st.acc[b].astype(np.float64).copy(),
         seg=st.seg[b].T.astype(np.float64).copy(),  # (N, 3) here: a row per slot
+        wait=st.wait[b].astype(np.float64).copy(),
     )
 
 
@@ -166,6 +194,18 @@ class _Par:
         self.poisson = int(self.headways) == Headways.POISSON
         self.limit_cap = int(self.limit_model) == LimitModel.CAP
         self.warmup_steps = int(self.warmup_steps)
+        self.segmented = self.geo > 0.0  # a road of segments (docs/model.md section 4, "Road geometry")
+        # the numeric limit's changes along the road: from x on, the limit is v (x = +inf: unused)
+        self.limit_changes = ((self.lim_x1, self.lim_v1), (self.lim_x2, self.lim_v2), (self.lim_x3, self.lim_v3))
+        # the road's layout block after the scalars: per lane, its intervals and its inflow
+        row = np.asarray(P, dtype=np.float64)[PP.GEO:]
+        self.stretches, self.inflows = [], []
+        for l in range(GEO.MAX_LANES):
+            c = l * GEO.GEO_LANE_COLS
+            n = int(row[c + GEO.GEO_N])
+            iv = c + GEO.GEO_IV
+            self.stretches.append([(float(row[iv + 2 * q]), float(row[iv + 2 * q + 1])) for q in range(n)])
+            self.inflows.append((float(row[c + GEO.GEO_RATE]), float(row[c + GEO.GEO_START])))
 
 
 def idm(p, v, v_lead, gap, v0):
@@ -193,7 +233,15 @@ def posted_cap(p, x, v, acc):
 
 
 def limit_at(p, x):
-    return p.end_speed if x >= p.slow_start else p.speed_limit
+    """The posted limit at x: road.speed_limit, then the value of the last change of the numeric limit at
+    or before x (roads of segments), and road.end_speed on the slow segment (docs/model.md section 4)."""
+    if x >= p.slow_start:
+        return p.end_speed
+    lim = p.speed_limit
+    for x_k, v_k in p.limit_changes:
+        if x >= x_k:
+            lim = v_k
+    return lim
 
 
 def hard_cap(p, x, v, acc):
@@ -241,6 +289,130 @@ def av(p, x, v, leader):
         acc = min(max((v_cmd - v) / p.dt, -p.fs_amax), p.fs_amax)
         return acc, clip(p, posted_cap(p, x, v, acc))
     return human_raw(p, x, v, leader), human(p, x, v, leader)
+
+
+# ---- roads of segments (docs/model.md section 4, "Road geometry") -----------------------------
+
+def segment_layout(text):
+    """The road described by a `road.segments` text, worked out from docs/model.md alone (not with
+    microsim.geometry): segments `LENGTH:LANES:FIRST:LIMIT[:RAMP]`, entry first; positions are the
+    running sums of the lengths from 0; lane l exists on a segment if FIRST <= l < FIRST + LANES, and
+    each maximal run of segments holding it is one interval [S, E), E = +inf for a run that reaches
+    the road's end. Returns a dict: lanes, length, entry_end, slow_start, intervals (per lane),
+    limits ([(x, limit)]: where the numeric limit changes, the first at 0), inflow_lanes (the first
+    segment's), ramps ([(lane, S, rate)]: the lane a RAMP segment adds on its right)."""
+    segs = []
+    for part in text.split(","):
+        f = [t.strip() for t in part.split(":")]
+        segs.append(dict(length=float(f[0]), lanes=int(float(f[1])), first=int(float(f[2])),
+                         limit=None if f[3] == "end" else float(f[3]), ramp=float(f[4]) if len(f) > 4 else 0.0))
+    starts = [0.0]
+    for sg in segs:
+        starts.append(starts[-1] + sg["length"])
+    lanes = max(sg["first"] + sg["lanes"] for sg in segs)
+    intervals = []
+    for l in range(lanes):
+        here = [sg["first"] <= l < sg["first"] + sg["lanes"] for sg in segs]
+        runs, k = [], 0
+        while k < len(segs):
+            if not here[k]:
+                k += 1
+                continue
+            m = k
+            while m < len(segs) and here[m]:
+                m += 1
+            runs.append((starts[k], starts[m] if m < len(segs) else math.inf))
+            k = m
+        intervals.append(runs)
+    limits = []
+    for k, sg in enumerate(segs):
+        if sg["limit"] is not None and (not limits or limits[-1][1] != sg["limit"]):
+            limits.append((starts[k], sg["limit"]))
+    slow = segs[-1]["limit"] is None
+    return dict(lanes=lanes, length=starts[-1], entry_end=starts[1], slow_start=starts[-2] if slow else starts[-1],
+                intervals=intervals, limits=limits,
+                inflow_lanes=list(range(segs[0]["first"], segs[0]["first"] + segs[0]["lanes"])),
+                ramps=[(sg["first"], starts[k], sg["ramp"]) for k, sg in enumerate(segs) if sg["ramp"] > 0.0])
+
+
+def stretch(p, l, x):
+    """(S, E) of lane l's interval holding position x (S <= x < E), or None where lane l is absent."""
+    for S, E in p.stretches[l]:
+        if S <= x < E:
+            return S, E
+    return None
+
+
+def stretch_of(p, s, i):
+    """(S, E) of the interval vehicle i occupies; every vehicle lies inside one: S <= x, and its gap to the
+    end E - length - x >= 0 (the safety bound's bumper, so rounding may put x + length an ulp past E)."""
+    iv = stretch(p, int(s.lane[i]), s.x[i])
+    assert iv is not None and iv[1] - p.veh_length - s.x[i] >= 0.0, \
+        f"slot {i} at x={s.x[i]!r} in lane {s.lane[i]} lies outside the lane's intervals {p.stretches[s.lane[i]]}"
+    return iv
+
+
+def human_raw_end(p, x, v, leader, E, room=None):
+    """A human's raw IDM under its lane's end at E: min(raw behind its leader (or free), raw behind a
+    standing leader at E, gap E - length - x); the plain raw IDM where E = +inf. room = (x, v) of the
+    changer it makes room for (cooperation), if any: then also min(., max(raw behind it, -b_safe))."""
+    r = human_raw(p, x, v, leader)
+    if E < math.inf:
+        r = min(r, human_raw(p, x, v, (0.0, E - p.veh_length - x)))
+    if room is not None:
+        r = min(r, max(human_raw(p, x, v, (room[1], room[0] - p.veh_length - x)), -p.lc_bsafe))
+    return r
+
+
+def human_end(p, x, v, leader, E, room=None):
+    """The noise-free human command under the lane's end: approach rule and vehicle bounds on human_raw_end."""
+    return clip(p, posted_cap(p, x, v, human_raw_end(p, x, v, leader, E, room)))
+
+
+YIELD_URGENCY = 0.5  # [-] the closer half of the mandatory zone: changers there are made room for
+
+
+def cooperation(p, s, orders):
+    """{slot: (x, v) of the changer it makes room for} (docs/model.md section 4, "Cooperation"): each
+    vehicle in the closer half of its mandatory zone (u >= 1/2) names, in each neighbour lane it may
+    change to (there under its whole length, continuing past its end), the first human behind it
+    there on the same stretch that has room to slow for it (more than s0 behind it) or could let it
+    in now (its noise-free command behind the changer >= -b_safe); one named by several changers
+    makes room for the nearest ahead of it. From the lanes at the start of the step."""
+    x, v, L = s.x, s.v, p.veh_length
+    named = {}
+    for l, o in enumerate(orders):
+        for c in o:
+            S_c, E_c = stretch_of(p, s, c)
+            if not (E_c < math.inf and urgency(p, x[c], E_c) >= YIELD_URGENCY):
+                continue
+            for tl in (l - 1, l + 1):
+                target = stretch(p, tl, x[c]) if 0 <= tl < s.n_lanes else None
+                if target is None or not (x[c] + L < target[1] and target[1] > E_c):
+                    continue
+                for f in orders[tl]:  # front first: the first one behind the changer, then the next
+                    if x[f] >= x[c] or s.is_av[f]:
+                        continue
+                    if x[f] < target[0]:  # on an earlier stretch of that lane
+                        break
+                    g = x[c] - L - x[f]
+                    if g > 0.0 and (g > p.s0 or human(p, x[f], v[f], (v[c], g)) >= -p.lc_bsafe):
+                        if f not in named or x[c] < named[f][0]:
+                            named[f] = (x[c], v[c])
+                        break
+    return named
+
+
+def must_change(p, x, E):
+    """Within lane_change.mandatory_distance D of its lane's end: d = E - (x + length) < D."""
+    return E < math.inf and E - (x + p.veh_length) < p.lc_mand
+
+
+def urgency(p, x, E):
+    """u = min(1, max(0, 1 - d/D)) at d = E - (x + length); 0 where the lane does not end."""
+    if not E < math.inf:
+        return 0.0
+    return min(1.0, max(0.0, 1.0 - (E - (x + p.veh_length)) / p.lc_mand))
 
 
 def ballistic(x, v, acc, dt):
@@ -338,8 +510,10 @@ def place_avs(p, s):
         s.av_credit[l] = credit
 
 
-def accelerations(p, s, orders):
-    """Phase 2: raw, commanded and applied accelerations, with the noise (docs/model.md sections 1, 4, 5)."""
+def accelerations(p, s, orders, named=None):
+    """Phase 2: raw, commanded and applied accelerations, with the noise (docs/model.md sections 1, 4, 5);
+    named: cooperation's {slot: changer it makes room for} on a road of segments."""
+    named = named or {}
     N = len(s.x)
     sig = p.noise * math.sqrt(p.dt)
     accels = Accels(noise=np.zeros(N), raw=np.zeros(N), cmd=np.zeros(N), tot=np.zeros(N))
@@ -348,12 +522,20 @@ def accelerations(p, s, orders):
             if sig > 0.0 and not controlled(p, s, i):  # one normal per noisy vehicle, in lane order, front first
                 accels.noise[i] = sig * normal(s.rng)
             ld = leader_of(p, o, k, s.x, s.v)
+            E = math.inf  # the end of the vehicle's lane interval (roads of segments)
+            if p.segmented:
+                E = stretch_of(p, s, i)[1]
+                if ld is not None and not ld[0] < E:  # the next vehicle of the lane is on a later interval
+                    ld = None
             leader = None if ld is None else (ld[1], ld[0] - p.veh_length - s.x[i])
             x = road_pos(p, s.x[i])
-            if controlled(p, s, i):
+            # an AV that must leave its ending lane drives as a human (IDM under the end, no noise)
+            if controlled(p, s, i) and not must_change(p, x, E):
                 accels.raw[i], accels.cmd[i] = av(p, x, s.v[i], leader)
             else:
-                accels.raw[i], accels.cmd[i] = human_raw(p, x, s.v[i], leader), human(p, x, s.v[i], leader)
+                room = named.get(i)
+                accels.raw[i] = human_raw_end(p, x, s.v[i], leader, E, room)
+                accels.cmd[i] = human_end(p, x, s.v[i], leader, E, room)
             accels.tot[i] = clip(p, accels.cmd[i] + accels.noise[i])
     return accels
 
@@ -403,6 +585,95 @@ def mobil(p, x, v, orders, a_cmd, l, k, tl):
     return incentive - threshold, j, nf, a_new
 
 
+def mobil_geo(p, s, orders, a_cmd, l, k, tl, named):
+    """(margin, insertion index, new follower, a~_c, its raw IDM) of rank k of lane l moving to lane tl
+    on a road of segments (docs/model.md section 4): the target lane must exist under the whole
+    vehicle and, for a mandatory change, continue past the changer's lane end; neighbours count only
+    within their interval; lane ends are standing leaders; a discretionary change never enters the
+    closer half of the target lane's mandatory zone, nor (lane_change.into_ending off) a lane that
+    ends; the urgency u weighs MOBIL's margin down and lane_change.urgency B up:
+
+        gain   = (a~_c - a_c) + p * [(a~_n - a_n) + (a~_o - a_o)]
+        margin = (1 - u) * (gain - (th +- bias)) + u * B
+
+    a_n and a_o are the followers' commands now, making room for a changer if they do (cooperation)."""
+    x, v, L = s.x, s.v, p.veh_length
+    o, ot = orders[l], orders[tl]
+    i = o[k]
+    S_c, E_c = stretch_of(p, s, i)
+    u = urgency(p, x[i], E_c)
+    no = (-np.inf, 0, None, 0.0, 0.0)
+    target = stretch(p, tl, x[i])
+    if target is None:
+        return no
+    S_t, E_t = target
+    must = must_change(p, x[i], E_c)
+    if not x[i] + L < E_t or (must and not E_t > E_c):
+        return no
+    # by choice, never into the closer half of the target's mandatory zone, nor (into_ending off) into an ending lane
+    if not must and (urgency(p, x[i], E_t) >= YIELD_URGENCY or (E_t < math.inf and p.lc_into_end == 0.0)):
+        return no
+    ahead = [q for q in ot if x[q] > x[i]]
+    behind = [q for q in ot if x[q] <= x[i]]
+    j = len(ahead)
+    nl = min(ahead, key=lambda q: x[q]) if ahead else None
+    nf = max(behind, key=lambda q: x[q]) if behind else None
+    nl = nl if nl is not None and x[nl] < E_t else None    # only within the target interval
+    nf = nf if nf is not None and x[nf] >= S_t else None
+    if nl is not None and x[nl] - L - x[i] <= 0.0:
+        return no
+    if nf is not None and x[i] - L - x[nf] <= 0.0:
+        return no
+
+    def behind_of(f, lead, E, room=None):  # slot f's noise-free human command behind slot lead (None: none) under E
+        return human_end(p, x[f], v[f], None if lead is None else (v[lead], x[lead] - L - x[f]), E, room)
+
+    leader = None if nl is None else (v[nl], x[nl] - L - x[i])
+    raw_new, a_new = human_raw_end(p, x[i], v[i], leader, E_t), human_end(p, x[i], v[i], leader, E_t)
+    if a_new < -p.lc_bsafe:
+        return no
+    d_n = 0.0
+    if nf is not None:
+        E_f = stretch(p, tl, x[nf])[1]
+        a_n_new = behind_of(nf, i, E_f)
+        if a_n_new < -p.lc_bsafe:
+            return no
+        d_n = a_n_new - behind_of(nf, nl, E_f, named.get(nf))  # now: its command, making room if it does
+    d_o = 0.0
+    if k + 1 < len(o) and x[o[k + 1]] >= S_c:  # the old follower gains only on the changer's interval
+        of = o[k + 1]
+        ol = o[k - 1] if k > 0 and x[o[k - 1]] < E_c else None
+        d_o = behind_of(of, ol, E_c) - behind_of(of, i, E_c, named.get(of))
+    th = p.lc_thresh + (p.lc_bias if tl > l else -p.lc_bias)
+    gain = (a_new - a_cmd[i]) + p.lc_polite * (d_n + d_o)
+    margin = (1.0 - u) * (gain - th) + u * p.lc_urgency
+    return margin, j, nf, a_new, raw_new
+
+
+def lane_change_proposals_geo(p, s, orders, a_cmd, named):
+    """Phase 3, generate, on a road of segments (docs/model.md section 4): lanes in order, front first,
+    each human draws its uniform (if frequency*dt < 1); it is evaluated if it looks or must change
+    (within D of its lane's end), and an AV (no draw) only if it must; the better side wins, right first."""
+    p_look = p.lc_freq * p.dt
+    proposals = []  # (slot, target lane, insertion index, new follower, a~_c, raw), in lane order, front first
+    for l, o in enumerate(orders):
+        for k, i in enumerate(o):
+            look = False
+            if not s.is_av[i]:
+                look = p_look >= 1.0 or uniform(s.rng) < p_look
+            if not look and not must_change(p, s.x[i], stretch_of(p, s, i)[1]):
+                continue
+            best = None
+            for tl in (l - 1, l + 1):  # right first: it wins a tie
+                if 0 <= tl < s.n_lanes:
+                    margin, j, nf, a_new, raw = mobil_geo(p, s, orders, a_cmd, l, k, tl, named)
+                    if margin > (0.0 if best is None else best[0]):
+                        best = (margin, tl, j, nf, a_new, raw)
+            if best is not None:
+                proposals.append((i,) + best[1:])
+    return proposals
+
+
 def lane_change_proposals(p, s, orders, a_cmd):
     """Phase 3, generate: each human that looks proposes its better worthwhile side (docs/model.md section 3)."""
     p_look = p.lc_freq * p.dt
@@ -425,11 +696,14 @@ def lane_change_proposals(p, s, orders, a_cmd):
 
 
 def apply_lane_changes(p, s, orders, proposals, accels, eval_window):
-    """Phase 3, apply: conflict-free proposals change lanes and take MOBIL's acceleration (docs/model.md section 3)."""
+    """Phase 3, apply: conflict-free proposals change lanes and take MOBIL's acceleration (docs/model.md section 3).
+    A geo proposal carries the changer's raw IDM in the target lane (under its end); a changer's wait
+    timer starts again from 0 (docs/model.md section 4)."""
     x, v = s.x, s.v
     claimed, pinned, moved = set(), set(), set()
     accepted = []
-    for i, tl, j, nf, a_new in proposals:
+    for prop in proposals:
+        i, tl, j, nf, a_new = prop[:5]
         # a gap once; the new follower a check relied on stays; a change whose new follower left is refused
         if (tl, j) in claimed or i in pinned or (nf is not None and nf in moved):
             if eval_window:
@@ -439,12 +713,16 @@ def apply_lane_changes(p, s, orders, proposals, accels, eval_window):
         moved.add(i)
         if nf is not None:
             pinned.add(nf)
-        accepted.append((i, tl, a_new, nearest_ahead(x, orders[tl], i)))
-    for i, tl, a_new, nl in accepted:
+        raw = prop[5] if len(prop) > 5 else None
+        accepted.append((i, tl, a_new, raw, nearest_ahead(x, orders[tl], i)))
+    for i, tl, a_new, raw, nl in accepted:
         s.lane[i] = tl
         accels.cmd[i] = a_new
-        accels.raw[i] = human_raw(p, x[i], v[i], None if nl is None else (v[nl], x[nl] - p.veh_length - x[i]))
+        if raw is None:
+            raw = human_raw(p, x[i], v[i], None if nl is None else (v[nl], x[nl] - p.veh_length - x[i]))
+        accels.raw[i] = raw
         accels.tot[i] = clip(p, a_new + accels.noise[i])
+        s.wait[i] = 0.0
     if eval_window:
         s.acc[ACC.LANE_CHANGES] += len(accepted)
 
@@ -505,11 +783,30 @@ def move(p, s, accels, eval_window):
             else:
                 ld = None
             x, v = x0[i], v0[i]
-            x1, v1, code = safe_update(x, v, capped(p, x, v, accels.tot[i]), p.dt, ld, p.veh_length, p.b_emerg)
+            a_tot = capped(p, x, v, accels.tot[i])
+            E = math.inf
+            if p.segmented:
+                E = stretch_of(p, s, i)[1]  # s.x[i] is still x: vehicle i has not moved yet
+                if k > 0 and not x0[o[k - 1]] < E:  # the leader (where it was) lies on a later interval
+                    ld = None
+            x1, v1, code = safe_update(x, v, a_tot, p.dt, ld, p.veh_length, p.b_emerg)
+            if E < math.inf:
+                # the lane's end, a standing leader: if the step behind the leader breaks the bound
+                # behind the end, the vehicle is stepped again behind the end instead
+                g1 = E - p.veh_length - x1
+                if not (g1 >= 0.0 and v1 ** 2 <= 0.0 ** 2 + 2.0 * p.b_emerg * g1):
+                    ld = (E, 0.0)
+                    x1, v1, code = safe_update(x, v, a_tot, p.dt, ld, p.veh_length, p.b_emerg)
             a_m = count_safety(p, s, x, v, ld, v1, code, capped(p, x, v, accels.cmd[i]))
             if eval_window and in_control(p, x):
                 evaluated.append(accumulate(p, s, i, x, v, x1, v1, a_m, accels.raw[i]))
             s.x[i], s.v[i], s.a[i] = x1, v1, a_m
+            if p.segmented:
+                # stopped with its front within one length of its lane's end: waiting for a gap
+                waits = E < math.inf and v1 < 0.1 and E - (x1 + p.veh_length) <= p.veh_length
+                s.wait[i] = s.wait[i] + p.dt if waits else 0.0
+                if waits and eval_window:
+                    s.acc[ACC.LANE_END_WAITS] += 1.0
     return evaluated
 
 
@@ -561,20 +858,56 @@ def inflow(p, s, step, av_mode):
             gap = s.x[tail] - p.veh_length
             if gap <= 0.0 or human(p, 0.0, p.depart_speed, (s.v[tail], gap)) < -p.b:
                 continue
-        i = s.free.pop()
-        s.x[i], s.v[i], s.a[i] = 0.0, p.depart_speed, 0.0
-        s.lane[i] = l
-        s.active[i] = True
-        new_av = False
-        if avs:
-            s.av_credit[l] += p.penetration
-            if s.av_credit[l] >= 1.0 - AV_CREDIT_EPS:
-                s.av_credit[l] -= 1.0
-                new_av = True
-        s.is_av[i] = new_av
-        s.seg[i] = 0.0
-        s.waiting[l] -= 1
-        s.acc[ACC.ENTERED] += 1.0
+        enter(p, s, l, 0.0, p.depart_speed, avs)
+
+
+def inflow_segments(p, s, step, av_mode):
+    """Phase 5 on a road of segments (docs/model.md section 4): every lane with an inflow (the first
+    segment's lanes at inflow.rate from x = 0, an on-ramp's added lane at its RAMP rate from its start
+    S) queues its arrivals, lanes ascending, and inserts at most one vehicle a step, at its entry and
+    inflow.depart_speed (ramp: inflow.ramp_speed), if the newcomer's noise-free human acceleration behind
+    the last vehicle of the interval it enters is at least -idm.b (no vehicle there: always)."""
+    t_next = (step + 1) * p.dt
+    avs = av_mode and step + 1 > p.warmup_steps
+    for l in range(s.n_lanes):
+        rate, x_in = p.inflows[l]
+        if not rate > 0.0:
+            continue
+        headway = 3600.0 / rate
+        while s.next_arrival[l] <= t_next:
+            s.waiting[l] += 1
+            s.next_arrival[l] += exponential(s.rng, headway) if p.poisson else headway
+        if s.waiting[l] == 0 or not s.free:
+            continue
+        v_in = p.depart_speed if x_in == 0.0 else p.ramp_speed
+        S, E = stretch(p, l, x_in)
+        there = [q for q in lane_order(s.x, s.lane, s.active, l) if S <= s.x[q] < E]
+        if there:
+            tail = there[-1]
+            gap = s.x[tail] - p.veh_length - x_in
+            if gap <= 0.0 or human(p, x_in, v_in, (s.v[tail], gap)) < -p.b:
+                continue
+        enter(p, s, l, x_in, v_in, avs)
+
+
+def enter(p, s, l, x_in, v_in, avs):
+    """A vehicle from lane l's queue takes the top of the free stack at x_in, speed v_in; an AV whenever
+    the lane's credit reaches 1 (avs: the evaluation window has begun)."""
+    i = s.free.pop()
+    s.x[i], s.v[i], s.a[i] = x_in, v_in, 0.0
+    s.lane[i] = l
+    s.active[i] = True
+    new_av = False
+    if avs:
+        s.av_credit[l] += p.penetration
+        if s.av_credit[l] >= 1.0 - AV_CREDIT_EPS:
+            s.av_credit[l] -= 1.0
+            new_av = True
+    s.is_av[i] = new_av
+    s.seg[i] = 0.0
+    s.wait[i] = 0.0
+    s.waiting[l] -= 1
+    s.acc[ACC.ENTERED] += 1.0
 
 
 def reference_step(P, state):
@@ -589,16 +922,20 @@ def reference_step(P, state):
     if step == p.warmup_steps and av_mode:
         place_avs(p, s)
     orders = lane_orders(s)
-    accels = accelerations(p, s, orders)
+    named = cooperation(p, s, orders) if p.segmented else {}
+    accels = accelerations(p, s, orders, named)
     if p.lc_on > 0.0:
-        proposals = lane_change_proposals(p, s, orders, accels.cmd)
+        proposals = (lane_change_proposals_geo(p, s, orders, accels.cmd, named) if p.segmented
+                     else lane_change_proposals(p, s, orders, accels.cmd))
         apply_lane_changes(p, s, orders, proposals, accels, eval_window)
     evaluated = move(p, s, accels, eval_window)
     if evaluated:
         paper_metrics(p, s, step, evaluated)
     if not p.ring:
         exits(p, s, eval_window)
-        if p.rate > 0.0:
+        if p.segmented:
+            inflow_segments(p, s, step, av_mode)
+        elif p.rate > 0.0:
             inflow(p, s, step, av_mode)
     s.step = step + 1
     return s

@@ -272,6 +272,29 @@ def test_bool_rejected_for_float_field(i210):
         apply_overrides(i210, {"idm.a": True})
 
 
+def test_a_segments_error_names_the_dotted_key_once(i210):
+    # geometry's messages name road.segments; RoadConfig names its field, the scenario adds "road."
+    with pytest.raises(ConfigError) as e:
+        apply_overrides(i210, {"road.segments": "0:5:0:30"})
+    assert str(e.value).startswith("road.segments='0:5:0:30' has segment 0 of LENGTH 0 m")
+    assert "road.road" not in str(e.value)
+    assert e.value.key == "road.segments"
+    with pytest.raises(ConfigError) as e:
+        RoadConfig(segments="0:5:0:30")
+    assert str(e.value).startswith("segments='0:5:0:30' ") and e.value.key == "segments"
+
+
+@pytest.mark.parametrize("name", ["i210-network", "merge", "lane-drop"])
+def test_segment_presets_keep_the_straight_roads_lengths_at_their_defaults(name):
+    cfg = scenarios.get(name)
+    r = cfg.road
+    assert r.segments and r.lanes == r.layout().lanes and r.speed_limit == r.layout().limits[0][1]
+    assert (r.entry_length, r.section_length, r.slow_length) == (600.0, 1609.0, 100.0)  # unused, kept
+    # the road made straight again is a valid road of the same lanes
+    straight = apply_overrides(cfg, {"road.segments": ""})
+    assert straight.road.length == 2209.0 and straight.road.lanes == r.lanes
+
+
 @pytest.mark.parametrize("every", ["0.15", "1e-12"])
 def test_history_interval_must_be_a_whole_number_of_steps(i210, every):
     # 1e-12 s is within rounding of 0 steps, which would make the kernel's push test divide by zero

@@ -118,7 +118,8 @@ def test_check_environments_match_on_one_sub_env(mode):
 def test_make_vec_gives_the_native_batch_and_registration_is_idempotent():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert registration.register_all() == ["ring-v0", "i210-v0", "highway-1lane-v0"]
+        assert registration.register_all() == ["ring-v0", "i210-v0", "i210-network-v0", "merge-v0", "lane-drop-v0",
+                                               "highway-1lane-v0"]
     for i in ("ring-v0", "i210-v0", "highway-1lane-v0"):
         assert gym.spec(i).vector_entry_point == registration.VECTOR
     env = gym.make_vec("ring-v0", num_envs=4, vectorization_mode="vector_entry_point", overrides=RING)

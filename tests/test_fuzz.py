@@ -7,11 +7,13 @@ import pytest
 from hypothesis import HealthCheck, event, given, note, settings
 
 import fuzz
+from builders import highway_state
 from microsim import accumulators as ACC
-from microsim import scenarios
+from microsim import geometry, scenarios
 from microsim.state import make_state
 
-FUZZ_CASES = 500  # about 6 s on one core after compile
+FUZZ_CASES = 400      # about 5 s on one core after compile
+SEGMENT_CASES = 120   # and as many again on drawn roads of segments, a few seconds more
 
 
 @settings(max_examples=FUZZ_CASES, deadline=None, derandomize=True, database=None,
@@ -23,6 +25,16 @@ def test_every_valid_scenario_keeps_the_invariants(case):
     note(case.replay())
     outcome = fuzz.run_case(case)
     event(outcome)  # shown by --hypothesis-show-statistics
+
+
+@settings(max_examples=SEGMENT_CASES, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(fuzz.cases(geometry=fuzz.DRAWN))
+def test_every_valid_road_of_segments_keeps_the_invariants(case):
+    """The same on open roads of drawn segments only: lanes added and dropped on either side,
+    on-ramps, slow last segments; a draw the parser refuses is a refusal."""
+    note(case.replay())
+    event(fuzz.run_case(case))
 
 
 # ---- the checker has teeth -----------------------------------------------------------------------
@@ -74,6 +86,44 @@ def _negative_queue(cfg, st):
     st.waiting[0, 0] = -1
 
 
+def _lane_drop():
+    """lane-drop (lanes 0 and 3 end at 550 m, lane 2 at 830 m) with a vehicle in each lane."""
+    cfg = scenarios.get("lane-drop")
+    st, _, _ = highway_state(cfg, [(0, 500.0, 10.0, False), (1, 600.0, 10.0, False), (2, 700.0, 10.0, False),
+                                   (3, 400.0, 10.0, False)])
+    return cfg, st
+
+
+def _slot(st, lane):
+    return st.order[0, lane, 0]
+
+
+def _past_lane_end(cfg, st):
+    st.x[0, _slot(st, 0)] = 550.0 - cfg.vehicle.length + 1e-9  # its front a hair past lane 0's end
+
+
+def _where_no_lane(cfg, st):
+    st.x[0, _slot(st, 3)] = 560.0  # lane 3 ended at 550 m (and the lane list stays sorted)
+
+
+def _wait_away_from_the_end(cfg, st):
+    st.wait[0, _slot(st, 2)] = 0.4  # 130 m before its lane's end, at 10 m/s
+
+
+def _queue_without_inflow(cfg, st):
+    st.waiting[0, 1] = 1
+
+
+def _merge_queue():
+    """merge with nobody on the road: lane 0 is fed only by its ramp, lane 1 by the main inflow."""
+    cfg = scenarios.get("merge", {"inflow.rate": 0.0})
+    return cfg, make_state([cfg])
+
+
+def _ramp_unaccounted(cfg, st):
+    st.next_arrival[0, 0] += 3600.0 / 100.0  # the ramp's clock moved an arrival on, nobody entered or waits
+
+
 @pytest.mark.parametrize("build,corrupt,message", [
     (_ring, _overlap, "overlaps its leader"),
     (_ring, _seam, "not sorted|ring seam|overlaps"),
@@ -84,6 +134,11 @@ def _negative_queue(cfg, st):
     (_ring, _fuel_from_nothing, "mpg|fuel"),
     (_highway, _entered_unseen, "entered"),
     (_highway, _negative_queue, "negative queue"),
+    (_lane_drop, _past_lane_end, "passes its lane's end"),
+    (_lane_drop, _where_no_lane, "does not exist"),
+    (_lane_drop, _wait_away_from_the_end, "waits away"),
+    (_merge_queue, _queue_without_inflow, "without inflow"),
+    (_merge_queue, _ramp_unaccounted, "arrivals"),
 ])
 def test_the_checker_catches_a_corrupted_state(build, corrupt, message):
     cfg, st = build()
@@ -147,9 +202,10 @@ def test_a_case_prints_as_a_replay_line_that_round_trips():
 
 @pytest.fixture(scope="module")
 def drawn():
-    """Cases as the command line's first draws them (seed 0), without running them."""
+    """Cases as the command line's first draws them (seed 0), without running them: 1000, for the 30
+    pairs of preset and controller (600 left the ring with fs out)."""
     out = []
-    fuzz.explore(600, 0, out.append)
+    fuzz.explore(1000, 0, out.append)
     return out
 
 
@@ -170,10 +226,32 @@ def test_the_strategies_reach_every_preset_with_every_controller(drawn):
     assert seen == {(p, k) for p in scenarios.names() for k in fuzz.CONTROLLERS}
 
 
+def _layout(case):
+    """The Layout of a case's drawn road.segments, None where it has none or the parser refuses it."""
+    text = _value(case, "road.segments")
+    if not text:
+        return None
+    try:
+        return geometry.layout(geometry.parse(text))
+    except fuzz.ConfigError:
+        return None
+
+
+def _ends(case, side):
+    """Some lane of the case's drawn road ends before the road's end on that side of the road (a
+    segment's rightmost or leftmost lane that the next segment no longer has)."""
+    text = _value(case, "road.segments")
+    try:
+        segs = geometry.parse(text) if text else ()
+    except fuzz.ConfigError:
+        return False
+    return any((b.first > a.first) if side == "right" else (b.last < a.last) for a, b in zip(segs, segs[1:]))
+
+
 @pytest.mark.parametrize("what,condition", [
     ("poisson inflow with lane changes on several lanes",
      lambda c: _value(c, "inflow.headways") == "poisson" and _value(c, "lane_change.enabled") is True
-     and _value(c, "road.lanes") > 1),
+     and _value(c, "road.lanes", 0) > 1),
     ("the desired limit model with the approach rule",
      lambda c: _value(c, "road.limit_model") == "desired" and _value(c, "road.approach") is True),
     ("8 lanes", lambda c: _value(c, "road.lanes") == 8),
@@ -182,6 +260,21 @@ def test_the_strategies_reach_every_preset_with_every_controller(drawn):
     ("full penetration", lambda c: _value(c, "av.penetration") == 1.0),
     ("the longest runs: dt near 0.1 s, near-full warm-up and horizon",
      lambda c: _value(c, "sim.dt") < 0.2 and _value(c, "sim.warmup") > 20.0 and _value(c, "sim.horizon") > 40.0),
+    ("a straight road made of a segment preset", lambda c: _value(c, "road.segments") == ""),
+    ("a segment preset's own road", lambda c: c.preset in ("merge", "lane-drop", "i210-network")
+     and "road.segments" not in dict(c.overrides)),
+    ("a drawn road with an on-ramp", lambda c: _layout(c) is not None and _layout(c).ramps),
+    ("a drawn road with two on-ramps", lambda c: _layout(c) is not None and len(_layout(c).ramps) >= 2),
+    ("a lane dropped on the right", lambda c: _ends(c, "right")),
+    ("a lane dropped on the left", lambda c: _ends(c, "left")),
+    ("a lane that ends and comes back", lambda c: _layout(c) is not None
+     and any(len(ivs) >= 2 for ivs in _layout(c).intervals)),
+    ("a slow last segment", lambda c: (_value(c, "road.segments") or "").endswith(":end")),
+    ("six segments on four lanes", lambda c: _layout(c) is not None
+     and len(_value(c, "road.segments").split(",")) == 6 and _layout(c).lanes == 4),
+    ("a drawn road the parser refuses", lambda c: _value(c, "road.segments") and _layout(c) is None),
+    ("a drawn road whose lanes that end take no discretionary change",
+     lambda c: _layout(c) is not None and _value(c, "lane_change.into_ending") is False),
 ])
 def test_the_strategies_reach(drawn, what, condition):
     assert any(condition(c) for c in drawn), what
@@ -231,3 +324,16 @@ def test_a_ring_too_tight_to_place_without_overlap_is_refused():
     roomy = fuzz.Case("ring", (("ring.vehicles", 25), ("ring.length", 125.0 + 2e-6 * 25), ("sim.warmup", 0.0),
                                ("sim.horizon", 2.0), ("idm.noise", 0.0)))
     assert fuzz.classify(roomy, every_step=True) == (fuzz.PASSED, "")
+
+
+# found probing the segment geometry (tests.fuzz --replay): a lane of the first segment shorter than a
+# vehicle. The main inflow would insert at x = 0 into lane 1 of "3:2:0:30,100:1:0:30", whose only
+# interval [0, 3) cannot hold a 5 m vehicle; ScenarioConfig now refuses an entry stretch (the main
+# inflow's or an on-ramp's) no longer than vehicle.length.
+SHORT_ENTRY_LANE = fuzz.Case("i210", (("road.segments", "3:2:0:30,100:1:0:30"), ("road.lanes", 2),
+                                      ("sim.warmup", 0.0), ("sim.horizon", 20.0), ("idm.noise", 0.0)))
+
+
+def test_an_entry_lane_shorter_than_a_vehicle_is_refused():
+    outcome, err = fuzz.classify(SHORT_ENTRY_LANE, every_step=True)
+    assert outcome == fuzz.REFUSED, err

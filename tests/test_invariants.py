@@ -1,9 +1,12 @@
 """Invariants of the step kernel (docs/architecture.md "Invariants"), checked after every single step.
 
 Small, short roads so that a few hundred steps see waves, lane changes, queues at the entry,
-exits, AV placement and the controllers. Then batch, thread and slot-permutation invariance.
+exits, AV placement and the controllers; roads of segments (docs/model.md section 4, "Road
+geometry") with lanes that are added and dropped, lane ends and on-ramps, where every vehicle also
+lies inside an interval of its lane. Then batch, thread and slot-permutation invariance.
 """
 from dataclasses import replace
+from functools import lru_cache
 
 import numba
 import numpy as np
@@ -16,9 +19,11 @@ from microsim.config import IDMParams
 from microsim import accumulators as ACC
 from microsim.config import (AVConfig, InflowConfig, LaneChangeParams, RingConfig, RoadConfig, ScenarioConfig,
                              SimConfig)
+from microsim import geometry
 from microsim.params import pack
 from microsim.simulate import Stepper
 from microsim.state import State, copy_state, make_state
+from tests.fuzz import lane_rates
 
 DT = 0.4
 
@@ -47,6 +52,50 @@ def highway(lanes=3, rate=2600.0, end_speed=5.0, freq=1.0, noise=0.3, headways="
         av=AVConfig(penetration=pen, controller=controller),
         sim=SimConfig(dt=DT, warmup=warmup, horizon=100.0, seed=seed),
     )
+
+
+def segment_road(segments, rate=1800.0, controller="expert", pen=0.2, seed=0, warmup=40.0, horizon=60.0, freq=1.0,
+                 noise=0.3, end_speed=5.0, enabled=True, headways="deterministic"):
+    """A small open road of segments; road.lanes and road.speed_limit from the segments."""
+    lay = geometry.layout(geometry.parse(segments))
+    return ScenarioConfig(
+        name="segments-inv",
+        road=RoadConfig(kind="highway", lanes=lay.lanes, speed_limit=lay.limits[0][1], end_speed=end_speed,
+                        segments=segments),
+        idm=IDMParams(noise=noise),
+        lane_change=LaneChangeParams(enabled=enabled, frequency=freq, politeness=0.1),
+        inflow=InflowConfig(rate=rate, headways=headways),
+        av=AVConfig(penetration=pen, controller=controller),
+        sim=SimConfig(dt=DT, warmup=warmup, horizon=horizon, seed=seed),
+    )
+
+
+@lru_cache(maxsize=None)
+def lane_intervals(road):
+    """Per lane, the arrays (S, E) of its intervals, S increasing (E = +inf to the road's end)."""
+    return [(np.array([s for s, _ in ivs]), np.array([e for _, e in ivs])) for ivs in road.layout().intervals]
+
+
+def check_lane_intervals(cfg, st, b, where):
+    """Every active vehicle lies inside an interval [S, E) of its lane: S <= x and x + length <= E,
+    written as the gap to the lane's end, E - length - x >= 0, the expression of the overlap check (and
+    of the kernel). A vehicle stopped at its lane's end (front within a length of it) waits, and only
+    such a vehicle (these roads insert faster than 0.1 m/s, so no newcomer is stopped there yet)."""
+    from microsim.state import scenarios_of
+    from tests.fuzz import _check_intervals
+    _check_intervals(cfg, scenarios_of(st, b), where)  # inside a stretch, and waiting only at a lane's end
+    x, v, lane, active, wait = st.x[b], st.v[b], st.lane[b], st.active[b], st.wait[b]
+    ends = np.full(x.shape, np.inf)
+    for l, (S, E) in enumerate(lane_intervals(cfg.road)):
+        idx = np.flatnonzero(active & (lane == l))
+        ends[idx] = E[np.maximum(np.searchsorted(S, x[idx], side="right") - 1, 0)]
+    at_end = (ends < np.inf) & (v < 0.1) & (ends - (x + cfg.vehicle.length) <= cfg.vehicle.length)
+    assert np.all(wait[active & at_end] > 0.0), f"{where}: a vehicle stopped at its lane's end does not wait"
+
+
+def stuck(cfg, st, b):
+    """Vehicles stopped at their lane's end for lane_change.stuck_after (the metric vehicles_stuck)."""
+    return int(((st.wait[b] >= cfg.lane_change.stuck_after) & st.active[b]).sum())
 
 
 class Runner:
@@ -106,10 +155,13 @@ def check_invariants(cfg, st, b, prev_lists, prev_x, where):
         assert acc[ACC.ENTERED] == 0 and acc[ACC.EXITED] == 0
     else:
         assert acc[ACC.ENTERED] == acc[ACC.EXITED] + active.sum(), f"{where}: entered != exited + on road"
+        check_lane_intervals(cfg, st, b, where)
     return lists
 
 
-def run_with_invariants(cfgs, n_steps):
+def run_with_invariants(cfgs, n_steps, on_step=None):
+    """Run cfgs as one batch for n_steps, checking every invariant after every step; on_step(r, t),
+    if given, sees the runner after each step's checks."""
     r = Runner(cfgs)
     B = len(cfgs)
     lists = [lane_lists(r.st, b) for b in range(B)]
@@ -121,10 +173,16 @@ def run_with_invariants(cfgs, n_steps):
             lists[b] = check_invariants(c, r.st, b, lists[b], xs[b], f"scenario {b}, step {t + 1}")
             xs[b] = r.st.x[b].copy()
             if not c.is_ring and c.inflow.headways == "deterministic":
-                # every arrival is either on the road (entered) or queued: none dropped
-                h = 3600.0 / c.inflow.rate
-                arrivals = np.rint((r.st.next_arrival[b] - na0[b]) / h).sum()
+                # every arrival is either on the road (entered) or queued: none dropped; each lane's
+                # clock moves by its own headway (an on-ramp's is its RAMP rate's), a lane without
+                # inflow queues nobody
+                q = lane_rates(c.road, c.inflow.rate)
+                fed = q > 0.0
+                arrivals = np.rint((r.st.next_arrival[b, fed] - na0[b, fed]) / (3600.0 / q[fed])).sum()
                 assert arrivals == r.st.acc[b, ACC.ENTERED] + r.st.waiting[b].sum(), f"step {t + 1}: arrivals"
+                assert (r.st.waiting[b, ~fed] == 0).all(), f"step {t + 1}: a queue on a lane without inflow"
+        if on_step is not None:
+            on_step(r, t)
     return r
 
 
@@ -166,6 +224,102 @@ def test_highway_invariants():
 def test_highway_two_lanes_invariants():
     cfgs = [highway(lanes=2, seed=s, freq=f, rate=q) for s, f, q in ((0, 2.0, 2200.0), (1, 10.0, 3200.0))]
     run_with_invariants(cfgs, 300)
+
+
+# ---- roads of segments: lanes added and dropped, lane ends, on-ramps ------------------------------
+
+# the presets with their warm-ups and windows cut short (long enough to fill the road, reach every lane
+# end and the exit); the expert drives the AVs, so the controller meets the lane ends too
+SEGMENT_PRESETS = {
+    "i210-network": {"sim.warmup": 60.0, "sim.horizon": 140.0},
+    "merge": {"sim.warmup": 60.0, "sim.horizon": 120.0},
+    "lane-drop": {"sim.warmup": 60.0, "sim.horizon": 140.0},
+}
+
+
+class Seen:
+    """What a run showed, step by step: the most vehicles each lane held, the longest wait."""
+
+    def __init__(self, lanes):
+        self.most = np.zeros(lanes, int)
+        self.longest_wait = 0.0
+
+    def __call__(self, r, t):
+        self.most = np.maximum(self.most, r.st.count[0])
+        self.longest_wait = max(self.longest_wait, float(r.st.wait[0][r.st.active[0]].max(initial=0.0)))
+
+
+@pytest.fixture(scope="module")
+def preset_runs():
+    """Each segment preset, run once with the invariants checked after every step (memoised)."""
+    from microsim import scenarios
+    done = {}
+
+    def run(preset):
+        if preset not in done:
+            cfg = scenarios.get(preset, {**SEGMENT_PRESETS[preset], "av.controller": "expert"})
+            seen = Seen(cfg.road.lanes)
+            done[preset] = cfg, run_with_invariants([cfg], cfg.sim.warmup_steps + cfg.sim.horizon_steps, seen), seen
+        return done[preset]
+    return run
+
+
+@pytest.mark.parametrize("preset", SEGMENT_PRESETS)
+def test_segment_presets_keep_the_invariants(preset_runs, preset):
+    cfg, r, seen = preset_runs(preset)
+    assert r.st.acc[0, ACC.EXITED] > 0
+    assert r.st.is_av[0].any()
+    assert (seen.most > 0).all(), f"a lane never held a vehicle: {seen.most}"  # every lane, and every ramp, used
+
+
+@pytest.mark.parametrize("preset", SEGMENT_PRESETS)
+def test_nobody_is_stuck_on_the_segment_presets(preset_runs, preset):
+    """docs/model.md section 4: vehicles_stuck must be 0; and the lane ends are left by lane changes.
+    (merge's ramp vehicles once waited at the lane's end for good: the safety criterion never let a
+    stopped vehicle in ahead of the main lane's 25 m/s; the cooperation of microsim/kernels/yielding.py
+    lets them in.)"""
+    cfg, r, seen = preset_runs(preset)
+    assert stuck(cfg, r.st, 0) == 0, f"vehicles_stuck (the longest wait {seen.longest_wait:g} s)"
+    assert r.st.acc[0, ACC.LANE_CHANGES] > 0
+
+
+# hand-written roads, each with a few of the model's paths switched on
+HAND_ROADS = {
+    "added-right-with-ramp": ("300:2:1:30,200:3:0:30:900,300:2:1:30", {}),
+    "dropped-left": ("300:3:0:30,400:2:0:30,100:2:0:end", {"freq": 3.0}),
+    "dropped-both-sides": ("300:4:0:30,300:2:1:30,100:2:1:end", {"rate": 1200.0, "headways": "poisson"}),
+    "comes-and-goes-twice": ("200:2:0:30,150:1:0:30,200:2:0:30,150:1:0:30,200:2:0:30", {"controller": "fs"}),
+    # lane 0 twice, fed by a ramp the first time only (a lane takes one inflow)
+    "ramp-lane-comes-and-goes-twice": ("200:1:1:30,150:2:0:30:600,200:1:1:25,150:2:0:25,200:1:1:25,100:1:1:end",
+                                       {"noise": 0.6}),
+    # two ramps: lane 1 added at 200 m runs to the end, lane 0 on [550, 700)
+    "two-ramps": ("200:2:2:30,150:3:1:30:500,200:3:1:30,150:4:0:30:500,200:3:1:30", {"rate": 1500.0}),
+}
+
+
+@pytest.mark.parametrize("name", HAND_ROADS)
+def test_hand_written_segment_roads_keep_the_invariants(name):
+    segments, kw = HAND_ROADS[name]
+    cfg = segment_road(segments, seed=len(name), **kw)
+    seen = Seen(cfg.road.lanes)
+    r = run_with_invariants([cfg], cfg.sim.warmup_steps + cfg.sim.horizon_steps, seen)
+    acc = r.st.acc[0]
+    assert acc[ACC.EXITED] > 0 and acc[ACC.LANE_CHANGES] > 0
+    assert (seen.most > 0).all(), f"a lane never held a vehicle: {seen.most}"
+
+
+def test_without_lane_changes_a_lane_end_holds_its_queue():
+    """Lane 0 ends at 150 m and nobody may leave it: its vehicles queue at the end, never past it,
+    the first waits there (lane_end_waits) and after stuck_after counts as stuck."""
+    cfg = segment_road("150:2:0:30,300:1:1:30", rate=1500.0, enabled=False, controller="idm", pen=0.0,
+                       warmup=0.0, horizon=100.0)
+    cfg = replace(cfg, lane_change=replace(cfg.lane_change, stuck_after=20.0))
+    r = run_with_invariants([cfg], cfg.sim.horizon_steps)
+    st, length = r.st, cfg.vehicle.length
+    front = st.order[0, 0, 0]
+    assert 0.0 <= 150.0 - length - st.x[0, front] <= length and st.v[0, front] < 0.1
+    assert st.acc[0, ACC.LANE_END_WAITS] > 0 and stuck(cfg, st, 0) >= 1
+    assert st.acc[0, ACC.EXITED] > 0  # lane 1 runs on
 
 
 # ---- batch, thread and slot invariance -------------------------------------------------------
@@ -320,7 +474,7 @@ def test_one_fused_pass_equals_the_two_passes_of_a_lane_change_step(preset, over
     from microsim import scenarios
     from microsim.energy import COEFFS, setup_arrays
     from microsim.kernels.step import advance_lanes
-    from microsim.params import read
+    from microsim.params import GEO, read
     from microsim.simulate import simulate
     from microsim.kernels.work import make_work
     from microsim.state import no_data
@@ -328,14 +482,15 @@ def test_one_fused_pass_equals_the_two_passes_of_a_lane_change_step(preset, over
     cfg = scenarios.get(preset, overrides)
     start = simulate(cfg, use_cache=False).state
     assert start.is_av[0, start.active[0]].any()
-    models, p = setup_arrays()[0], read(pack(cfg)[None], 0)
+    P = pack(cfg)[None]
+    models, p, geo = setup_arrays()[0], read(P, 0), P[0, GEO:]
     one, two = (copy_state(start) for _ in range(2))
     for _ in range(50):
         for st, passes in ((one, [(True, True)]), (two, [(True, False), (False, True)])):
             wk = make_work(1, st.order.shape[1], st.x.shape[1])
             for do_accel, do_move in passes:
-                advance_lanes(p, 0, int(st.step[0]), st, wk, cfg.road.lanes, st.rng[0], policy.empty(), no_data(1), models,
-                      COEFFS, do_accel, do_move)
+                advance_lanes(p, geo, 0, int(st.step[0]), st, wk, cfg.road.lanes, st.rng[0], policy.empty(),
+                              no_data(1), models, COEFFS, do_accel, do_move)
             st.step[0] += 1
     for name in State._fields:
         assert_array_equal(getattr(one, name), getattr(two, name), err_msg=name)

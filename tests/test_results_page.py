@@ -70,6 +70,35 @@ def fake_twin_row(cell, method, simulator):
             "lane_changes_per_vkm": 0.3}
 
 
+NET_CASES = (("i210-network", "q2100 u5"), ("merge", "merge"), ("lane-drop", "lane-drop"))
+
+
+def fake_network(preset, cell, method):
+    """One entry of sumo_twin's networks summary: three seeds a simulator, the twin 100 veh/h/lane above
+    microsim (beyond the spread) and the speed factor 1 veh/h/lane above the twin (within it)."""
+    keys = ("outflow_vph_per_lane", "mean_speed", "speed_std", "accel_abs_mean_paper", "accel_abs_mean",
+            "lane_changes_per_km_h", "vehicles_stuck", "lane_end_waits")
+    base = {"SUMO twin": 1621.0, "SUMO twin, speed factor": 1622.0, "microsim": 1521.0}
+    stats = {sim: {k: {"mean": q if k == "outflow_vph_per_lane" else 1.0, "spread": 4.0, "values": [q - 2, q, q + 2]}
+                   for k in keys} for sim, q in base.items()}
+    cmp = lambda a, b: {k: {"diff": stats[a][k]["mean"] - stats[b][k]["mean"], "spread": 4.0,
+                            "beyond": abs(stats[a][k]["mean"] - stats[b][k]["mean"]) > 4.0} for k in keys}
+    return {"preset": preset, "cell": cell, "method": method, "seeds": [0, 1, 2], "stats": stats,
+            "twin_vs_microsim": cmp("SUMO twin", "microsim"),
+            "speed_factor_vs_twin": cmp("SUMO twin, speed factor", "SUMO twin")}
+
+
+def fake_sumo_twin():
+    return {"warmup_s": 3600.0, "horizon_s": 1200.0, "seed": 0, "seeds": [0, 1, 2], "lane_changes": True,
+            "flags": ["--preset", "i210-network,merge,lane-drop", "--cells", "2100:5", "--seeds", "0,1,2",
+                      "--speed-factor"],
+            "cases": [{"preset": p, "cell": c, "control_range_m": [573.08, 2366.97], "warmup_s": 3600.0,
+                       "horizon_s": 1200.0} for p, c in NET_CASES],
+            "rows": [fake_twin_row(c, m, s) for _, c in NET_CASES for m in ("baseline", "expert")
+                     for s in ("SUMO twin", "SUMO twin, speed factor", "microsim") for _ in range(3)],
+            "networks": [fake_network(p, c, m) for p, c in NET_CASES for m in ("baseline", "expert")]}
+
+
 FAKES = {
     "sim_speed": fake_sim_speed,
     "scaling": fake_scaling,
@@ -103,9 +132,7 @@ FAKES = {
         "microsim_behaviour": [{"mode": "microsim (idm.noise=0.3)", "outflow_vph_per_lane": 1142.0}],
         "ratios": [{"microsim": f"microsim, {t} thread", "sumo": s, "vups_ratio": 80.5, "wall_ratio": 80.1}
                    for t in (2, 1) for s in ("sumo binary", "libsumo (Flow-style)")]},
-    "sumo_twin": lambda: {"warmup_s": 3600.0, "horizon_s": 1200.0, "seed": 0, "lane_changes": True,
-                          "rows": [fake_twin_row(f"q2100 u{u}", m, s) for u in (5, 6, 7) for m in ("baseline", "expert")
-                                   for s in ("SUMO twin", "microsim", "microsim, approach on")]},
+    "sumo_twin": fake_sumo_twin,
     "ab": lambda: {"cases": ["ring1k", "ring100k", "i210"], "rounds": 3, "repeats": 5,
                    "versions": {t: {"root": "/repo", "env": {}, "git": [COMMIT, False]} for t in ("A", "B")},
                    "summary": [{"case": c, "best_a": [70.1, 68.6, 55.8], "best_b": [69.2, 67.6, 67.9],
@@ -185,6 +212,28 @@ def test_a_dirty_tree_and_another_machine_are_told_apart(tmp_path):
     text = page(folder)
     assert "at commit `abc1234` on machine A" in text and "| A | Fake CPU 9000 |" in text
     assert "at commit `abc1234` with uncommitted changes on machine B" in text and "| B | Other CPU |" in text
+
+
+def test_the_twin_shows_both_simulators_per_network_and_the_differences(tmp_path):
+    text = page(write_results(tmp_path / "results", ["sumo_twin"]))
+    assert ("--preset i210-network,merge,lane-drop --cells 2100:5 --seeds 0,1,2 --speed-factor` at commit"
+            in text)
+    assert row(text, "merge", "expert", "SUMO twin")[3] == "1,621 ± 2.00"
+    assert row(text, "merge", "expert", "microsim")[3] == "1,521 ± 2.00"
+    assert row(text, "i210-network q2100 u5", "baseline", "SUMO twin − microsim")[3] == "**+100**"  # beyond 4
+    assert row(text, "lane-drop", "baseline", "speed factor − no speed factor")[3] == "+1.00"  # within the spread
+
+
+def test_an_older_twin_file_still_reads(tmp_path):
+    folder = write_results(tmp_path / "results", ["sumo_twin"])
+    data = json.loads((folder / "sumo_twin.json").read_text())
+    for k in ("networks", "flags", "seeds", "cases"):
+        data.pop(k)
+    data["seed"] = 3
+    (folder / "sumo_twin.json").write_text(json.dumps(data))
+    text = page(folder)
+    assert "python -m benchmarks.sumo_twin --out" in text and "--seed 3` at commit" in text
+    assert "| merge | expert | microsim | 1,621 |" in text
 
 
 def test_skipped_sumo_runs_are_said_not_measured(tmp_path):

@@ -1,5 +1,8 @@
 """Smoke test of benchmarks/sumo_twin.py: a --quick run writes every row it promises, with finite
-metrics and the twin's physical checks met; without libsumo it skips with the reason."""
+metrics and the twin's physical checks met, on the straight road and on the roads of segments;
+the SUMO scenario of a road of segments (one edge a segment, lanes connected by road index, the
+lane ends, the on-ramp's flow) and the straight road's files as they were; without libsumo it
+skips with the reason."""
 import importlib.util
 import json
 import math
@@ -8,7 +11,10 @@ import sys
 import numpy as np
 import pytest
 
+import xml.etree.ElementTree as ET
+
 from benchmarks import sumo, sumo_twin
+from microsim import scenarios
 from microsim.config import FollowerStopperParams
 from microsim.params import APPROACH_ZONE
 
@@ -73,11 +79,13 @@ def test_sumo_twin_quick(tmp_path):
             assert r["avs_placed"] > 0 and 0.0 < r["av_share"] < 0.2
         else:
             assert r["avs_total"] == 0 and r["av_share"] == 0.0
-    for line in ("SUMO twin (LC2013", "SUMO twin checks"):
+    for line in ("SUMO twin (LC2013", "SUMO twin checks", "Networks:"):
         assert line in text
-    body = [line for line in text.splitlines() if line.startswith("q")]
-    assert len([line for line in body if f" {TWIN} " in line]) == len(CELLS) * len(sumo_twin.METHODS)
-    assert len(body) == len(want) + len(CELLS) * len(sumo_twin.METHODS)   # comparison rows, then check rows
+    comparison, checks = [[line for line in table.splitlines() if line.startswith("i210 q")]
+                          for table in text.split("\n\n")[1:3]]
+    assert len([line for line in comparison if f" {TWIN} " in line]) == len(CELLS) * len(sumo_twin.METHODS)
+    assert len(comparison) == len(want) and len(checks) == len(CELLS) * len(sumo_twin.METHODS)
+    assert d["flags"] == ["--cells", ",".join(f"{q:g}:{u:g}" for q, u in CELLS)]
 
 
 def test_sumo_twin_reports_missing_sumo(tmp_path, monkeypatch, capsys):
@@ -135,3 +143,125 @@ def test_parse_cells():
     assert sumo_twin.parse_cells("2100:5, 1950:6.5") == ((2100.0, 5.0), (1950.0, 6.5))
     with pytest.raises(Exception, match="INFLOW:END_SPEED"):
         sumo_twin.parse_cells("2100")
+
+
+# ---- roads of segments ----------------------------------------------------------------------
+
+NETWORKS = ("merge", "lane-drop")
+
+
+def test_sumo_twin_networks_quick(tmp_path):
+    """merge and lane-drop, two seeds, with and without the speed factor, beside microsim: every row,
+    vehicles conserved, no collision, every commanded speed applied, and the networks summary."""
+    reason = _libsumo_reason()
+    if reason:
+        pytest.skip(reason)
+    out = tmp_path / "bench"
+    flags = ["--preset", ",".join(NETWORKS), "--seeds", "0,1", "--speed-factor"]
+    sumo_twin.main(["--quick", "--out", str(out), *flags])
+    d = json.loads((out / "sumo_twin.json").read_text())
+    assert d["flags"] == flags and d["presets"] == list(NETWORKS) and d["seeds"] == [0, 1]
+    sims = (TWIN, sumo_twin.TWIN_SF, "microsim")   # no approach variant: these roads have no slow segment
+    want = {(p, p, m, s, seed) for p in NETWORKS for m, _ in sumo_twin.METHODS for s in sims for seed in (0, 1)}
+    got = {(r["preset"], r["cell"], r["method"], r["simulator"], r["seed"]) for r in d["rows"]}
+    assert got == want, (got ^ want, d.get("microsim_errors"))
+    for r in d["rows"]:
+        assert r["conserved"] is True, r
+        assert _finite(r["outflow_vph_per_lane"]) and r["outflow_vph_per_lane"] > 0, r
+        assert _finite(r["lane_changes_per_km_h"]) and r["collisions"] == 0, r
+        if r["simulator"] != "microsim":
+            assert r["sumo_overrides"] == 0 and r["collisions_warmup"] == 0, r
+            # the outer lanes of the lane drop end at 550 m: their vehicles change to go on
+            assert r["preset"] != "lane-drop" or r["lane_changes"] > 0, r
+    # each edge's lane use, the twin's every run and microsim's first seed, one row an edge and a column a lane
+    for r in (r for r in d["rows"] if r["simulator"] != "microsim" or r["seed"] == 0):
+        u, road = r["lane_use"], scenarios.get(r["preset"]).road
+        assert u["edges"] == [e.id for e in sumo.road_edges(road)]
+        assert np.shape(u["vehicles"]) == (len(u["edges"]), road.lanes) and sum(map(sum, u["vehicles"])) > 0
+    assert {(e["preset"], e["method"]) for e in d["networks"]} == {(p, m) for p in NETWORKS
+                                                                   for m, _ in sumo_twin.METHODS}
+    for e in d["networks"]:
+        assert set(e["stats"]) == set(sims) and e["seeds"] == [0, 1]
+        for key in ("twin_vs_microsim", "speed_factor_vs_twin"):
+            c = e[key]["outflow_vph_per_lane"]
+            assert _finite(c["diff"]) and _finite(c["spread"]) and c["beyond"] is (abs(c["diff"]) > c["spread"] + 1e-6)
+    text = (out / "sumo_twin.txt").read_text()
+    assert "Networks:" in text and "Lane use, seed 0:" in text
+
+
+def test_straight_road_files_are_as_before():
+    """The straight road stays two edges, main and slow, with netconvert's own connections, and its
+    routes file is byte for byte what the twin wrote before roads of segments."""
+    cfg = scenarios.get("i210")
+    edges = sumo.road_edges(cfg.road)
+    assert [(e.id, e.start, e.end, e.limit, e.lanes, e.first) for e in edges] == [
+        ("main", 0.0, 2109.0, 30.0, 5, 0), ("slow", 2109.0, 2209.0, 5.0, 5, 0)]
+    flows = "".join(f'    <flow id="lane{l}" type="human" route="road" begin="{b}" end="4200" period="1.714285714" '
+                    f'departLane="{l}" departPos="0" departSpeed="25.5"/>\n'
+                    for l, b in enumerate(("0.1714285714", "0.5142857143", "0.8571428571", "1.2", "1.542857143")))
+    assert sumo.routes_xml(cfg, edges, 4200.0) == (
+        '<routes>\n    <vType id="human" vClass="passenger" carFollowModel="IDM" laneChangeModel="LC2013" '
+        'accel="1.3" decel="2" emergencyDecel="9" tau="1" minGap="2" delta="4" stepping="0.4" length="5" '
+        'maxSpeed="30" speedFactor="1" speedDev="0" sigma="0" collisionMinGapFactor="0"/>\n'
+        '    <route id="road" edges="main slow"/>\n' + flows + "</routes>\n")
+    assert 'speedFactor="normc(1,0.1,0.2,2)" sigma' in sumo.routes_xml(cfg, edges, 4200.0, sumo.SPEED_FACTOR_FLOW)
+
+
+def test_segments_become_edges_connected_by_road_index():
+    """i210-network: eight edges at the segments' running sums; a lane keeps its road index across
+    edges (SUMO's index is the road's minus the edge's first), lane 0 of the auxiliary edges ends
+    with them, and the 6-lane slow edge's lane 0 starts unconnected."""
+    road = scenarios.get("i210-network").road
+    edges = sumo.road_edges(road)
+    lay = road.layout()
+    assert [e.id for e in edges] == [f"seg{k}" for k in range(8)]
+    assert edges[0].start == 0.0 and edges[-1].end == lay.length
+    assert all(a.end == b.start for a, b in zip(edges, edges[1:]))
+    assert [e.first for e in edges] == [1, 1, 1, 0, 1, 0, 1, 0] and [e.lanes for e in edges] == [5, 5, 5, 6, 5, 6, 5, 6]
+    assert edges[-1].limit == road.end_speed and edges[0].limit == 30.0 and edges[1].limit == 29.06
+    links = sumo.lane_links(edges)
+    # into an auxiliary edge: the road's lanes 1..5 are SUMO's 0..4 before and 1..5 on it; its lane 0 gets none
+    assert [(i, j) for a, i, b, j in links if (a, b) == ("seg2", "seg3")] == [(k, k + 1) for k in range(5)]
+    assert [(i, j) for a, i, b, j in links if (a, b) == ("seg3", "seg4")] == [(k + 1, k) for k in range(5)]
+    ends = sumo.lane_ends(road, edges)
+    assert ends["seg3"][0] == edges[3].end and ends["seg5"][0] == edges[5].end
+    assert all(e == math.inf for k in ("seg0", "seg7") for e in ends[k])
+    # lane drop: lanes 0 and 3 end at 550 m, lane 2 at 830 m; merge: the ramp's lane ends at the merge point
+    drop = scenarios.get("lane-drop").road
+    assert sumo.lane_ends(drop, sumo.road_edges(drop))["seg0"] == (550.0, math.inf, 830.0, 550.0)
+    merge = scenarios.get("merge")
+    medges = sumo.road_edges(merge.road)
+    assert [e.ramp for e in medges] == [0.0, 100.0, 0.0]
+    routes = sumo.routes_xml(merge, medges, 1050.0)
+    assert '<route id="ramp1" edges="seg1 seg2"/>' in routes
+    assert ('<flow id="ramp1" type="human" route="ramp1" begin="18" end="1050" period="36" departLane="0" '
+            'departPos="0" departSpeed="7.5"/>') in routes
+    assert '<flow id="lane1" type="human" route="road" begin="0.9" end="1050" period="1.8" departLane="0"' in routes
+
+
+def test_netconvert_builds_exactly_the_connections(tmp_path):
+    reason = _libsumo_reason()
+    if reason:
+        pytest.skip(reason)
+    cfg = scenarios.get("lane-drop")
+    scen = sumo.sumo_scenario(cfg, tmp_path, sumo.find_sumo())
+    built = {(c.get("from"), int(c.get("fromLane")), c.get("to"), int(c.get("toLane")))
+             for c in ET.parse(scen.net).getroot().iter("connection")}
+    assert built == {("seg0", 1, "seg1", 0), ("seg0", 2, "seg1", 1), ("seg1", 0, "seg2", 0)}
+    assert scen.first == {"seg0": 0, "seg1": 1, "seg2": 1} and scen.slow is None
+
+
+def test_no_lane_change_is_refused_where_lanes_end(capsys):
+    with pytest.raises(SystemExit) as e:
+        sumo_twin.main(["--quick", "--preset", "merge", "--no-lane-change"])
+    assert e.value.code == 2 and "merge" in capsys.readouterr().err
+
+
+def test_plan_flags_round_trip():
+    flags = ["--preset", "i210-network,lane-drop", "--cells", "2100:5", "--seeds", "0,1", "--speed-factor"]
+    ap = sumo_twin._parser()
+    plan = sumo_twin.make_plan(ap.parse_args(flags), ap)
+    assert plan.flags() == flags
+    cases = plan.cases()
+    assert [(c.preset, c.name, c.warmup, c.horizon) for c in cases] == [
+        ("i210-network", "q2100 u5", 3600.0, sumo_twin.DEFAULT_HORIZON), ("lane-drop", "lane-drop", 300.0, 750.0)]

@@ -6,7 +6,8 @@ from pathlib import Path
 from microsim.errors import ConfigError
 from microsim import scenarios
 from microsim.output import plots
-from microsim.output.heatmaps import COMPARE_HEATMAPS, TRAFFIC_HEATMAPS, compare_heatmap, grid_values, marks
+from microsim.output.heatmaps import (COMPARE_HEATMAPS, TRAFFIC_HEATMAPS, compare_heatmap, grid_values, lane_stretches,
+                                      marks)
 from microsim.batch import tasks
 from microsim.overrides import apply_overrides, parse_set_args, to_dict
 from microsim.batch.engine import LocalEngine
@@ -49,8 +50,9 @@ def run_one(cfg, out, plot=True, threads=None, quiet=False):
     write_json(out / "metrics.json", m)
     if plot and res.trajectories:
         title = f"{cfg.name}: controller {cfg.av.controller}" + (
-            "" if cfg.is_ring else f", inflow {cfg.inflow.rate:g} veh/h/lane, end speed {cfg.road.end_speed:g} m/s")
-        plots.timespace(res.trajectories[0], out / "timespace.png", title, marks(cfg))
+            "" if cfg.is_ring else f", inflow {cfg.inflow.rate:g} veh/h/lane") + (
+            f", end speed {cfg.road.end_speed:g} m/s" if not cfg.is_ring and cfg.road.slow_start < cfg.road.length else "")
+        plots.timespace(res.trajectories[0], out / "timespace.png", title, marks(cfg), intervals=lane_stretches(cfg))
     if not quiet:
         print(render(["metric", "value"], [[k, m[k]] for k in SUMMARY_KEYS if k in m],
                      title=f"{cfg.name} ({cfg.av.controller}), evaluation window {cfg.sim.horizon:g} s"))
@@ -95,10 +97,18 @@ def run_grids(methods, threads=None, quiet=False, engine=None):
     return {name: out[name] for name in methods}
 
 
-def run_grid(cfg, out, threads=None, quiet=False, engine=None):
-    """All 27 cells as one batch (and the all-human baseline beside any controller)."""
+def check_grid(cfg):
+    """The grid varies the inflow and the slow segment's end speed: refuse a road without them."""
     if cfg.is_ring:
         raise ConfigError(f"--grid applies to open roads; scenario {cfg.name!r} is a ring")
+    if cfg.road.slow_start >= cfg.road.length:
+        raise ConfigError(f"--grid varies road.end_speed, the slow segment's limit; scenario {cfg.name!r} has no "
+                          "slow segment (road.segments ends without an 'end' segment)")
+
+
+def run_grid(cfg, out, threads=None, quiet=False, engine=None):
+    """All 27 cells as one batch (and the all-human baseline beside any controller)."""
+    check_grid(cfg)
     methods = {}
     if cfg.av.controller != "idm":
         methods["baseline"] = cfg.with_controller("idm")

@@ -12,7 +12,7 @@ from microsim.batch import engine
 from microsim.errors import ConfigError
 from microsim.config import CONTROLLERS
 from microsim.overrides import known_keys
-from microsim.batch.runs import build_config, run_grid, run_one, run_with_baseline
+from microsim.batch.runs import build_config, check_grid, run_grid, run_one, run_with_baseline
 from microsim.output.table import render
 
 
@@ -47,8 +47,7 @@ def cmd_run(args):
         raise ConfigError(f"engine={args.engine!r} applies to --grid and `microsim sweep`; a single run is one "
                           "batch, run here (drop --engine, or add --grid)")
     if args.grid:
-        if cfg.is_ring:
-            raise ConfigError(f"--grid applies to open roads; scenario {cfg.name!r} is a ring")
+        check_grid(cfg)
         with engine.get_engine(args.engine, args.address, args.threads) as eng:
             run_grid(cfg, out, args.threads, engine=eng)
     elif cfg.av.controller != "idm" and not args.no_baseline:

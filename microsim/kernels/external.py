@@ -6,8 +6,9 @@ import numpy as np
 from controllers.observations import build_input, observe
 from microsim.jit_cache import kernel
 from microsim.kernels.boundaries import av_mode, place_avs
+from microsim.kernels.lane_ends import interval, mandatory
 from microsim.modes import RoadKind
-from microsim.params import read
+from microsim.params import GEO, read
 
 
 @kernel
@@ -25,7 +26,9 @@ def place_pending(P, st):
 def observe_avs(P, st, obs, raw, vid, slot, n_avs):
     """For each scenario, the AVs inside the control range in lane order (front first): policy
     input `obs` (M, D), `raw` (M, 4) = (v [m/s], leader speed [m/s], gap [m], has leader), id and
-    slot, from the state before the step (the leaders the step's accelerations will use). Writes
+    slot, from the state before the step (the leaders the step's accelerations will use: on a road of
+    segments only within the AV's stretch of its lane, and no AV that must leave an ending lane, which
+    drives as a human until it has: docs/model.md section 4). Writes
     at most M per scenario and pads the rest (zeros, id and slot -1), so the buffers can be reused;
     n_avs counts them all, so a caller can tell an overflow."""
     for b in nb.prange(st.x.shape[0]):
@@ -51,6 +54,12 @@ def observe_avs(P, st, obs, raw, vid, slot, n_avs):
                     x_l, v_l = x[j] + p.length, v[j]
                 else:
                     x_l, v_l = 0.0, 0.0
+                if p.geo > 0.0:
+                    e = interval(P[b, GEO:], l, xi)[1]
+                    if mandatory(p, xi, e):  # it must leave its ending lane: it drives as a human, uncontrolled
+                        continue
+                    if not x_l < e:  # the next vehicle of the lane is on a later stretch: no leader
+                        has, x_l, v_l = False, 0.0, 0.0
                 gap = x_l - p.veh_length - xi if has else 0.0
                 if m < M:
                     o0, o1, o2 = observe(v[i], has, v_l, gap)

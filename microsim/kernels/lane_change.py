@@ -15,7 +15,9 @@ import numpy as np
 
 from microsim.jit_cache import kernel
 from microsim import accumulators as ACC
-from microsim.kernels.lanes import rebuild_lane
+from microsim.kernels import lane_ends as LE
+from microsim.kernels.lanes import insertion_index, rebuild_lane
+from microsim.kernels.yielding import YIELD_URGENCY
 from microsim.kernels.longitudinal import bound_human, human_accel_parts, human_raw
 from microsim.modes import RoadKind
 from microsim.rng import next_u64_r, unit
@@ -240,12 +242,140 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
                 continue
             tl, j, nf, a_new, raw = best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l,
                                                  buf[_K, q], buf[_J_R, q], buf[_J_L, q], ring)
-            if tl >= 0:
-                prop[n_prop], prop_tl[n_prop], prop_j[n_prop] = order[l, buf[_K, q]], tl, j
-                prop_nf[n_prop], prop_a[n_prop], prop_raw[n_prop] = nf, a_new, raw
-                n_prop += 1
+            n_prop = _add_proposal(order[l, buf[_K, q]], tl, j, nf, a_new, raw, prop, prop_tl, prop_j, prop_nf,
+                                   prop_a, prop_raw, n_prop)
     rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     return n_prop
+
+
+@kernel
+def _accel_in(p, geo, tl, v, free, cap, has, v_l, gap, x):
+    """(raw, bounded) noise-free human command in lane tl at x behind (v_l, gap) if has, under tl's end."""
+    raw = LE.raw_under_end(p, v, free, has, v_l, gap, x, LE.interval(geo, tl, x)[1])
+    return raw, bound_human(p, raw, cap)
+
+
+@kernel
+def best_change_geo(p, geo, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l, k):
+    """`best_change` on a road of segments (docs/model.md section 4): neighbours count only within
+    their interval, lane ends are standing leaders, a target lane must hold the whole vehicle, and
+    within lc_mand of its lane's end a vehicle must change (towards a lane that continues past it),
+    with politeness and threshold fading and the urgency growing as the end nears."""
+    length = p.veh_length
+    n = count[l]
+    i = order[l, k]
+    xi, vi, fi, ci = x[i], v[i], free[i], cap[i]
+    s_c, e_c = LE.interval(geo, l, xi)
+    u = LE.urgency(p, xi, e_c)
+    must = LE.mandatory(p, xi, e_c)
+    d_of = 0.0
+    if k + 1 < n and x[order[l, k + 1]] >= s_c:  # the old follower, if on the changer's stretch
+        of = order[l, k + 1]
+        has_ol = k > 0 and x[order[l, k - 1]] < e_c
+        ol = order[l, k - 1] if has_ol else i
+        _, a_o_new = _accel_in(p, geo, l, v[of], free[of], cap[of], has_ol, v[ol], x[ol] - length - x[of], x[of])
+        if is_av[of]:
+            _, a_o = _accel_in(p, geo, l, v[of], free[of], cap[of], True, vi, xi - length - x[of], x[of])
+        else:
+            a_o = a_cmd[of]
+        d_of = a_o_new - a_o
+    best, best_tl, best_j, best_nf, best_a, best_raw = 0.0, -1, -1, -1, 0.0, 0.0
+    for side in range(2):
+        tl = l - 1 if side == 0 else l + 1
+        if tl < 0 or tl >= n_lanes:
+            continue
+        s_t, e_t = LE.interval(geo, tl, xi)
+        if not (xi + length < e_t) or (must and not e_t > e_c):  # nan fails both: no lane here
+            continue
+        if not must and (LE.urgency(p, xi, e_t) >= YIELD_URGENCY or (e_t < np.inf and p.lc_into_end == 0.0)):
+            continue  # by choice never into the zone others yield to, nor into a lane that ends if kept apart
+        nt = count[tl]
+        j = insertion_index(order[tl], nt, x, xi)  # its vehicles strictly ahead, by bisection (lanes are sorted)
+        has_nl = j > 0 and x[order[tl, j - 1]] < e_t
+        has_nf = j < nt and x[order[tl, j]] >= s_t
+        nl = order[tl, j - 1] if has_nl else i
+        nf = order[tl, j] if has_nf else i
+        if has_nl and x[nl] - length - xi <= 0.0:
+            continue
+        if has_nf and xi - length - x[nf] <= 0.0:
+            continue
+        raw, a_new = _accel_in(p, geo, tl, vi, fi, ci, has_nl, v[nl], x[nl] - length - xi, xi)
+        if a_new < -p.lc_bsafe:
+            continue
+        d_nf = 0.0
+        if has_nf:
+            _, a_nf_new = _accel_in(p, geo, tl, v[nf], free[nf], cap[nf], True, vi, xi - length - x[nf], x[nf])
+            if a_nf_new < -p.lc_bsafe:
+                continue
+            if is_av[nf]:
+                _, a_nf = _accel_in(p, geo, tl, v[nf], free[nf], cap[nf], has_nl, v[nl], x[nl] - length - x[nf],
+                                    x[nf])
+            else:
+                a_nf = a_cmd[nf]
+            d_nf = a_nf_new - a_nf
+        thr = p.lc_thresh + (p.lc_bias if side == 1 else -p.lc_bias)
+        # MOBIL's margin weighted down as the end nears, the urgency's weighted up: at the end any
+        # safe change is taken (a vehicle stopped there gains nothing by changing, yet must)
+        gain = (a_new - a_cmd[i]) + p.lc_polite * (d_nf + d_of)
+        margin = (1.0 - u) * (gain - thr) + u * p.lc_urgency
+        if margin > best:
+            best, best_tl, best_j, best_nf, best_a, best_raw = margin, tl, j, (nf if has_nf else -1), a_new, raw
+    return best_tl, best_j, best_nf, best_a, best_raw
+
+
+@kernel
+def propose_geo(p, geo, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, prop_tl, prop_j, prop_nf,
+                prop_a, prop_raw, buf, xs):
+    """`propose` on a road of segments: every human who reconsiders (one uniform each, in lane order,
+    as always) and every vehicle within lc_mand of its lane's end is evaluated exactly by
+    `best_change_geo`, in lane order, front first. A lane that, like its neighbours, runs the whole
+    road is the straight road's: there `best_change_geo` is `best_change`, so its candidates go
+    through `propose`'s exact filter instead (the same proposals, bit for bit, for a fraction of
+    the work). Returns the number of proposals."""
+    p_look = p.lc_freq * p.dt
+    n_prop = 0
+    _lane_positions(x, order, count, n_lanes, xs)
+    r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]
+    for l in range(n_lanes):
+        if (LE.full_lane(geo, l) and (l == 0 or LE.full_lane(geo, l - 1))
+                and (l + 1 == n_lanes or LE.full_lane(geo, l + 1))):
+            m, r0, r1, r2, r3 = _candidates(is_av, order, count, l, p_look, buf, r0, r1, r2, r3)
+            for tl in (l - 1, l + 1):
+                if 0 <= tl < n_lanes:
+                    _insertion(xs, count, l, tl, p.veh_length, buf, m)
+                    _mark_hopeful(p, x, v, free, cap, a_cmd, is_av, order, count, l, tl, False, buf, m)
+            for q in range(m):
+                if buf[_FLAGS, q] & _HOPEFUL:
+                    tl, j, nf, a_new, raw = best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l,
+                                                         buf[_K, q], buf[_J_R, q], buf[_J_L, q], False)
+                    n_prop = _add_proposal(order[l, buf[_K, q]], tl, j, nf, a_new, raw, prop, prop_tl, prop_j,
+                                           prop_nf, prop_a, prop_raw, n_prop)
+            continue
+        ends = LE.has_end(geo, l)
+        for k in range(count[l]):
+            i = order[l, k]
+            look = False
+            if not is_av[i]:
+                look = True
+                if p_look < 1.0:
+                    w, r0, r1, r2, r3 = next_u64_r(r0, r1, r2, r3)
+                    look = unit(w) < p_look
+            if not look and not (ends and LE.mandatory(p, x[i], LE.interval(geo, l, x[i])[1])):
+                continue
+            tl, j, nf, a_new, raw = best_change_geo(p, geo, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l, k)
+            n_prop = _add_proposal(i, tl, j, nf, a_new, raw, prop, prop_tl, prop_j, prop_nf, prop_a, prop_raw, n_prop)
+    rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
+    return n_prop
+
+
+@kernel
+def _add_proposal(i, tl, j, nf, a_new, raw, prop, prop_tl, prop_j, prop_nf, prop_a, prop_raw, n_prop):
+    """Append slot i's change to lane tl (if any, tl >= 0) to the proposals; returns their number."""
+    if tl < 0:
+        return n_prop
+    prop[n_prop], prop_tl[n_prop], prop_j[n_prop] = i, tl, j
+    prop_nf[n_prop], prop_a[n_prop], prop_raw[n_prop] = nf, a_new, raw
+    return n_prop + 1
 
 
 @kernel
@@ -271,16 +401,21 @@ def resolve(prop, prop_tl, prop_j, prop_nf, prop_a, prop_raw, n_prop):
 
 
 @kernel
-def lane_changes(p, b, st, wk, n_lanes, rs):
+def lane_changes(p, geo, b, st, wk, n_lanes, rs):
     """Generate proposals for humans who reconsider this step, then apply them without conflicts.
     wk.lane_moved[b, l] = 1 for each lane rebuilt (every lane whose order or accelerations changed)."""
     x, lane = st.x[b], st.lane[b]
     moved = wk.lane_moved[b]
     moved[:] = 0
     prop, prop_tl, prop_a, prop_raw = wk.prop[b], wk.prop_tl[b], wk.prop_a[b], wk.prop_raw[b]
-    n_prop = propose(p, x, st.v[b], wk.free_term[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b], st.count[b],
-                     rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw, wk.lc_rows[b],
-                     wk.lc_x[b])
+    if p.geo > 0.0:
+        n_prop = propose_geo(p, geo, x, st.v[b], wk.free_term[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b],
+                             st.count[b], rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw,
+                             wk.lc_rows[b], wk.lc_x[b])
+    else:
+        n_prop = propose(p, x, st.v[b], wk.free_term[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b],
+                         st.count[b], rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw,
+                         wk.lc_rows[b], wk.lc_x[b])
     if n_prop == 0:
         return
     n_acc, n_refused = resolve(prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw, n_prop)
@@ -290,6 +425,7 @@ def lane_changes(p, b, st, wk, n_lanes, rs):
     for m in range(n_acc):
         i = prop[m]
         lane[i] = prop_tl[m]
+        st.wait[b, i] = 0.0
         wk.a_cmd[b, i] = prop_a[m]
         wk.a_raw[b, i] = prop_raw[m]
     inc = wk.inc[b]

@@ -33,8 +33,8 @@ from microsim.rng import normal_r
 LANE_RUN = 512  # [vehicles] a lane is stepped in runs of this many, so that its rows (14 x 4 KB) stay in cache
 # rows of Work.rows[b, r] (a set of rows per lane of a multi-lane road, and one shared): each row one
 # quantity of the lane being stepped, in lane order
-X, V, FREE, CAP, RAW, A_CMD, A_TOT, EPS, X_NEW, V_NEW, A_MET, A_REAL, FUEL1, FUEL2 = range(14)
-LANE_ROWS = 14
+X, V, FREE, CAP, RAW, A_CMD, A_TOT, EPS, X_NEW, V_NEW, A_MET, A_REAL, FUEL1, FUEL2, END = range(15)
+LANE_ROWS = 15  # END: the end of each vehicle's lane interval, on a lane that ends (microsim/kernels/lane_ends.py)
 # columns of Work.slot_rec: what the accelerations phase leaves in each slot's record for MOBIL and
 # the move after the lane changes (Work.a_cmd, ... are views of them)
 REC_A_CMD, REC_A_RAW, REC_NOISE, REC_FREE, REC_CAP = range(5)

@@ -18,8 +18,13 @@ from microsim.modes import Controller, LimitModel
 
 @kernel
 def posted_limit(p, x):
-    """The speed limit at position x [m/s]."""
-    return p.end_speed if x >= p.slow_start else p.speed_limit
+    """The speed limit at position x [m/s]: speed_limit, changed at up to three points of a road of
+    segments (lim_x1..3: +inf where unused, which leaves it unchanged), then end_speed on the slow segment."""
+    lim = p.speed_limit
+    lim = p.lim_v1 if x >= p.lim_x1 else lim
+    lim = p.lim_v2 if x >= p.lim_x2 else lim
+    lim = p.lim_v3 if x >= p.lim_x3 else lim
+    return p.end_speed if x >= p.slow_start else lim
 
 
 @kernel

@@ -13,14 +13,16 @@ import numpy as np
 from microsim.jit_cache import kernel
 from microsim import accumulators as ACC
 from microsim.energy import METERS_PER_MILE, coeff_tuple, fuel_rates
-from microsim.kernels.boundaries import av_mode, exits, inflow, place_avs
+from microsim.kernels.boundaries import av_mode, exits, inflow, inflow_lanes, place_avs
+from microsim.kernels import lane_ends as LE
+from microsim.kernels import yielding as YL
 from microsim.kernels import lane_passes as LP
 from microsim.kernels.lane_change import lane_changes
 from controllers.observations import build_input, observe, push
 from controllers.policy import forward
 from microsim.kernels.longitudinal import av_accel, bounded_av_accel, expert_accel
 from microsim.modes import Controller, RoadKind
-from microsim.params import read
+from microsim.params import GEO, read
 from microsim.rng import splitmix64
 from microsim.kernels.work import RNG_PAD
 
@@ -42,18 +44,19 @@ def keep_pair(p, s, i):
 
 @kernel(inline="always")  # inlined: a call would pass every array (A/B against a call: inconclusive, within noise)
 def av_command(p, s, k, i, xs, vs, has, x_l, v_l, rw, ac, hist, hist_n, obs_in, pol, mlp_a, mlp_b, ext_a, data, b,
-               n_data):
+               n_data, changing):
     """An AV's local observation, and inside the control range its controller's command, which
     replaces the human one in rw[k] (raw) and ac[k] (bounded): the policy acts on the observation,
     and the expert's action at that state is recorded with it when collecting. The observation
-    enters the AV's history every HIST_EVERY steps. Returns the pairs recorded so far."""
+    enters the AV's history every HIST_EVERY steps. An AV `changing` out of a lane that ends keeps the
+    human command it was given (docs/model.md section 4) and records no pair. Returns the pairs recorded so far."""
     kind = int(p.controller)
     collect = p.collect > 0.0 and s >= p.warmup_steps
     xi, vi = xs[k], vs[k]
     gap = x_l - p.veh_length - xi if has else 0.0
     v_l = v_l if has else 0.0
     o0, o1, o2 = observe(vi, has, v_l, gap)
-    if _in_control(p, xi):
+    if _in_control(p, xi) and not changing:
         if kind == Controller.POLICY or collect:
             build_input(obs_in, o0, o1, o2, hist[i], hist_n[i])
         if kind == Controller.POLICY:
@@ -80,7 +83,7 @@ def av_command(p, s, k, i, xs, vs, has, x_l, v_l, rw, ac, hist, hist_n, obs_in, 
 
 
 @kernel
-def advance_lanes(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_accel, do_move):
+def advance_lanes(p, geo, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_accel, do_move):
     """One pass over every lane, front to back, doing phase 2 (do_accel), phase 4 (do_move) or
     both in one go, which is how a step runs when no lane changes sit between them.
 
@@ -105,7 +108,10 @@ def advance_lanes(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs
     integration) and the paper's fuel-economy segments, lane by lane.
 
     Each vehicle's leader is the one before it in the lane; on a ring the front vehicle follows
-    the lane's last one a lap ahead, not yet updated, which is conservative."""
+    the lane's last one a lap ahead, not yet updated, which is conservative. On a lane that ends
+    (a road of segments: geo, microsim/kernels/lane_ends.py) the leader counts only within the
+    vehicle's interval, the end is a standing leader in the IDM and the safety bound, and the
+    vehicles stopped at it count their wait."""
     x, v, a_out, is_av, order, count = st.x[b], st.v[b], st.a[b], st.is_av[b], st.order[b], st.count[b]
     acc = st.acc[b]
     run = wk.rows.shape[3]  # vehicles per run of a lane (lane_passes.LANE_RUN unless a test asks for fewer)
@@ -117,17 +123,22 @@ def advance_lanes(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs
     n_data = data.n[b]
     r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]  # the stream, in registers for the loop
     n_upd, n_safe, n_hard, n_coll = 0, 0, 0, 0
-    n_ctrl, n_av, n_appr = 0, 0, 0
+    n_ctrl, n_av, n_appr, n_wait = 0, 0, 0, 0
+    geo_on = p.geo > 0.0
     sums = wk.eval_sums[b]
     sums[:] = 0.0
     late = s >= p.half_step
     c1_h, c1_av = coeff_tuple(coeffs, energy_models[0, 0]), coeff_tuple(coeffs, energy_models[0, 1])
     c2_h, c2_av = coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1])
+    if geo_on and do_accel:
+        YL.name_followers(p, geo, x, v, is_av, order, count, n_lanes, wk.yield_x[b], wk.yield_v[b])
     for l in range(n_lanes):
         n_l = count[l]
         if n_l == 0:
             continue
         n_upd += n_l
+        ends_here = geo_on and LE.has_end(geo, l)
+        makes_room = geo_on and ((l > 0 and LE.has_end(geo, l - 1)) or (l + 1 < n_lanes and LE.has_end(geo, l + 1)))
         # with lane changes between the phases, a lane that fits in one run keeps its own rows from
         # the accelerations to the move; if the lane changes left it as it was (most lanes, most
         # steps), the move reuses them rather than gathering its vehicles and their records again
@@ -137,6 +148,7 @@ def advance_lanes(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs
         xs, vs, fr, cp, rw, ac, at, eps = (ln[LP.X], ln[LP.V], ln[LP.FREE], ln[LP.CAP], ln[LP.RAW], ln[LP.A_CMD],
                                            ln[LP.A_TOT], ln[LP.EPS])
         xn, vn, am, ar, f1, f2 = ln[LP.X_NEW], ln[LP.V_NEW], ln[LP.A_MET], ln[LP.A_REAL], ln[LP.FUEL1], ln[LP.FUEL2]
+        ed = ln[LP.END]
         avs, ok, code = fl[LP.AV], fl[LP.OK], fl[LP.CODE]
         # the lane's first vehicle's leader: on a ring the lane's last vehicle a lap ahead, before its
         # update, both for its command (pre) and for the safety bound (post); on an open road none
@@ -147,17 +159,28 @@ def advance_lanes(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs
         for c0 in range(0, n_l, run):  # in runs short enough for their rows to stay in the core's caches
             n = min(run, n_l - c0)
             order_l = order[l, c0:]
+            x_lead = x_pre  # the previous run's last vehicle before its update (x_pre moves on below)
             run_slots = LP.is_run(order_l, n) if kept else LP.load(order_l, n, x, v, is_av, xs, vs, avs)
             if do_accel:
                 LP.human_accels(p, xs, vs, n, has_pre, x_pre, v_pre, fr, rw)
+                if ends_here:
+                    LE.fill_ends(geo, l, xs, n, ed)
+                    LE.end_accels(p, xs, vs, n, has_pre, x_pre, v_pre, fr, rw, ed)
+                if makes_room:
+                    YL.make_room(p, order_l, xs, vs, n, fr, rw, wk.yield_x[b], wk.yield_v[b])
                 LP.approach_caps(p, xs, vs, n, cp)
                 LP.bounded(p, rw, cp, n, ac)
                 for k in range(n):
                     if avs[k]:
                         x_l, v_l = (xs[k - 1], vs[k - 1]) if k > 0 else (x_pre, v_pre)
-                        n_data = av_command(p, s, k, np.uint32(order_l[k]), xs, vs, k > 0 or has_pre, x_l, v_l, rw,
+                        has = k > 0 or has_pre
+                        changing = False
+                        if ends_here:
+                            has = has and x_l < ed[k]
+                            changing = LE.mandatory(p, xs[k], ed[k])
+                        n_data = av_command(p, s, k, np.uint32(order_l[k]), xs, vs, has, x_l, v_l, rw,
                                             ac, st.hist[b], st.hist_n[b], wk.obs_in[b], pol, wk.mlp_a[b], wk.mlp_b[b],
-                                            wk.ext_a[b], data, b, n_data)
+                                            wk.ext_a[b], data, b, n_data, changing)
                 if sig > 0.0:
                     r0, r1, r2, r3 = LP.noise_draws(p, xs, avs, n, sig, eps, r0, r1, r2, r3)
                 else:
@@ -171,8 +194,14 @@ def advance_lanes(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs
                 LP.applied(p, ac, eps, n, at)
                 LP.capped(p, xs, vs, n, ac, at)
                 LP.moves(p, xs, vs, at, n, xn, vn)
-                LP.bound_holds(p, xn, vn, n, has_post, x_post, v_post, ok)
-                c_safe, c_hard, c_coll = LP.settle(p, xs, vs, at, ac, ok, n, has_post, x_post, v_post, xn, vn, am, code)
+                if ends_here:
+                    LE.fill_ends(geo, l, xs, n, ed)  # the rows may have been gathered again since the accelerations
+                    c_safe, c_hard, c_coll = LE.settle_ends(p, xs, vs, at, ac, n, has_post, x_lead, x_post, v_post,
+                                                            xn, vn, am, code, ed)
+                else:
+                    LP.bound_holds(p, xn, vn, n, has_post, x_post, v_post, ok)
+                    c_safe, c_hard, c_coll = LP.settle(p, xs, vs, at, ac, ok, n, has_post, x_post, v_post, xn, vn, am,
+                                                       code)
                 n_safe += c_safe
                 n_hard += c_hard
                 n_coll += c_coll
@@ -193,6 +222,9 @@ def advance_lanes(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs
                         paper_segments(p, acc, late, m, order_l[k0:], run_slots, xs_e, xn_e, f1_e, f2_e, st.seg[b])
                         n_ctrl += m
                 LP.store(run_slots, order_l, n, xn, vn, am, x, v, a_out)
+                if ends_here:
+                    c_wait = LE.waits(p, order_l, n, xn, vn, ed, st.wait[b])
+                    n_wait += c_wait if eval_window else 0
     rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     data.n[b] = n_data
     if do_move:
@@ -204,6 +236,7 @@ def advance_lanes(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs
             acc[ACC.VEH_STEPS] += n_ctrl
             acc[ACC.AV_STEPS] += n_av
             acc[ACC.N_APPROACH] += n_appr
+            acc[ACC.LANE_END_WAITS] += n_wait
             acc[ACC.SUM_V] += sums[LP.SUM_V]
             acc[ACC.SUM_V2] += sums[LP.SUM_V2]
             acc[ACC.SUM_ABS_A] += sums[LP.SUM_A]
@@ -299,6 +332,7 @@ def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol
     call would pass every array of the state and the buffers each step, a fixed cost a step that
     small scenarios feel most (docs/performance-log.md)."""
     p = read(P, b)
+    geo = P[b, GEO:]  # the road's layout, after the scalars (microsim/geometry.py)
     w = int(p.warmup_steps)
     for _ in range(n_steps):
         s = st.step[b]
@@ -312,13 +346,17 @@ def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol
         # one call site for advance_lanes: LLVM inlines it once, not three times (the cold compile)
         split = p.lc_on > 0.0  # lane changes sit between the accelerations and the move
         for half in range(2 if split else 1):
-            advance_lanes(p, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, half == 0, half == 1 or not split)
+            advance_lanes(p, geo, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, half == 0,
+                          half == 1 or not split)
             if split and half == 0:
-                lane_changes(p, b, st, wk, n_lanes, rs)
+                lane_changes(p, geo, b, st, wk, n_lanes, rs)
         if int(p.road_kind) != RoadKind.RING:
             eval_window = s >= w
             exits(p, b, st, n_lanes, eval_window)
-            inflow(p, b, st, n_lanes, (s + 1) * p.dt, eval_window, rs)
+            if p.geo > 0.0:
+                inflow_lanes(p, geo, b, st, n_lanes, (s + 1) * p.dt, eval_window, rs)
+            else:
+                inflow(p, b, st, n_lanes, (s + 1) * p.dt, eval_window, rs)
         st.step[b] = s + 1
 
 

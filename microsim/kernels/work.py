@@ -42,6 +42,8 @@ class Work(NamedTuple):
     #                      that fits in one run keeps rows [l] from the accelerations to the move, else 1
     row_flags: np.ndarray  # (B, K, FLAG_ROWS, LANE_RUN) uint8 its flags, in the same order
     lane_moved: np.ndarray  # (B, L) uint8 1 where this step's lane changes rebuilt the lane (lane_change)
+    yield_x: np.ndarray  # float64 the changer a human makes room for: its position, +inf: none (yielding) [m]
+    yield_v: np.ndarray  # float64 and its speed [m/s]
 
 
 def make_work(batch, lanes, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE_RUN):
@@ -58,4 +60,5 @@ def make_work(batch, lanes, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE
                 mlp_a=np.zeros((B, mlp_width)), mlp_b=np.zeros((B, mlp_width)),
                 rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64), ext_a=f(),
                 eval_sums=np.zeros((B, LP.N_SUMS)), rows=np.zeros((B, K, LP.LANE_ROWS, lane_run)),
-                row_flags=np.zeros((B, K, LP.FLAG_ROWS, lane_run), np.uint8), lane_moved=np.zeros((B, lanes), np.uint8))
+                row_flags=np.zeros((B, K, LP.FLAG_ROWS, lane_run), np.uint8), lane_moved=np.zeros((B, lanes), np.uint8),
+                yield_x=np.full((B, N), np.inf), yield_v=f())

@@ -29,10 +29,21 @@ COMPARE_HEATMAPS = (MPG, ACCEL, OUTFLOW)
 
 
 def marks(cfg):
-    """Positions to mark on a time-space diagram: the section start and the slow segment."""
+    """Positions to mark on a time-space diagram: the section start, the on-ramps and the slow segment."""
     if cfg.is_ring:
         return ()
-    return ((cfg.road.entry_length, "section start"), (cfg.road.slow_start, f"slow segment ({cfg.road.end_speed:g} m/s)"))
+    road = cfg.road
+    out = {road.entry_end: "section start"}
+    for _, start, rate in road.layout().ramps:  # marks at one position share a label
+        out[start] = ", ".join(filter(None, (out.get(start), f"on-ramp ({rate:g} veh/h)")))
+    if road.slow_start < road.length:
+        out[road.slow_start] = ", ".join(filter(None, (out.get(road.slow_start), f"slow segment ({road.end_speed:g} m/s)")))
+    return tuple(out.items())
+
+
+def lane_stretches(cfg):
+    """Each lane's stretches [S, E) on a road of segments (for the time-space diagram), else None."""
+    return None if cfg.is_ring or not cfg.road.segments else cfg.road.layout().intervals
 
 
 def grid_values(cells, key):

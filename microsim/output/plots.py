@@ -10,6 +10,17 @@ from microsim.io import save_figure  # noqa: E402
 SPEED_CMAP = "RdYlGn"  # red = stopped, green = free flow
 
 
+def _lane_stretches(ax, stretches, length):
+    """Hatch where a lane does not exist and draw its ends (a vehicle must leave before them)."""
+    edges = [0.0] + [p for s, e in stretches for p in (s, min(e, length))] + [length]
+    for lo, hi in zip(edges[0::2], edges[1::2]):
+        if hi > lo:
+            ax.axhspan(lo, hi, facecolor="0.85", edgecolor="0.6", hatch="//", lw=0.0, zorder=0.5)
+    for _, e in stretches:
+        if e < length:
+            ax.axhline(e, color="k", lw=1.2)
+
+
 def _speed_image(t, x, v, t_edges, x_edges):
     """Mean speed per (time, position) bin; NaN where no vehicle was recorded."""
     s, _, _ = np.histogram2d(t, x, bins=(t_edges, x_edges), weights=v)
@@ -18,12 +29,14 @@ def _speed_image(t, x, v, t_edges, x_edges):
         return np.where(n > 0, s / np.maximum(n, 1), np.nan)
 
 
-def timespace(traj, path, title="", marks=(), vmax=None, dx=10.0):
+def timespace(traj, path, title="", marks=(), vmax=None, dx=10.0, intervals=None):
     """Position against time coloured by speed, one panel per lane (lane 0, the rightmost, at the bottom).
 
     Rings draw every vehicle-frame as a dot; open roads draw the mean speed in bins of one
     record interval by dx metres, which stays readable with thousands of vehicles. AVs are
-    overdrawn in black. marks: (position [m], label) pairs drawn as dashed lines.
+    overdrawn in black. marks: (position [m], label) pairs drawn as dashed lines. intervals: per
+    lane, the stretches [S, E) where it exists (a road of segments): the rest is hatched grey and
+    each lane end drawn as a solid line.
     """
     lanes = traj.lanes
     occupied = traj.lane >= 0
@@ -44,6 +57,8 @@ def timespace(traj, path, title="", marks=(), vmax=None, dx=10.0):
                       extent=(t_edges[0], t_edges[-1], 0.0, x_edges[-1]))
         if av.any():
             ax.scatter(t[av], x[av], c="k", s=0.5, rasterized=True, linewidths=0)
+        if intervals is not None:
+            _lane_stretches(ax, intervals[lane], traj.length)
         for pos, label in marks:
             ax.axhline(pos, color="0.2", lw=0.7, ls="--")
             ax.text(t_edges[-1], pos, f" {label}", va="center", ha="left", fontsize=7, color="0.2")
