@@ -141,7 +141,7 @@ class RoadConfig:
     def layout(self):
         """The road's geometry.Layout: the segments', or the straight road's."""
         if self.segments:
-            return geometry.layout(geometry.parse(self.segments))
+            return geometry.of_text(self.segments)
         slow = self.entry_length + self.section_length - self.slow_length
         return geometry.Layout(self.entry_length + self.section_length, self.lanes, self.entry_length, slow,
                                (((0.0, math.inf),),) * self.lanes, ((0.0, self.speed_limit),),
@@ -150,26 +150,22 @@ class RoadConfig:
     @property
     def length(self):
         """Total open-road length from the entry point to the exit [m]."""
-        if self.segments:
-            return self.layout().length
-        return self.entry_length + self.section_length
+        return self.layout().length
 
     @property
     def entry_end(self):
         """End of the entry zone, where the control range starts [m]."""
-        return self.layout().entry_end if self.segments else self.entry_length
+        return self.layout().entry_end
 
     @property
     def slow_start(self):
         """Position where the slow segment starts (the road's end without one) [m]."""
-        if self.segments:
-            return self.layout().slow_start
-        return self.length - self.slow_length
+        return self.layout().slow_start
 
     @property
     def inflow_lanes(self):
         """How many lanes the main inflow feeds (the first segment's): outflow_vph_per_lane's divisor [-]."""
-        return len(self.layout().inflow_lanes) if self.segments else self.lanes
+        return len(self.layout().inflow_lanes)
 
 
 @dataclass(frozen=True)

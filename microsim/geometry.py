@@ -8,6 +8,7 @@ breakpoints, and each lane's inflow (the first segment's lanes take `inflow.rate
 added lane its own rate). `pack` writes that layout into the columns of the parameter row after
 `microsim.params`' scalars (`GEO_*` below), where the kernels find it.
 """
+import functools
 import math
 from typing import NamedTuple
 
@@ -123,8 +124,14 @@ def parse(value):
     if changes > MAX_LIMITS:
         _fail(value, f"changes its numeric LIMIT {changes} times; at most {MAX_LIMITS}")
     if not numeric:
-        _fail(value, f"has only the slow segment; the segments before it set the limit")
+        _fail(value, "has only the slow segment; the segments before it set the limit")
     return tuple(segs)
+
+
+@functools.lru_cache(maxsize=64)
+def of_text(value):
+    """The Layout of a road.segments text, parsed once per text (a config reads it for every property)."""
+    return layout(parse(value))
 
 
 def layout(segs):

@@ -1,7 +1,6 @@
 """What a caller driving the AVs itself (controller "external") reads before each step: every
 controlled AV's local observation, exactly as the step's own controllers build it."""
 import numba as nb
-import numpy as np
 
 from controllers.observations import build_input, observe
 from microsim.jit_cache import kernel
