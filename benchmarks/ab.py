@@ -34,7 +34,10 @@ CASES = {  # name: (preset, overrides); the rings in their wave regime, after RI
                         "sim.horizon": RING_1K_HORIZON_S}),
     "ring100k": ("ring", {"ring.vehicles": 100_000, "ring.length": 100_000 * RING_SPACING,
                           "sim.warmup": RING_WARMUP_S, "sim.horizon": RING_100K_HORIZON_S}),
+    "ring1k_lean": ("ring", {"ring.vehicles": 1000, "ring.length": 1000 * RING_SPACING, "sim.warmup": RING_WARMUP_S,
+                             "sim.horizon": RING_1K_HORIZON_S, "sim.metrics": "lean"}),
     "i210": ("i210", {}),
+    "i210_lean": ("i210", {"sim.metrics": "lean"}),
     "i210_nolc": ("i210", {"lane_change.enabled": False}),
     "i210_expert": ("i210", {"av.controller": "expert"}),
 }

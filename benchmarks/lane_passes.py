@@ -24,6 +24,7 @@ from microsim.energy import COEFFS, coeff_tuple, fuel_rates, setup_arrays
 from microsim.kernels import lane_passes as LP
 from microsim.kernels import step as K
 from microsim.params import pack, read
+from microsim.rng import NOISE, step_word
 from microsim.simulate import set_threads
 from microsim.output.table import render
 
@@ -49,8 +50,9 @@ def pass_table(state, cfg, reps, repeats):
     avs, ok, code = F[LP.AV], F[LP.OK], F[LP.CODE]
     x0, v0 = xs[0] + 30.0, vs[0]
     sig = p.noise * np.sqrt(p.dt)
-    rs = state.rng[0].copy()
-    sums, acc, seg = np.zeros(LP.N_SUMS), np.zeros(ACC.NACC), state.seg[0].copy()
+    word, seeds = step_word(0, NOISE), state.vseed[0, order_l[0]:order_l[0] + run].copy()
+    miss = F[LP.MISS]
+    sums, acc, seg = np.zeros(LP.N_SUMS, np.int64), np.zeros(ACC.NACC), state.seg[0].copy()
     models, _ = setup_arrays()  # the fuel models of the two set-ups, for humans and for AVs
     c1_h, c1_av = coeff_tuple(COEFFS, models[0, 0]), coeff_tuple(COEFFS, models[0, 1])
     c2_h, c2_av = coeff_tuple(COEFFS, models[1, 0]), coeff_tuple(COEFFS, models[1, 1])
@@ -59,7 +61,7 @@ def pass_table(state, cfg, reps, repeats):
     LP.human_accels(p, xs, vs, run, True, x0, v0, fr, rw)
     LP.approach_caps(p, xs, vs, run, cp)
     LP.bounded(p, rw, cp, run, ac)
-    LP.noise_draws(p, xs, avs, run, sig, eps, rs[0], rs[1], rs[2], rs[3])
+    LP.noise_draws(p, xs, avs, seeds, run, sig, word, eps, miss)
     LP.applied(p, ac, eps, run, at)
     LP.capped(p, xs, vs, run, ac, at)
     LP.moves(p, xs, vs, at, run, xn, vn)
@@ -71,7 +73,8 @@ def pass_table(state, cfg, reps, repeats):
         "approach caps": lambda k: _rep_caps(k, p, xs, vs, run, cp),
         "bounds": lambda k: _rep_bounded(k, p, rw, cp, run, ac),
         "AV branch (no AVs: the test)": lambda k: _rep_avs(k, avs, run),
-        "noise draws (ziggurat)": lambda k: _rep_noise(k, p, xs, avs, run, sig, eps, rs),
+        "noise draws (counter-based ziggurat)": lambda k: _rep_noise(k, p, xs, avs, seeds, run, sig, word,
+                                                                     eps, miss),
         "applied + hard cap": lambda k: _rep_applied(k, p, xs, vs, ac, eps, run, at),
         "unbounded moves": lambda k: _rep_moves(k, p, xs, vs, at, run, xn, vn),
         "safety-bound test": lambda k: _rep_holds(k, p, xn, vn, run, x0, v0, ok),
@@ -124,10 +127,9 @@ def _rep_avs(k, avs, n):
 
 
 @nb.njit(cache=True)
-def _rep_noise(k, p, xs, avs, n, sig, eps, rs):
-    r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]
+def _rep_noise(k, p, xs, avs, seeds, n, sig, word, eps, miss):
     for _ in range(k):
-        r0, r1, r2, r3 = LP.noise_draws(p, xs, avs, n, sig, eps, r0, r1, r2, r3)
+        LP.noise_draws(p, xs, avs, seeds, n, sig, word, eps, miss)
 
 
 @nb.njit(cache=True)
@@ -170,7 +172,7 @@ def _rep_real(k, p, vs, vn, n, ar):
 @nb.njit(cache=True)
 def _rep_sums(k, p, n, xs, vs, xn, ar, am, rw, avs, f1, f2, sums):
     for _ in range(k):
-        LP.evaluation_sums(p, n, xs, vs, xn, ar, am, rw, avs, f1, f2, sums)
+        LP.evaluation_sums(p, n, xs, vs, xn, ar, am, rw, avs, f1, f2, sums, 1)
 
 
 @nb.njit(cache=True)

@@ -187,12 +187,12 @@ class _Phases:
             s = int(st.step[b])
             ev = s >= int(p.warmup_steps)
             t1 = pc()
-            K.advance_lanes(p, geo, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, True, False)
+            K.advance_lanes(p, geo, b, s, st, wk, L, pol, data, self.models, COEFFS, True, False, 1)
             t2 = pc()
             if p.lc_on > 0.0:
-                K.lane_changes(p, geo, b, st, wk, L, st.rng[b])
+                K.lane_changes(p, geo, b, st, wk, L)
             t3 = pc()
-            K.advance_lanes(p, geo, b, s, st, wk, L, st.rng[b], pol, data, self.models, COEFFS, False, True)
+            K.advance_lanes(p, geo, b, s, st, wk, L, pol, data, self.models, COEFFS, False, True, 1)
             t4 = pc()
             t5 = t6 = t4
             if int(p.road_kind) != RoadKind.RING:

@@ -15,6 +15,9 @@ ROAD_KINDS = RoadKind.names()
 CONTROLLERS = Controller.names()
 HEADWAYS = Headways.names()
 ENERGY_SETUPS = ("rav4", "paper-code")
+# sim.metrics: "lean" leaves out speed_std, the realised and the paper's |accel|, the segment mpg and the
+# approach speed (microsim/kernels/step.py: a compiled variant of the step, the dynamics bit for bit the same)
+METRICS = ("full", "lean")
 LIMIT_MODELS = LimitModel.names()
 # a ring's initial bumper gaps must survive the rounding of its placement, (n - 1 - k) * spacing,
 # which can cost more than an ulp (a spacing an ulp above the length started overlapped) [m]
@@ -261,8 +264,10 @@ class SimConfig:
     horizon: float = 600.0         # evaluation window after warm-up [s]
     seed: int = 0                  # random seed of the scenario [-]
     record_every: float = 0.0      # trajectory record interval in the evaluation window; 0 = no record [s]
+    metrics: str = "full"          # "full": every metric; "lean": only what the RL rewards and counts read [-]
 
     def __post_init__(self):
+        check_choice("metrics", self.metrics, METRICS)
         check_range("dt", self.dt, 0.0, 5.0, lo_open=True)
         check_range("warmup", self.warmup, 0.0, 1e6)
         check_range("horizon", self.horizon, 0.0, 1e6, lo_open=True)

@@ -13,6 +13,8 @@ from microsim.energy import mpg
 
 FUEL_COLUMNS = {"rav4": ACC.FUEL_RAV4, "paper-code": ACC.FUEL_PAPER}
 SEGMENT_COLUMNS = {"rav4": ACC.SEG_MPG_RAV4, "paper-code": ACC.SEG_MPG_PAPER}  # each followed by its count
+LEAN_MISSING = ("speed_std", "accel_abs_mean_realized", "accel_abs_mean_paper", "mpg_segments", "mpg_segments_paper_code",
+                "approach_speed")  # NaN under sim.metrics = lean
 GRID_KEYS = ("mpg", "mpg_paper_code", "mpg_segments", "mpg_segments_paper_code", "accel_abs_mean", "accel_abs_mean_paper",
              "accel_abs_mean_realized", "mean_speed", "speed_std", "approach_speed", "outflow_vph_per_lane")
 
@@ -63,6 +65,11 @@ def scenario_metrics(acc, cfg, vehicles_final, vehicles_waiting, steps=0, update
         m["outflow_vph_per_lane"] = acc[ACC.EXITS] / cfg.sim.horizon * 3600.0 / cfg.road.inflow_lanes
         n_appr = acc[ACC.N_APPROACH]
         m["approach_speed"] = acc[ACC.SUM_V_APPROACH] / n_appr if n_appr > 0 else float("nan")
+    if cfg.sim.metrics == "lean":  # not summed (microsim/config.py METRICS)
+        for k in LEAN_MISSING:
+            if k in m:
+                m[k] = float("nan")
+    m["metrics"] = cfg.sim.metrics
     m["steps"] = int(steps)
     return m
 

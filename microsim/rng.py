@@ -1,177 +1,230 @@
-"""Per-scenario random streams inside numba: xoshiro256** uniforms and ziggurat normals.
+"""Counter-based random numbers: every draw a pure function of where it is used (docs/architecture.md).
 
-Each scenario owns a 4-word xoshiro256** state (a row of `State.rng`), so results never depend
-on threads or on which other scenarios share the batch, and a snapshot carries the stream.
-Normals use the Marsaglia-Tsang (2000) ziggurat with 128 layers, which is exact: it samples
-the normal density itself, with a rejection step at the layer edges and an exact tail. The
-layer index and the signed abscissa come from disjoint bits of one 64-bit draw (Doornik's fix
-for the correlation in the original). About 98.8 % of draws cost one integer multiply and a
-compare, which is what keeps noisy IDM near the cost of noise-free IDM.
+A draw is never the next value of a stream that something else advanced, so it does not depend
+on the order the step visits vehicles in, on the other scenarios of the batch, on threads, or on
+which controller drove the other vehicles. It is SplitMix64's output (Steele, Lea, Flood 2014) at
+a position worked out from its coordinates:
+
+    vehicle stream   seed_v = mix64(key ^ vid)               one per vehicle (State.vid, never reused)
+                     draw   = mix64(seed_v + (2 s + q) * GAMMA)    at step s, purpose q:
+                              q = NOISE (0) its acceleration noise, q = LOOK (1) its lane-change look
+    scenario stream  seed_s = mix64(key ^ SCENARIO_DOMAIN)
+                     draw   = mix64(seed_s + c * GAMMA)      c = State.rng[b, 1], counted up per draw:
+                              the AV placement offsets and the Poisson headways, which no vehicle drives
+
+with key = State.rng[b, 0] = mix64(seed + GAMMA), the scenario seed's key. mix64 is a bijection of
+64-bit words, so two vehicles never share a seed (vid < 2^63 < SCENARIO_DOMAIN), and each seed's
+positions are consecutive SplitMix64 outputs, a generator that passes BigCrush. The same human gets
+the same noise at the same step under any controller: common random numbers for every A/B.
+
+Normals use the 128-layer ziggurat (Marsaglia, Tsang 2000), which is exact, with its tables frozen
+as bits (microsim/ziggurat_tables.py). The layer index and the signed abscissa come from disjoint
+bits of one draw (Doornik's fix). About 97.2 % of draws take the fast path, a table look-up and a
+compare with no branch, so a loop of them vectorises (`normal_fast`); the rest (2.76 %: the top
+layer's always, 1.22 % rejected at a wedge, 0.057 % in the tail) go to
+`normal_edge`, which continues from a SplitMix64 stream seeded by the missed draw, and evaluates
+exp and log with this module's own polynomials (`exp_neg`, `log_unit`): the host's libm picks a
+variant per CPU, and its last bits would then decide a rejection.
 """
-import math
-
 import numba as nb
 import numpy as np
 
 from microsim.jit_cache import kernel
+from microsim.ziggurat_tables import FN, KN, R, WN
 
 _U64 = nb.uint64
-_R = 3.442619855899      # start of the ziggurat tail [-]
-_V = 9.91256303526217e-3  # area of each layer [-]
-_M1 = 2147483648.0        # 2^31
+GAMMA = 0x9E3779B97F4A7C15            # SplitMix64's increment, 2^64 / golden ratio, odd [-]
+SCENARIO_DOMAIN = 0x8000000000000000  # key ^ this seeds the scenario stream; vids stay below it [-]
+NOISE, LOOK = 0, 1                    # purposes of a vehicle's draws at a step [-]
+TO_UNIT = 1.0 / 9007199254740992.0    # 2^-53 [-]
 
-
-def _zig_tables():
-    kn = np.zeros(128, np.int64)
-    wn = np.zeros(128, np.float64)
-    fn = np.zeros(128, np.float64)
-    dn = tn = _R
-    q = _V / math.exp(-0.5 * dn * dn)
-    kn[0] = int((dn / q) * _M1)
-    kn[1] = 0
-    wn[0] = q / _M1
-    wn[127] = dn / _M1
-    fn[0] = 1.0
-    fn[127] = math.exp(-0.5 * dn * dn)
-    for i in range(126, 0, -1):
-        dn = math.sqrt(-2.0 * math.log(_V / dn + math.exp(-0.5 * dn * dn)))
-        kn[i + 1] = int((dn / tn) * _M1)
-        tn = dn
-        fn[i] = math.exp(-0.5 * dn * dn)
-        wn[i] = dn / _M1
-    return kn, wn, fn
-
-
-KN, WN, FN = _zig_tables()
+# exp and log of the edge path: Cody-Waite range reduction by ln 2 and a polynomial; the
+# tests bound the error against mpmath (tests/test_rng.py)
+LN2_HI = float.fromhex("0x1.62e42fee00000p-1")  # ln 2 with its last 32 bits zero: k * LN2_HI is exact for |k| < 2^20
+LN2_LO = float.fromhex("0x1.a39ef35793c76p-33")  # ln 2 - LN2_HI
+INV_LN2 = float.fromhex("0x1.71547652b82fep+0")  # 1 / ln 2
+SQRT_HALF = float.fromhex("0x1.6a09e667f3bcdp-1")  # sqrt(1/2)
+EXP_TERMS = 14  # Taylor terms of e^r for |r| <= ln(2)/2: the first left out is below 5e-18
+LOG_TERMS = 11  # terms of R's series for s^2 <= 0.0295: the first left out is below 1e-18
+EXP_MIN = -700.0  # [-] exp_neg's domain is [EXP_MIN, 0]; the edge path needs [-R^2 / 2, 0]
+_INV_FACT = np.array([1.0 / float(np.prod(np.arange(1, k + 1, dtype=np.float64))) for k in range(EXP_TERMS)])
+_LOG_R = np.array([2.0 / (2 * j + 3) for j in range(LOG_TERMS)])  # R = z (2/3 + z (2/5 + ...)), z = s^2
+_POW2_NEG = np.array([2.0 ** -k for k in range(64)])  # exact powers of two
 
 
 @kernel
-def _rotl(x, k):
-    return (x << _U64(k)) | (x >> _U64(64 - k))
+def mix64(z):
+    """SplitMix64's output function (Stafford's variant 13): a bijection of 64-bit words."""
+    z = _U64(z)  # every operand unsigned: numba turns a mix of int64 and uint64 into float64
+    z = (z ^ (z >> _U64(30))) * _U64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> _U64(27))) * _U64(0x94D049BB133111EB)
+    return z ^ (z >> _U64(31))
 
 
 @kernel
 def splitmix64(x):
-    """One step of splitmix64; returns (new_state, output)."""
-    x = x + _U64(0x9E3779B97F4A7C15)
-    z = x
-    z = (z ^ (z >> _U64(30))) * _U64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> _U64(27))) * _U64(0x94D049BB133111EB)
-    return x, z ^ (z >> _U64(31))
+    """One step of SplitMix64 from state x; returns (new_state, output)."""
+    x = _U64(x) + _U64(GAMMA)
+    return x, mix64(x)
 
 
 @kernel
-def seed_state(row, seed):
-    """Fill a 4-word xoshiro state from an integer seed via splitmix64."""
-    x = _U64(seed)
-    for k in range(4):
-        x, z = splitmix64(x)
-        row[k] = z
+def scenario_key(seed):
+    """The key of a scenario seed (State.rng[b, 0])."""
+    return mix64(_U64(seed) + _U64(GAMMA))
 
 
 @kernel
-def next_u64_r(s0, s1, s2, s3):
-    """xoshiro256** (Blackman, Vigna 2018) on a state held in four scalars: returns
-    (64-bit output, s0', s1', s2', s3'). A loop that carries the state in locals keeps it in
-    registers; stepping it in an array makes every draw a chain of stores and reloads."""
-    result = _rotl(s1 * _U64(5), 7) * _U64(9)
-    t = s1 << _U64(17)
-    s2 ^= s0
-    s3 ^= s1
-    s1 ^= s2
-    s0 ^= s3
-    s2 ^= t
-    s3 = _rotl(s3, 45)
-    return result, s0, s1, s2, s3
+def vehicle_seed(key, vid):
+    """The seed of vehicle vid's stream in the scenario of this key."""
+    return mix64(_U64(key) ^ _U64(vid))
 
 
 @kernel
-def next_u64(s):
-    """Next 64-bit output of state row s (4 uint64), stepped in place."""
-    r, s[0], s[1], s[2], s[3] = next_u64_r(s[0], s[1], s[2], s[3])
-    return r
+def step_word(s, purpose):
+    """(2 s + purpose) * GAMMA: the offset of step s's draw of this purpose in every vehicle's stream."""
+    return (_U64(2) * _U64(s) + _U64(purpose)) * _U64(GAMMA)
+
+
+@kernel
+def vehicle_draw(key, vid, word):
+    """The 64-bit draw of vehicle vid at the position `word` (step_word)."""
+    return mix64(vehicle_seed(key, vid) + _U64(word))
 
 
 @kernel
 def unit(u):
     """A 64-bit draw as a uniform double in [0, 1) with 53 random bits."""
-    return float(u >> _U64(11)) * (1.0 / 9007199254740992.0)
+    return float(_U64(u) >> _U64(11)) * TO_UNIT
 
 
 @kernel
-def _unit_open(u):
-    return (float(u >> _U64(11)) + 0.5) * (1.0 / 9007199254740992.0)
+def unit_open(u):
+    """A 64-bit draw as a uniform double in (0, 1), safe for log: 52 random bits and a half, so that
+    the largest value, 1 - 2^-53, is a double (with 53 bits the half would round up to 1)."""
+    return (float(_U64(u) >> _U64(12)) + 0.5) * (2.0 * TO_UNIT)
 
 
 @kernel
-def uniform(s):
-    """Uniform double in [0, 1) with 53 random bits."""
-    return unit(next_u64(s))
-
-
-@kernel
-def uniform_open(s):
-    """Uniform double in (0, 1), safe for log."""
-    return _unit_open(next_u64(s))
-
-
-@kernel
-def normal_r(s0, s1, s2, s3):
-    """Standard normal variate by the 128-layer ziggurat, on a state in four scalars:
-    returns (z, s0', s1', s2', s3'). Only the fast path is here, so it inlines into the
-    caller's loop; the rare rest is a call, because the whole algorithm inline made every draw
-    slower (docs/performance-log.md)."""
-    u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
+def normal_fast(u):
+    """The ziggurat's fast path on a draw u: (z, True) if it is accepted there, else (anything,
+    False), and then normal_edge(u) is the variate. No branch, so a loop of these vectorises."""
+    u = _U64(u)
     iz = np.int64(u & _U64(127))
-    # signed 32-bit abscissa from the top bits, disjoint from the layer bits
-    hz = np.int64(np.int32(np.uint32(u >> _U64(32))))
-    if abs(hz) < KN[iz]:
-        return hz * WN[iz], s0, s1, s2, s3
-    return _normal_edge(u, s0, s1, s2, s3)
+    hz = np.int64(np.int32(np.uint32(u >> _U64(32))))  # signed 32-bit abscissa, bits disjoint from iz's
+    return hz * WN[iz], abs(hz) < KN[iz]
 
 
 @kernel
-def _normal_edge(u, s0, s1, s2, s3):
-    """The ziggurat from a draw u that missed the fast path: the tail, the wedge test, and
-    new draws (checked against the fast path first) until one is accepted."""
+def normal_edge(u):
+    """The standard normal variate of draw u whatever path it takes: the fast path, the exact
+    tail beyond R (Marsaglia 1964) or the wedge test; the further draws it needs come from the
+    SplitMix64 stream seeded by u, so they too are a function of u alone."""
+    u = _U64(u)
+    x_s = u
     while True:
         iz = np.int64(u & _U64(127))
         hz = np.int64(np.int32(np.uint32(u >> _U64(32))))
         if abs(hz) < KN[iz]:
-            return hz * WN[iz], s0, s1, s2, s3
+            return hz * WN[iz]
         x = hz * WN[iz]
         if iz == 0:
-            # exact tail beyond R (Marsaglia 1964)
             while True:
-                u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
-                xt = -math.log(_unit_open(u)) / _R
-                u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
-                y = -math.log(_unit_open(u))
+                x_s, w = splitmix64(x_s)
+                xt = -log_unit(unit_open(w)) / R
+                x_s, w = splitmix64(x_s)
+                y = -log_unit(unit_open(w))
                 if y + y >= xt * xt:
                     break
-            return (_R + xt if hz > 0 else -(_R + xt)), s0, s1, s2, s3
-        u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
-        if FN[iz] + unit(u) * (FN[iz - 1] - FN[iz]) < math.exp(-0.5 * x * x):
-            return x, s0, s1, s2, s3
-        u, s0, s1, s2, s3 = next_u64_r(s0, s1, s2, s3)
+            return R + xt if hz > 0 else -(R + xt)
+        x_s, w = splitmix64(x_s)
+        if FN[iz] + unit(w) * (FN[iz - 1] - FN[iz]) < exp_neg(-0.5 * x * x):
+            return x
+        x_s, u = splitmix64(x_s)
 
 
 @kernel
-def normal(s):
-    """Standard normal variate of state row s (4 uint64), stepped in place."""
-    z, s[0], s[1], s[2], s[3] = normal_r(s[0], s[1], s[2], s[3])
-    return z
+def normal(u):
+    """The standard normal variate of a 64-bit draw u."""
+    z, hit = normal_fast(u)
+    return z if hit else normal_edge(u)
 
 
 @kernel
-def exponential(s, mean):
-    """Exponential variate with the given mean."""
-    return -mean * math.log(uniform_open(s))
+def exp_neg(x):
+    """e^x for EXP_MIN <= x <= 0, within 1.1 ulp of the exact value (benchmarks.rng_quality; within
+    1 ulp of the correctly rounded one, tests/test_rng.py), from + - * only: x = k ln 2 + r
+    with |r| <= ln(2)/2 (Cody-Waite, k * LN2_HI exact), e^r by Horner, times the exact 2^k."""
+    k = np.int64(np.floor(x * INV_LN2 + 0.5))  # round(x / ln 2), k <= 0
+    r = (x - k * LN2_HI) - k * LN2_LO
+    e = _INV_FACT[EXP_TERMS - 1]
+    for j in range(EXP_TERMS - 2, 0, -1):
+        e = e * r + _INV_FACT[j]
+    e = 1.0 + e * r  # e^r - 1 by Horner and the 1 added last: the rounding of the sum is the last one
+    m = -k
+    while m >= 63:
+        e *= _POW2_NEG[63]
+        m -= 63
+    return e * _POW2_NEG[m]
+
+
+@kernel
+def log_unit(u):
+    """ln u for 0 < u <= 1, within 0.78 ulp of the exact value (benchmarks.rng_quality; tests/test_rng.py),
+    from + - * / only, as fdlibm's log:
+    u = 2^k m with m in [sqrt(1/2), sqrt(2)), f = m - 1 (exact), s = f / (2 + f), and
+    ln m = f - (f^2/2 - s (f^2/2 + R)), R = sum_j 2 s^2j / (2j + 1), so the rounding of s only
+    touches a correction term."""
+    k = 0
+    m = u
+    while m < _POW2_NEG[32]:
+        m *= 4294967296.0  # 2^32, exact
+        k -= 32
+    while m < SQRT_HALF:
+        m *= 2.0
+        k -= 1
+    f = m - 1.0
+    s = f / (2.0 + f)
+    z = s * s
+    r = _LOG_R[LOG_TERMS - 1]
+    for j in range(LOG_TERMS - 2, -1, -1):
+        r = r * z + _LOG_R[j]
+    r *= z
+    hfsq = 0.5 * f * f
+    return k * LN2_HI - ((hfsq - (s * (hfsq + r) + k * LN2_LO)) - f)
+
+
+@kernel
+def scenario_draw(row):
+    """The scenario stream's next 64-bit draw; row is State.rng[b] (key, count), counted up."""
+    c = row[1]
+    row[1] = c + _U64(1)
+    return mix64(mix64(row[0] ^ _U64(SCENARIO_DOMAIN)) + c * _U64(GAMMA))
+
+
+@kernel
+def uniform(row):
+    """The scenario stream's next uniform double in [0, 1)."""
+    return unit(scenario_draw(row))
+
+
+@kernel
+def exponential(row, mean):
+    """The scenario stream's next exponential variate with the given mean."""
+    return -mean * log_unit(unit_open(scenario_draw(row)))
+
+
+@kernel
+def vehicle_seeds(keys, vid, out):
+    """out[b, i] = vehicle_seed(keys[b], vid[b, i]) for every slot (a free slot's is never read)."""
+    for b in range(vid.shape[0]):
+        for i in range(vid.shape[1]):
+            out[b, i] = vehicle_seed(keys[b], vid[b, i])
 
 
 def make_states(seeds):
-    """(B, 4) uint64 xoshiro states, one per seed."""
-    out = np.zeros((len(seeds), 4), np.uint64)
+    """(B, 2) uint64 rows of State.rng: each seed's key, and a zero count."""
+    out = np.zeros((len(seeds), 2), np.uint64)
     for b, sd in enumerate(seeds):
-        seed_state(out[b], np.uint64(int(sd) & (2**64 - 1)))
+        out[b, 0] = scenario_key(np.uint64(int(sd) & (2**64 - 1)))
     return out

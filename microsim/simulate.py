@@ -17,7 +17,7 @@ from microsim.params import pack
 from microsim.record import RecordBuffers
 from microsim.kernels.lane_passes import LANE_RUN
 from microsim.kernels.work import make_work
-from microsim.state import Data, copy_state, make_state, no_data, scenarios_of
+from microsim.state import Data, copy_state, make_state, no_data, scenarios_of, set_streams
 
 _MODELS, _ = setup_arrays()
 assert SETUP_NAMES == ("rav4", "paper-code")  # the kernel's two fuel columns, in this order
@@ -42,7 +42,8 @@ class Result:
 BATCH_FIELDS = (("road.kind", lambda c: c.road.kind), ("road.lanes", lambda c: c.road.lanes),
                 ("sim.dt", lambda c: c.sim.dt), ("sim.warmup", lambda c: c.sim.warmup),
                 ("sim.horizon", lambda c: c.sim.horizon), ("capacity", lambda c: c.capacity()),
-                ("obs.history", lambda c: c.obs.history), ("obs.every", lambda c: c.obs.every))
+                ("obs.history", lambda c: c.obs.history), ("obs.every", lambda c: c.obs.every),
+                ("sim.metrics", lambda c: c.sim.metrics))
 
 
 def batch_key(cfg):
@@ -109,9 +110,11 @@ class Stepper:
     no policy and no collected pairs; `lane_run` is the vehicles per run of a lane (results do not
     depend on it: tests/test_lane_passes.py). `Stepper.of(configs)` builds P and the policies from configs."""
 
-    def __init__(self, P, state, rec=None, pol=None, data=None, lane_run=LANE_RUN):
+    def __init__(self, P, state, rec=None, pol=None, data=None, lane_run=LANE_RUN, metrics="full"):
         B, N = state.x.shape
         self.P, self.state = P, state
+        # the step's metrics block is compiled in for a value and out for None (numba prunes the branch)
+        self.full = None if metrics == "lean" else 1
         self.rec = (rec if rec is not None else RecordBuffers.none(B, N)).arrays()
         self.pol = pol if pol is not None else no_policy()
         self.data = data if data is not None else no_data(B)
@@ -125,13 +128,13 @@ class Stepper:
         _check_batch(configs)
         pol, index = load_policies(configs)
         P = np.stack([pack(c, policy=k) for c, k in zip(configs, index)])
-        return cls(P, make_state(configs) if state is None else state, pol=pol)
+        return cls(P, make_state(configs) if state is None else state, pol=pol, metrics=configs[0].sim.metrics)
 
     def _call(self, k):
         # hand scenarios to threads one at a time: cells of a grid differ in cost (their vehicle
         # counts), and static halves left one thread idle at the end of every chunk of steps
         with numba.parallel_chunksize(1):
-            run_batch(self.P, self.state, self.work, k, _MODELS, COEFFS, self.rec, self.pol, self.data)
+            run_batch(self.P, self.state, self.work, k, _MODELS, COEFFS, self.rec, self.pol, self.data, self.full)
 
     def step(self, n_steps=1, bar=None, chunk=250):
         """Advance every scenario n_steps (in chunks, updating `bar`); returns the wall time [s]."""
@@ -219,8 +222,7 @@ def warm_states(configs, use_cache=True, threads=None, progress=False):
 
 def reseed(state, seeds):
     """Give each scenario of a state a fresh random stream (e.g. many rollouts from one cached warm-up)."""
-    from microsim.rng import make_states
-    state.rng[:] = make_states(seeds)
+    set_streams(state, np.arange(len(state.rng)), seeds)
 
 
 def simulate(configs, *, threads=None, record=False, progress=False, use_cache=None, state=None,

@@ -20,7 +20,7 @@ from microsim.accumulators import NACC
 from microsim.io import write_npz
 from microsim.state import State, scenarios_of
 
-SNAPSHOT_VERSION = 7  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
+SNAPSHOT_VERSION = 8  # bump whenever the step's semantics change, so stale cached warm-ups are not reused
 
 
 def save(path, state, b=None, meta=None):

@@ -12,7 +12,7 @@ Fields (B scenarios, L lanes, N vehicle slots per scenario):
     count        (B, L)    int32    vehicles in each lane
     free         (B, N)    int32    stack of free slots
     n_free       (B,)      int64    height of the free stack
-    rng          (B, 4)    uint64   xoshiro256** state of each scenario
+    rng          (B, 2)    uint64   each scenario's key and its scenario stream's count of draws (microsim.rng)
     step         (B,)      int64    steps taken since t = 0 [-]
     next_arrival (B, L)    float64  time of the next inflow arrival per lane [s]
     waiting      (B, L)    int64    vehicles queued upstream of the entry, per lane [-]
@@ -26,6 +26,7 @@ Fields (B scenarios, L lanes, N vehicle slots per scenario):
                                     then grows them in a loop that vectorises)
     vid          (B, N)    int64    the vehicle's id, never reused within a run: its creation order on a
                                     ring, the count of insertions before it on an open road [-]
+    vseed        (B, N)    uint64   the seed of the vehicle's random stream, rng.vehicle_seed(key, vid)
     placed       (B,)      bool     the end-of-warm-up AV placement has run (at the start of the first
                                     window step, or earlier by an external caller: microsim.external)
     wait         (B, N)    float64  time the vehicle has been stopped at its lane's end, 0 elsewhere [s]
@@ -61,6 +62,7 @@ class State(NamedTuple):
     hist_n: np.ndarray
     seg: np.ndarray
     vid: np.ndarray
+    vseed: np.ndarray
     placed: np.ndarray
     wait: np.ndarray
 
@@ -97,11 +99,11 @@ def empty_state(batch, lanes, capacity, history=0):
         lane=np.zeros((B, N), np.int32), active=np.zeros((B, N), np.bool_), is_av=np.zeros((B, N), np.bool_),
         order=np.full((B, L, N), -1, np.int32), count=np.zeros((B, L), np.int32),
         free=free, n_free=np.full(B, N, np.int64),
-        rng=np.zeros((B, 4), np.uint64), step=np.zeros(B, np.int64),
+        rng=np.zeros((B, 2), np.uint64), step=np.zeros(B, np.int64),
         next_arrival=np.zeros((B, L)), waiting=np.zeros((B, L), np.int64), av_credit=np.zeros((B, L)),
         acc=np.zeros((B, A.NACC)),
         hist=np.zeros((B, N, history, 3)), hist_n=np.zeros((B, N), np.int64), seg=np.zeros((B, 3, N)),
-        vid=np.zeros((B, N), np.int64), placed=np.zeros(B, np.bool_), wait=np.zeros((B, N)),
+        vid=np.zeros((B, N), np.int64), vseed=np.zeros((B, N), np.uint64), placed=np.zeros(B, np.bool_), wait=np.zeros((B, N)),
     )
 
 
@@ -114,13 +116,23 @@ def make_state(configs):
     c0 = configs[0]
     L, N = c0.road.lanes, max(c.capacity() for c in configs)
     st = empty_state(len(configs), L, N, c0.obs.history)
-    st.rng[:] = _rng.make_states([c.sim.seed for c in configs])
     for b, c in enumerate(configs):
         if c.is_ring:
             _place_ring(st, b, c)
         else:
             _stagger_inflow(st, b, c)
+    set_streams(st, np.arange(len(configs)), [c.sim.seed for c in configs])
     return st
+
+
+def set_streams(st, rows, seeds):
+    """Give scenarios `rows` the random streams of `seeds`: their keys, a zero scenario count, and
+    every slot's vehicle seed under the new key (microsim/rng.py)."""
+    rows = np.asarray(rows, np.int64)
+    st.rng[rows] = _rng.make_states(seeds)
+    vseed = np.empty(st.vid[rows].shape, np.uint64)
+    _rng.vehicle_seeds(st.rng[rows, 0].copy(), np.ascontiguousarray(st.vid[rows]), vseed)
+    st.vseed[rows] = vseed
 
 
 def _place_ring(st, b, c):

@@ -8,13 +8,14 @@ from microsim import rng
 
 
 def place(st, b, vehicles, slots, free=None):
-    """Put vehicles [(lane, x [m], v [m/s], is_av, a [m/s^2]), ...] into scenario b of an empty State,
-    the k-th into slot slots[k]; lane lists sorted front first (ties in placement order); the free
+    """Put vehicles [(lane, x [m], v [m/s], is_av, a [m/s^2]), ...] into scenario b of an empty State whose
+    stream is set, the k-th (vehicle id k) into slot slots[k]; lane lists sorted front first (ties in placement order); the free
     stack becomes `free` (bottom first), by default the slots left over, in the order given."""
     for k, (lane, x, v, av, a) in enumerate(vehicles):
         i = slots[k]
         st.x[b, i], st.v[b, i], st.a[b, i], st.lane[b, i] = x, v, a, lane
         st.active[b, i], st.is_av[b, i] = True, av
+        st.vid[b, i], st.vseed[b, i] = k, rng.vehicle_seed(st.rng[b, 0], k)  # under the stream already set
     for lane in range(st.order.shape[1]):
         in_lane = sorted((k for k, veh in enumerate(vehicles) if veh[0] == lane), key=lambda k: -vehicles[k][1])
         st.order[b, lane, :len(in_lane)] = [slots[k] for k in in_lane]
@@ -57,6 +58,6 @@ def compute_accelerations(st, wk, P, lanes):
     from microsim.params import GEO, read
     from microsim.state import no_data
     p = read(P, 0)
-    advance_lanes(p, P[0, GEO:], 0, int(st.step[0]), st, wk, lanes, st.rng[0], policy.empty(), no_data(1),
-                  setup_arrays()[0], COEFFS, True, False)
+    advance_lanes(p, P[0, GEO:], 0, int(st.step[0]), st, wk, lanes, policy.empty(), no_data(1),
+                  setup_arrays()[0], COEFFS, True, False, 1)
     return p

@@ -6,13 +6,14 @@ each lane by position afresh at every phase, the free stack is a Python list, th
 (IDM, posted-limit cap, Follower Stopper, MOBIL, ballistic update with its safety bound, the
 fuel polynomials) are spelled out below in plain Python, and the fuel coefficients are copied
 from the table of docs/model.md section 7 rather than imported. Only the scalar random draws of
-`microsim.rng` are shared, so that the reference consumes the same stream in the same order:
+`microsim.rng` are shared, and the reference works out where each comes from on its own:
 
-    1. at the warm-up step (AV mode only): one uniform per lane, lanes ascending (AV offsets)
-    2. one normal per noisy vehicle, in lane order (lanes ascending, front vehicle first)
-    3. one uniform per human who might reconsider its lane (only if frequency*dt < 1),
-       lanes ascending, front vehicle first
-    4. inflow: one exponential per arrival (Poisson headways only), lanes ascending
+    1. each noisy vehicle's normal and each human's lane-change look (only if frequency*dt < 1):
+       the vehicle's own draw at the step, from the scenario key and its id (not the kernels'
+       stored seed), in any order
+    2. the scenario stream, in order: at the warm-up step (AV mode only) one uniform per lane,
+       lanes ascending (AV offsets); inflow, one exponential per arrival (Poisson headways only),
+       lanes ascending
 
 The step is one plain function per phase of docs/architecture.md ("Phases of one step"), each
 taking its inputs as arguments, and `reference_step` calls them in the kernel's order:
@@ -85,7 +86,7 @@ from microsim import geometry as GEO  # only the column layout of the packed row
 from microsim import params as PP
 from microsim.modes import Controller, Headways, LimitModel, RoadKind
 from microsim.kernels.boundaries import AV_CREDIT_EPS
-from microsim.rng import exponential, normal, uniform
+from microsim.rng import LOOK, NOISE, exponential, normal, step_word, uniform, unit, vehicle_draw
 
 # ---- fuel fits, copied from docs/model.md section 7 -------------------------------------------
 # (C0, C1, C2, C3, p0, p1, p2, q0, q1)
@@ -141,6 +142,7 @@ class RefState:
     is_av: np.ndarray
     free: list
     rng: np.ndarray
+    vid: np.ndarray  # (N,) each slot's vehicle id
     step: int
     next_arrival: np.ndarray
     waiting: np.ndarray
@@ -166,7 +168,7 @@ def from_state(st, b):
         x=st.x[b].astype(np.float64).copy(), v=st.v[b].astype(np.float64).copy(),
         a=st.a[b].astype(np.float64).copy(), lane=st.lane[b].astype(np.int64).copy(),
         active=st.active[b].astype(bool).copy(), is_av=st.is_av[b].astype(bool).copy(),
-        free=[int(s) for s in st.free[b, :int(st.n_free[b])]], rng=st.rng[b].copy(), step=int(st.step[b]),
+        free=[int(s) for s in st.free[b, :int(st.n_free[b])]], rng=st.rng[b].copy(), vid=st.vid[b].copy(), step=int(st.step[b]),
         next_arrival=st.next_arrival[b].astype(np.float64).copy(), waiting=st.waiting[b].astype(np.int64).copy(),
         av_credit=st.av_credit[b].astype(np.float64).copy(), acc=st.acc[b].astype(np.float64).copy(),
         seg=st.seg[b].T.astype(np.float64).copy(),  # (N, 3) here: a row per slot
@@ -496,6 +498,12 @@ def leader_of(p, order, k, x, v):
     return None
 
 
+def own_draw(s, i, purpose):
+    """Slot i's vehicle's 64-bit draw of this purpose at the state's step (docs/architecture.md, "Random numbers")."""
+    word = np.uint64(step_word(np.uint64(s.step), purpose))  # uint64 throughout: numba types an int above 2^63 as int64
+    return np.uint64(vehicle_draw(s.rng[0], np.uint64(s.vid[i]), word))
+
+
 def place_avs(p, s):
     """Phase 0, end of warm-up: per-lane credits mark AVs upstream of the slow segment (docs/model.md section 4)."""
     for l in range(s.n_lanes):
@@ -520,7 +528,7 @@ def accelerations(p, s, orders, named=None):
     for o in orders:
         for k, i in enumerate(o):
             if sig > 0.0 and not controlled(p, s, i):  # one normal per noisy vehicle, in lane order, front first
-                accels.noise[i] = sig * normal(s.rng)
+                accels.noise[i] = sig * normal(own_draw(s, i, NOISE))
             ld = leader_of(p, o, k, s.x, s.v)
             E = math.inf  # the end of the vehicle's lane interval (roads of segments)
             if p.segmented:
@@ -660,7 +668,7 @@ def lane_change_proposals_geo(p, s, orders, a_cmd, named):
         for k, i in enumerate(o):
             look = False
             if not s.is_av[i]:
-                look = p_look >= 1.0 or uniform(s.rng) < p_look
+                look = p_look >= 1.0 or unit(own_draw(s, i, LOOK)) < p_look
             if not look and not must_change(p, s.x[i], stretch_of(p, s, i)[1]):
                 continue
             best = None
@@ -682,7 +690,7 @@ def lane_change_proposals(p, s, orders, a_cmd):
         for k, i in enumerate(o):
             if s.is_av[i]:
                 continue
-            if p_look < 1.0 and uniform(s.rng) >= p_look:
+            if p_look < 1.0 and unit(own_draw(s, i, LOOK)) >= p_look:
                 continue
             best = None
             for tl in (l - 1, l + 1):  # right first: it wins a tie
@@ -748,24 +756,34 @@ def count_safety(p, s, x, v, ld, v1, code, a_m):
     return a_m
 
 
+def fixed_point(x, wide=False):
+    """x >= 0 on the sums' grid (docs/model.md section 7): a whole number of 2^-32 (wide: 2^-26) rounded half
+    up, after clipping at 2^10 (wide: 2^16); NaN counts as the clip."""
+    bits, top = (26, 2.0**16) if wide else (32, 2.0**10)
+    x = top if x != x else min(x, top)
+    return math.floor(x * 2.0**bits + 0.5) * 2.0**-bits
+
+
 def accumulate(p, s, i, x, v, x1, v1, a_m, raw):
-    """Add an evaluated vehicle-step to the network metrics; returns paper_metrics' tuple (docs/model.md section 7)."""
+    """Add an evaluated vehicle-step to the network metrics, each value on the sums' fixed-point grid;
+    returns paper_metrics' tuple (docs/model.md section 7)."""
     is_av = bool(s.is_av[i])
     s.acc[ACC.VEH_STEPS] += 1.0
     s.acc[ACC.AV_STEPS] += float(is_av)
-    s.acc[ACC.SUM_V] += v
-    s.acc[ACC.SUM_V2] += v * v
-    s.acc[ACC.DIST] += x1 - x
-    s.acc[ACC.SUM_ABS_A] += abs(a_m)
-    s.acc[ACC.SUM_ABS_A_REAL] += abs((v1 - v) / p.dt)
+    s.acc[ACC.SUM_V] += fixed_point(v)
+    s.acc[ACC.SUM_V2] += fixed_point(v * v, wide=True)
+    s.acc[ACC.DIST] += fixed_point(x1 - x)
+    s.acc[ACC.SUM_ABS_A] += fixed_point(abs(a_m))
+    s.acc[ACC.SUM_ABS_A_REAL] += fixed_point(abs((v1 - v) / p.dt))
     fuel = []
     for col, human_model, av_model in FUEL_SETUPS:
-        fuel.append(fuel_rate(av_model if is_av else human_model, v, a_m) * p.dt)
-        s.acc[col] += fuel[-1]
+        rate = fuel_rate(av_model if is_av else human_model, v, a_m)
+        fuel.append(rate * p.dt)  # the segments take the rate as it is
+        s.acc[col] += fixed_point(rate) * p.dt
     if p.approach_start <= x:
         s.acc[ACC.N_APPROACH] += 1.0
-        s.acc[ACC.SUM_V_APPROACH] += v
-    return i, abs(raw), x1 - x, fuel[0], fuel[1]
+        s.acc[ACC.SUM_V_APPROACH] += fixed_point(v)
+    return i, fixed_point(abs(raw), wide=True), x1 - x, fuel[0], fuel[1]
 
 
 def move(p, s, accels, eval_window):
@@ -904,6 +922,7 @@ def enter(p, s, l, x_in, v_in, avs):
             s.av_credit[l] -= 1.0
             new_av = True
     s.is_av[i] = new_av
+    s.vid[i] = int(s.acc[ACC.ENTERED])
     s.seg[i] = 0.0
     s.wait[i] = 0.0
     s.waiting[l] -= 1

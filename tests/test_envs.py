@@ -151,7 +151,8 @@ def test_episodes_truncate_at_the_horizon_and_rewards_are_their_components():
         v, x = st.v[0].copy(), st.x[0].copy()
         _, reward, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, np.float32))
         assert truncated == (step == 4) and not terminated
-        assert info["speed_m_per_s"] == pytest.approx(v.mean(), rel=1e-12)
+        # the sums are fixed point: each speed on a grid of 2^-32 m/s, so the mean is within 2^-33 of it
+        assert info["speed_m_per_s"] == pytest.approx(v.mean(), rel=1e-12, abs=2.0**-33)
         assert info["throughput_veh_per_s"] == pytest.approx((st.x[0] - x).sum() / 260.0 / 0.4, rel=1e-9)
         assert 0.0 < info["energy_g_per_m"] < 1.0 and 0.0 <= info["accel_abs_m_per_s2"] < 5.0
         assert reward == pytest.approx(w.energy * info["energy_g_per_m"] + w.accel * info["accel_abs_m_per_s2"]

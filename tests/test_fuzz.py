@@ -202,10 +202,12 @@ def test_a_case_prints_as_a_replay_line_that_round_trips():
 
 @pytest.fixture(scope="module")
 def drawn():
-    """Cases as the command line's first draws them (seed 0), without running them: 1000, for the 30
-    pairs of preset and controller (600 left the ring with fs out)."""
+    """Cases as the command line's first draws them (seed 0), without running them: 2000, for the 30
+    pairs of preset and controller and the rarer roads. Hypothesis mines literals from the project's
+    source for its draws, so an edit anywhere can move them: with 1000 cases, one such edit left no
+    road with two on-ramps, where 2000 had 8."""
     out = []
-    fuzz.explore(1000, 0, out.append)
+    fuzz.explore(2000, 0, out.append)
     return out
 
 

@@ -489,8 +489,8 @@ def test_one_fused_pass_equals_the_two_passes_of_a_lane_change_step(preset, over
         for st, passes in ((one, [(True, True)]), (two, [(True, False), (False, True)])):
             wk = make_work(1, st.order.shape[1], st.x.shape[1])
             for do_accel, do_move in passes:
-                advance_lanes(p, geo, 0, int(st.step[0]), st, wk, cfg.road.lanes, st.rng[0], policy.empty(),
-                              no_data(1), models, COEFFS, do_accel, do_move)
+                advance_lanes(p, geo, 0, int(st.step[0]), st, wk, cfg.road.lanes, policy.empty(),
+                              no_data(1), models, COEFFS, do_accel, do_move, 1)
             st.step[0] += 1
     for name in State._fields:
         assert_array_equal(getattr(one, name), getattr(two, name), err_msg=name)

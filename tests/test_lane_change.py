@@ -8,6 +8,7 @@ from microsim import scenarios
 from microsim.kernels.lane_change import best_change, mobil, propose
 from microsim.kernels.lanes import insertion_index
 from microsim.params import pack, read
+from microsim.rng import LOOK, step_word
 
 
 def _cfg(**ov):
@@ -20,7 +21,7 @@ def _proposals(cfg, vehicles):
     st, wk, P = highway_state(cfg, vehicles)
     p = compute_accelerations(st, wk, P, cfg.road.lanes)
     n = propose(p, st.x[0], st.v[0], wk.free_term[0], wk.cap[0], wk.a_cmd[0], st.is_av[0], st.order[0], st.count[0],
-                st.rng[0], cfg.road.lanes, wk.prop[0], wk.prop_tl[0], wk.prop_j[0], wk.prop_nf[0], wk.prop_a[0],
+                st.vseed[0], step_word(st.step[0], LOOK), cfg.road.lanes, wk.prop[0], wk.prop_tl[0], wk.prop_j[0], wk.prop_nf[0], wk.prop_a[0],
                 wk.prop_raw[0], wk.lc_rows[0], wk.lc_x[0])
     return [(int(wk.prop[0, m]), int(wk.prop_tl[0, m])) for m in range(n)], st
 
@@ -122,7 +123,7 @@ def test_the_filter_drops_no_change(seed, n, av_share, polite):
     p = compute_accelerations(st, wk, P, lanes)
     expected = _every_candidate(p, st, wk, lanes)
     m = propose(p, st.x[0], st.v[0], wk.free_term[0], wk.cap[0], wk.a_cmd[0], st.is_av[0], st.order[0], st.count[0],
-                st.rng[0], lanes, wk.prop[0], wk.prop_tl[0], wk.prop_j[0], wk.prop_nf[0], wk.prop_a[0], wk.prop_raw[0],
+                st.vseed[0], step_word(st.step[0], LOOK), lanes, wk.prop[0], wk.prop_tl[0], wk.prop_j[0], wk.prop_nf[0], wk.prop_a[0], wk.prop_raw[0],
                 wk.lc_rows[0], wk.lc_x[0])
     got = [(int(wk.prop[0, q]), int(wk.prop_tl[0, q]), int(wk.prop_j[0, q]), int(wk.prop_nf[0, q]),
             float(wk.prop_a[0, q]), float(wk.prop_raw[0, q])) for q in range(m)]

@@ -22,6 +22,8 @@ END_SPEEDS = (5.0, 6.0, 7.0)                    # [m/s]
 DESIRED_OUTFLOW = (1130.0, 1260.0, 1373.0)      # [veh/h/lane] measured under "desired" before this change
 SLOW_START = 2109.0                             # [m] i210 geometry: 600 m entry + 1609 m section - 100 m
 
+RAW_GRID = 2.0**-27  # [m/s^2] the largest rounding of one raw command in the metric sums
+
 
 def _equilibrium_flow(u):
     """v / (s_e(v) + length) at v = u [veh/h]."""
@@ -102,9 +104,10 @@ def test_paper_accel_is_the_step_mean_of_raw_commands_before_the_bounds():
     a_follow = _idm_raw(15.0, 10.0, 1000.0 - 5.0 - 983.0)
     assert a_follow < -4.5
     m = scenario_metrics(st.acc[0], cfg, 2, 0)
-    assert m["accel_abs_mean_paper"] == pytest.approx((abs(a_lead) + abs(a_follow)) / 2.0, rel=1e-12)
+    # each |raw| is summed on a grid of 2^-26 m/s^2 (docs/model.md section 7): within 2^-27 of it
+    assert m["accel_abs_mean_paper"] == pytest.approx((abs(a_lead) + abs(a_follow)) / 2.0, rel=1e-12, abs=RAW_GRID)
     assert m["safety_interventions"] == 0
-    assert m["accel_abs_mean"] == pytest.approx((abs(a_lead) + 4.5) / 2.0, rel=1e-12)
+    assert m["accel_abs_mean"] == pytest.approx((abs(a_lead) + 4.5) / 2.0, rel=1e-12, abs=2.0**-33)  # a 2^-32 grid
 
 
 def test_paper_accel_averages_per_step_means_not_vehicle_steps():
@@ -122,7 +125,7 @@ def test_paper_accel_averages_per_step_means_not_vehicle_steps():
     a2 = _idm_raw(v2, 8.0 + a_far * 0.4, x_far - 5.0 - x2)
     want = ((abs(a_far) + abs(a1)) / 2.0 + abs(a2)) / 2.0
     assert m["vehicle_steps_control_range"] == 3
-    assert m["accel_abs_mean_paper"] == pytest.approx(want, rel=1e-9)
+    assert m["accel_abs_mean_paper"] == pytest.approx(want, rel=1e-9, abs=RAW_GRID)
 
 
 def test_segment_mpg_by_hand():
@@ -137,7 +140,8 @@ def test_segment_mpg_by_hand():
     assert m["mpg_segments_recorded"] == 2
     assert m["mpg_segments"] == pytest.approx(seg, rel=1e-12)
     network = (12 * 12.0 / METERS_PER_MILE) / gallons(12 * 0.4 * fuel_rate("rav4_2019_v2", 30.0, 0.0), "rav4")
-    assert m["mpg"] == pytest.approx(network, rel=1e-12)
+    # fuel rates and distances are summed on a grid of 2^-32 of their units: 1e-10 of 0.5 g/s or 12 m
+    assert m["mpg"] == pytest.approx(network, rel=1e-9)
     assert m["mpg"] > m["mpg_segments"]  # 60 m of fuel per 50 m recorded
     grams_p = 5 * 0.4 * fuel_rate("midsize_sedan_v1", 30.0, 0.0)
     seg_p = 50.0 / (METERS_PER_MILE * (1e-6 + gallons(grams_p, "paper-code")))

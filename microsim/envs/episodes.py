@@ -18,9 +18,8 @@ from microsim import external
 from microsim.envs.config import action_steps
 from microsim.envs.rewards import ScenarioComponents
 from microsim.envs.slots import arrange, gather_actions
-from microsim.rng import make_states
 from microsim.simulate import Stepper, set_threads, warm_states
-from microsim.state import copy_state
+from microsim.state import copy_state, set_streams
 
 MAX_SPEED = 100.0  # the largest speed limit a config allows, the top of the speed channels [m/s]
 STREAM_SEEDS = 2**63  # episode streams are seeded from [0, this) [-]
@@ -88,7 +87,7 @@ class EpisodeBatch:
             return
         for f in self.state._fields:
             getattr(self.state, f)[rows] = getattr(self.warm, f)[rows]
-        self.state.rng[rows] = make_states([int(s) for s in stream_seeds])
+        set_streams(self.state, rows, [int(s) for s in stream_seeds])
         self.held[rows] = -1
 
     def observe(self):

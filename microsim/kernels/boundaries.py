@@ -5,7 +5,7 @@ from microsim import accumulators as ACC
 from microsim.kernels.lane_ends import inflow_of, interval
 from microsim.kernels.lanes import drop_front
 from microsim.kernels.longitudinal import human_accel
-from microsim.rng import exponential, uniform
+from microsim.rng import exponential, uniform, vehicle_seed
 from microsim.modes import Controller, Headways
 
 AV_CREDIT_EPS = 1e-9  # [-] so that n vehicles at share 1/n give exactly one AV despite rounding
@@ -131,6 +131,7 @@ def _insert(p, b, st, l, x_in, v_in, m, avs):
     st.lane[b, i] = l
     st.active[b, i] = True
     st.vid[b, i] = int(st.acc[b, ACC.ENTERED])
+    st.vseed[b, i] = vehicle_seed(st.rng[b, 0], st.vid[b, i])
     is_av = False
     if avs:
         st.av_credit[b, l] += p.penetration

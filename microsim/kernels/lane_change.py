@@ -20,7 +20,7 @@ from microsim.kernels.lanes import insertion_index, rebuild_lane
 from microsim.kernels.yielding import YIELD_URGENCY
 from microsim.kernels.longitudinal import bound_human, human_accel_parts, human_raw
 from microsim.modes import RoadKind
-from microsim.rng import next_u64_r, unit
+from microsim.rng import LOOK, mix64, step_word, unit
 
 
 @kernel
@@ -74,22 +74,20 @@ def _lane_positions(x, order, count, n_lanes, xs):
 
 
 @kernel
-def _candidates(is_av, order, count, l, p_look, buf, r0, r1, r2, r3):
-    """List the ranks of lane l's humans who reconsider this step, front first; returns (their
-    number, the stream). One uniform per human in lane order, as always, but the draw only
-    decides whether the counter moves on (the entry is written either way): a branch on it
-    would be mispredicted for about every other human."""
+def _candidates(is_av, order, count, l, p_look, buf, vseed, word):
+    """List the ranks of lane l's humans who reconsider this step, front first; returns their
+    number. Each human's look is its own uniform at this step (microsim.rng, `word` =
+    step_word(s, LOOK)), and only decides whether the counter moves on (the entry is written
+    either way): a branch on it would be mispredicted for about every other human."""
     m = 0
     for k in range(count[l]):
-        if is_av[np.uint64(order[l, k])]:
+        i = np.uint64(order[l, k])
+        if is_av[i]:
             continue
-        look = True
-        if p_look < 1.0:
-            u, r0, r1, r2, r3 = next_u64_r(r0, r1, r2, r3)
-            look = unit(u) < p_look
+        look = p_look >= 1.0 or unit(mix64(vseed[i] + word)) < p_look
         buf[_K, m], buf[_FLAGS, m] = k, 0
         m += look
-    return m, r0, r1, r2, r3
+    return m
 
 
 @kernel
@@ -212,7 +210,7 @@ def best_change(p, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l, k, j
 
 
 @kernel
-def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, prop_tl, prop_j, prop_nf, prop_a,
+def propose(p, x, v, free, cap, a_cmd, is_av, order, count, vseed, word, n_lanes, prop, prop_tl, prop_j, prop_nf, prop_a,
             prop_raw, buf, xs):
     """Generate phase: humans who reconsider this step propose their best safe, worthwhile change.
 
@@ -230,9 +228,8 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
     ring = int(p.road_kind) == RoadKind.RING
     n_prop = 0
     _lane_positions(x, order, count, n_lanes, xs)
-    r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]
     for l in range(n_lanes):
-        m, r0, r1, r2, r3 = _candidates(is_av, order, count, l, p_look, buf, r0, r1, r2, r3)
+        m = _candidates(is_av, order, count, l, p_look, buf, vseed, word)
         for tl in (l - 1, l + 1):
             if 0 <= tl < n_lanes:
                 _insertion(xs, count, l, tl, p.veh_length, buf, m)
@@ -244,7 +241,6 @@ def propose(p, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, p
                                                  buf[_K, q], buf[_J_R, q], buf[_J_L, q], ring)
             n_prop = _add_proposal(order[l, buf[_K, q]], tl, j, nf, a_new, raw, prop, prop_tl, prop_j, prop_nf,
                                    prop_a, prop_raw, n_prop)
-    rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     return n_prop
 
 
@@ -324,10 +320,10 @@ def best_change_geo(p, geo, x, v, free, cap, a_cmd, is_av, order, count, n_lanes
 
 
 @kernel
-def propose_geo(p, geo, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes, prop, prop_tl, prop_j, prop_nf,
+def propose_geo(p, geo, x, v, free, cap, a_cmd, is_av, order, count, vseed, word, n_lanes, prop, prop_tl, prop_j, prop_nf,
                 prop_a, prop_raw, buf, xs):
-    """`propose` on a road of segments: every human who reconsiders (one uniform each, in lane order,
-    as always) and every vehicle within lc_mand of its lane's end is evaluated exactly by
+    """`propose` on a road of segments: every human who reconsiders (its own look at the step) and
+    every vehicle within lc_mand of its lane's end is evaluated exactly by
     `best_change_geo`, in lane order, front first. A lane that, like its neighbours, runs the whole
     road is the straight road's: there `best_change_geo` is `best_change`, so its candidates go
     through `propose`'s exact filter instead (the same proposals, bit for bit, for a fraction of
@@ -335,11 +331,10 @@ def propose_geo(p, geo, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes
     p_look = p.lc_freq * p.dt
     n_prop = 0
     _lane_positions(x, order, count, n_lanes, xs)
-    r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]
     for l in range(n_lanes):
         if (LE.full_lane(geo, l) and (l == 0 or LE.full_lane(geo, l - 1))
                 and (l + 1 == n_lanes or LE.full_lane(geo, l + 1))):
-            m, r0, r1, r2, r3 = _candidates(is_av, order, count, l, p_look, buf, r0, r1, r2, r3)
+            m = _candidates(is_av, order, count, l, p_look, buf, vseed, word)
             for tl in (l - 1, l + 1):
                 if 0 <= tl < n_lanes:
                     _insertion(xs, count, l, tl, p.veh_length, buf, m)
@@ -356,15 +351,11 @@ def propose_geo(p, geo, x, v, free, cap, a_cmd, is_av, order, count, rs, n_lanes
             i = order[l, k]
             look = False
             if not is_av[i]:
-                look = True
-                if p_look < 1.0:
-                    w, r0, r1, r2, r3 = next_u64_r(r0, r1, r2, r3)
-                    look = unit(w) < p_look
+                look = p_look >= 1.0 or unit(mix64(vseed[i] + word)) < p_look
             if not look and not (ends and LE.mandatory(p, x[i], LE.interval(geo, l, x[i])[1])):
                 continue
             tl, j, nf, a_new, raw = best_change_geo(p, geo, x, v, free, cap, a_cmd, is_av, order, count, n_lanes, l, k)
             n_prop = _add_proposal(i, tl, j, nf, a_new, raw, prop, prop_tl, prop_j, prop_nf, prop_a, prop_raw, n_prop)
-    rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     return n_prop
 
 
@@ -401,20 +392,21 @@ def resolve(prop, prop_tl, prop_j, prop_nf, prop_a, prop_raw, n_prop):
 
 
 @kernel
-def lane_changes(p, geo, b, st, wk, n_lanes, rs):
+def lane_changes(p, geo, b, st, wk, n_lanes):
     """Generate proposals for humans who reconsider this step, then apply them without conflicts.
     wk.lane_moved[b, l] = 1 for each lane rebuilt (every lane whose order or accelerations changed)."""
     x, lane = st.x[b], st.lane[b]
     moved = wk.lane_moved[b]
     moved[:] = 0
     prop, prop_tl, prop_a, prop_raw = wk.prop[b], wk.prop_tl[b], wk.prop_a[b], wk.prop_raw[b]
+    vseed, word = st.vseed[b], step_word(st.step[b], LOOK)  # the looks' coordinates (microsim.rng)
     if p.geo > 0.0:
         n_prop = propose_geo(p, geo, x, st.v[b], wk.free_term[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b],
-                             st.count[b], rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw,
+                             st.count[b], vseed, word, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw,
                              wk.lc_rows[b], wk.lc_x[b])
     else:
         n_prop = propose(p, x, st.v[b], wk.free_term[b], wk.cap[b], wk.a_cmd[b], st.is_av[b], st.order[b],
-                         st.count[b], rs, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw,
+                         st.count[b], vseed, word, n_lanes, prop, prop_tl, wk.prop_j[b], wk.prop_nf[b], prop_a, prop_raw,
                          wk.lc_rows[b], wk.lc_x[b])
     if n_prop == 0:
         return

@@ -28,7 +28,7 @@ from microsim.jit_cache import kernel
 from microsim.kernels.integrate import ballistic, safe_step
 from microsim.kernels.longitudinal import bound_human, cap_accel, clip_accel, free_accel, human_raw, limit_cap
 from microsim.modes import RoadKind
-from microsim.rng import normal_r
+from microsim.rng import mix64, normal_edge, normal_fast
 
 LANE_RUN = 512  # [vehicles] a lane is stepped in runs of this many, so that its rows (14 x 4 KB) stay in cache
 # rows of Work.rows[b, r] (a set of rows per lane of a multi-lane road, and one shared): each row one
@@ -42,9 +42,20 @@ REC_COLS = 8  # [-] 64 bytes: one cache line
 # entries of Work.eval_sums: a step's sums over its evaluated vehicle-steps (evaluation_sums)
 SUM_V, SUM_V2, SUM_A, SUM_FUEL1, SUM_FUEL2, SUM_D, SUM_A_REAL, SUM_V_APPR, SUM_RAW = range(9)
 N_SUMS = 9
+# The sums are exact: each value is rounded to a fixed point, a whole number of 2^-FIX_BITS[j] of its
+# unit (below FIX_TOP[j], to which a larger value is clipped), and added as an int64, so a sum is the
+# same in any order and a loop of them vectorises without reassociating floating point. Each entry's
+# bits and top make 2^(bits + log2 top) = 2^42, so a step of up to MAX_VEHICLES evaluated vehicles
+# cannot overflow; the rounding is at most 2^-33 of the unit per value (2^-27 for v^2 and the raw
+# command, whose tops are 2^16), unbiased, far below any digit a metric reports.
+FIX_BITS = (32, 26, 32, 32, 32, 32, 32, 32, 26)  # [-] SUM_V .. SUM_RAW
+FIX_TOP = (1024.0, 65536.0, 1024.0, 1024.0, 1024.0, 1024.0, 1024.0, 1024.0, 65536.0)  # [unit of each]
+MAX_VEHICLES = 2**20  # [-] evaluated vehicles a scenario's step can sum
+_S32, _S26 = 2.0**32, 2.0**26
+_T10, _T16 = 1024.0, 65536.0
 # rows of Work.row_flags
-AV, OK, CODE = range(3)
-FLAG_ROWS = 3
+AV, OK, CODE, MISS = range(4)
+FLAG_ROWS = 4
 
 
 @kernel
@@ -149,18 +160,40 @@ def bounded(p, rw, cp, n, ac):
 
 
 @kernel
-def noise_draws(p, xs, avs, n, sig, eps, r0, r1, r2, r3):
-    """eps[k] = sig * N(0, 1) for every vehicle but the AVs inside the control range, drawn in
-    lane order from the stream (r0..r3), whose new words are returned."""
+def stream_seeds(order_l, n, run_slots, vseed, row):
+    """The lane's first n vehicles' stream seeds (State.vseed) in lane order: a view of vseed
+    where their slots are consecutive (run_slots), else gathered into row. A gather inside the
+    noise's loop would keep it from vectorising."""
+    if run_slots:
+        i0 = np.uint32(order_l[0])
+        return vseed[i0:i0 + np.uint32(n)]
+    for k in range(n):
+        row[k] = vseed[np.uint32(order_l[k])]
+    return row[:n]
+
+
+@kernel
+def noise_draws(p, xs, avs, seeds, n, sig, word, eps, miss):
+    """eps[k] = sig * N(0, 1) for every vehicle but the AVs inside the control range: vehicle k's
+    own draw at this step (microsim.rng: seeds from `stream_seeds`, `word` = step_word(s, NOISE)),
+    on the ziggurat's fast path in a loop that vectorises; the few draws that miss it are flagged
+    and finished after, by the exact edge path. Every value is a function of (key, vid, step)."""
     ring = int(p.road_kind) == RoadKind.RING  # every position is in the control range
     c0, c1 = p.ctrl_start, p.ctrl_end
+    n_miss = 0
     for k in range(n):
-        e = 0.0
-        if not (avs[k] and (ring or (c0 <= xs[k] < c1))):
-            z, r0, r1, r2, r3 = normal_r(r0, r1, r2, r3)
-            e = sig * z
-        eps[k] = e
-    return r0, r1, r2, r3
+        z, hit = normal_fast(mix64(seeds[k] + word))
+        quiet = avs[k] and (ring or (c0 <= xs[k] < c1))
+        eps[k] = 0.0 if quiet else sig * z
+        m = not (hit or quiet)
+        miss[k] = m
+        n_miss += m
+    k = 0
+    while n_miss > 0:
+        if miss[k]:
+            eps[k] = sig * normal_edge(mix64(seeds[k] + word))
+            n_miss -= 1
+        k += 1
 
 
 @kernel
@@ -251,12 +284,19 @@ def realised(p, vs, vn, n, ar):
 
 
 @kernel
-def evaluation_sums(p, m, xs, vs, xn, ar, am, rw, avs, f1, f2, sums):
-    """Add m evaluated vehicle-steps (views of the lane's rows) to the step's running sums, in
-    lane order: speed, its square, |metric acceleration|, the two fuel rates, distance, realised
-    |acceleration|, approach-zone speed, |raw command|; and count the AVs and those in the
-    approach zone. The loop holds nothing else, so its nine chains of additions stay in
-    registers. Returns (AVs, in the approach zone)."""
+def fixed(x, scale, top):
+    """x >= 0 as a whole number of 1/scale, rounded half up, after clipping at top (NaN counts as top)."""
+    return np.int64(min(x, top) * scale + 0.5)
+
+
+@kernel
+def evaluation_sums(p, m, xs, vs, xn, ar, am, rw, avs, f1, f2, sums, full):
+    """Add m evaluated vehicle-steps (views of the lane's rows) to the step's exact sums (int64 in
+    fixed point, FIX_BITS): speed, its square, |metric acceleration|, the two fuel rates, distance,
+    realised |acceleration|, approach-zone speed, |raw command|; and count the AVs and those in the
+    approach zone. With `full` None (sim.metrics = lean) only speed, |metric acceleration|, fuel and
+    distance are summed and the AVs counted, and ar is not read: the rest is pruned at compile time.
+    Returns (AVs, in the approach zone)."""
     x_appr = p.approach_start
     s_v, s_v2, s_a, s_f1, s_f2 = sums[SUM_V], sums[SUM_V2], sums[SUM_A], sums[SUM_FUEL1], sums[SUM_FUEL2]
     s_d, s_ar, s_ap, s_r = sums[SUM_D], sums[SUM_A_REAL], sums[SUM_V_APPR], sums[SUM_RAW]
@@ -264,17 +304,19 @@ def evaluation_sums(p, m, xs, vs, xn, ar, am, rw, avs, f1, f2, sums):
     for k in range(m):
         vk, xk = vs[k], xs[k]
         appr = xk >= x_appr  # the control range ends where the slow segment starts
-        s_v += vk
-        s_v2 += vk * vk
-        s_a += abs(am[k])
-        s_f1 += f1[k]
-        s_f2 += f2[k]
-        s_d += xn[k] - xk
-        s_ar += ar[k]
-        s_ap += vk if appr else 0.0  # adding +0.0 leaves a sum of speeds unchanged, bit for bit
-        s_r += abs(rw[k])
+        q_v = fixed(vk, _S32, _T10)
+        s_v += q_v
+        s_a += fixed(abs(am[k]), _S32, _T10)
+        s_f1 += fixed(f1[k], _S32, _T10)
+        s_f2 += fixed(f2[k], _S32, _T10)
+        s_d += fixed(xn[k] - xk, _S32, _T10)
         n_av += avs[k]
-        n_appr += appr
+        if full is not None:
+            s_v2 += fixed(vk * vk, _S26, _T16)
+            s_ar += fixed(ar[k], _S32, _T10)
+            s_ap += q_v if appr else 0
+            s_r += fixed(abs(rw[k]), _S26, _T16)
+            n_appr += appr
     sums[SUM_V], sums[SUM_V2], sums[SUM_A], sums[SUM_FUEL1], sums[SUM_FUEL2] = s_v, s_v2, s_a, s_f1, s_f2
     sums[SUM_D], sums[SUM_A_REAL], sums[SUM_V_APPR], sums[SUM_RAW] = s_d, s_ar, s_ap, s_r
     return n_av, n_appr

@@ -3,9 +3,10 @@
 Phases (docs/architecture.md): 1 order (lane lists are kept sorted), 2 accelerations, 3 lane changes,
 4 safety bound + ballistic integration with the online accumulators, 5 boundaries. Without
 lane changes, 2 and 4 run in one pass over the lanes (`advance_lanes`).
-Random draws, in this order each step: at the warm-up step only, one uniform per lane for the
-AV placement offset; one normal per noisy vehicle, in lane order front first; one uniform per
-human who might reconsider its lane, in the same order; then inflow (Poisson headways only).
+Random draws are counter-based (microsim/rng.py): each noisy vehicle's normal and each human's
+lane-change look are functions of (scenario key, vehicle id, step), in no order; the AV placement
+offsets (one per lane, at the warm-up step) and the Poisson headways (one per arrival, lanes
+ascending) come from the scenario stream, which no vehicle drives.
 """
 import numba as nb
 import numpy as np
@@ -23,8 +24,7 @@ from controllers.policy import forward
 from microsim.kernels.longitudinal import av_accel, bounded_av_accel, expert_accel
 from microsim.modes import Controller, RoadKind
 from microsim.params import GEO, read
-from microsim.rng import splitmix64
-from microsim.kernels.work import RNG_PAD
+from microsim.rng import NOISE, splitmix64, step_word
 
 
 @kernel
@@ -83,7 +83,7 @@ def av_command(p, s, k, i, xs, vs, has, x_l, v_l, rw, ac, hist, hist_n, obs_in, 
 
 
 @kernel
-def advance_lanes(p, geo, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, do_accel, do_move):
+def advance_lanes(p, geo, b, s, st, wk, n_lanes, pol, data, energy_models, coeffs, do_accel, do_move, full):
     """One pass over every lane, front to back, doing phase 2 (do_accel), phase 4 (do_move) or
     both in one go, which is how a step runs when no lane changes sit between them.
 
@@ -121,12 +121,12 @@ def advance_lanes(p, geo, b, s, st, wk, n_lanes, rs, pol, data, energy_models, c
     keep = do_accel and not do_move  # lane changes come between: phase 4 runs later and reads the accelerations back
     eval_window = s >= p.warmup_steps
     n_data = data.n[b]
-    r0, r1, r2, r3 = rs[0], rs[1], rs[2], rs[3]  # the stream, in registers for the loop
+    noise_word = step_word(s, NOISE)  # this step's position in every vehicle's stream (microsim.rng)
     n_upd, n_safe, n_hard, n_coll = 0, 0, 0, 0
     n_ctrl, n_av, n_appr, n_wait = 0, 0, 0, 0
     geo_on = p.geo > 0.0
     sums = wk.eval_sums[b]
-    sums[:] = 0.0
+    sums[:] = 0
     late = s >= p.half_step
     c1_h, c1_av = coeff_tuple(coeffs, energy_models[0, 0]), coeff_tuple(coeffs, energy_models[0, 1])
     c2_h, c2_av = coeff_tuple(coeffs, energy_models[1, 0]), coeff_tuple(coeffs, energy_models[1, 1])
@@ -182,7 +182,8 @@ def advance_lanes(p, geo, b, s, st, wk, n_lanes, rs, pol, data, energy_models, c
                                             ac, st.hist[b], st.hist_n[b], wk.obs_in[b], pol, wk.mlp_a[b], wk.mlp_b[b],
                                             wk.ext_a[b], data, b, n_data, changing)
                 if sig > 0.0:
-                    r0, r1, r2, r3 = LP.noise_draws(p, xs, avs, n, sig, eps, r0, r1, r2, r3)
+                    seeds = LP.stream_seeds(order_l, n, run_slots, st.vseed[b], wk.row_seeds[b, l if own else shared])
+                    LP.noise_draws(p, xs, avs, seeds, n, sig, noise_word, eps, fl[LP.MISS])
                 else:
                     eps[:n] = 0.0
                 if keep:  # what MOBIL reads, and what the move after the lane changes starts from
@@ -214,18 +215,19 @@ def advance_lanes(p, geo, b, s, st, wk, n_lanes, rs, pol, data, energy_models, c
                         xs_e, vs_e, xn_e, am_e, f1_e, f2_e, avs_e = (xs[k0:], vs[k0:], xn[k0:], am[k0:], f1[k0:],
                                                                      f2[k0:], avs[k0:])
                         fuel_rates(c1_h, c1_av, c2_h, c2_av, vs_e, am_e, avs_e, m, f1_e, f2_e)
-                        LP.realised(p, vs_e, vn[k0:], m, ar[k0:])
+                        if full is not None:
+                            LP.realised(p, vs_e, vn[k0:], m, ar[k0:])
                         c_av, c_appr = LP.evaluation_sums(p, m, xs_e, vs_e, xn_e, ar[k0:], am_e, rw[k0:], avs_e, f1_e,
-                                                          f2_e, sums)
+                                                          f2_e, sums, full)
                         n_av += c_av
                         n_appr += c_appr
-                        paper_segments(p, acc, late, m, order_l[k0:], run_slots, xs_e, xn_e, f1_e, f2_e, st.seg[b])
+                        if full is not None:
+                            paper_segments(p, acc, late, m, order_l[k0:], run_slots, xs_e, xn_e, f1_e, f2_e, st.seg[b])
                         n_ctrl += m
                 LP.store(run_slots, order_l, n, xn, vn, am, x, v, a_out)
                 if ends_here:
                     c_wait = LE.waits(p, order_l, n, xn, vn, ed, st.wait[b])
                     n_wait += c_wait if eval_window else 0
-    rs[0], rs[1], rs[2], rs[3] = r0, r1, r2, r3
     data.n[b] = n_data
     if do_move:
         acc[ACC.VEH_UPDATES] += n_upd
@@ -237,19 +239,21 @@ def advance_lanes(p, geo, b, s, st, wk, n_lanes, rs, pol, data, energy_models, c
             acc[ACC.AV_STEPS] += n_av
             acc[ACC.N_APPROACH] += n_appr
             acc[ACC.LANE_END_WAITS] += n_wait
-            acc[ACC.SUM_V] += sums[LP.SUM_V]
-            acc[ACC.SUM_V2] += sums[LP.SUM_V2]
-            acc[ACC.SUM_ABS_A] += sums[LP.SUM_A]
-            acc[ACC.FUEL_RAV4] += sums[LP.SUM_FUEL1] * p.dt
-            acc[ACC.FUEL_PAPER] += sums[LP.SUM_FUEL2] * p.dt
-            acc[ACC.DIST] += sums[LP.SUM_D]
-            acc[ACC.SUM_ABS_A_REAL] += sums[LP.SUM_A_REAL]
-            acc[ACC.SUM_V_APPROACH] += sums[LP.SUM_V_APPR]
+            # the step's exact sums (fixed point, lane_passes.FIX_BITS) in their units, added in step order
+            acc[ACC.SUM_V] += sums[LP.SUM_V] * _U32
+            acc[ACC.SUM_V2] += sums[LP.SUM_V2] * _U26
+            acc[ACC.SUM_ABS_A] += sums[LP.SUM_A] * _U32
+            acc[ACC.FUEL_RAV4] += sums[LP.SUM_FUEL1] * _U32 * p.dt
+            acc[ACC.FUEL_PAPER] += sums[LP.SUM_FUEL2] * _U32 * p.dt
+            acc[ACC.DIST] += sums[LP.SUM_D] * _U32
+            acc[ACC.SUM_ABS_A_REAL] += sums[LP.SUM_A_REAL] * _U32
+            acc[ACC.SUM_V_APPROACH] += sums[LP.SUM_V_APPR] * _U32
             if n_ctrl > 0:  # the paper's |accel|: this step's mean over the evaluated vehicles of |raw command|
                 acc[ACC.EVAL_STEPS] += 1.0
-                acc[ACC.SUM_STEP_A_PAPER] += sums[LP.SUM_RAW] / n_ctrl
+                acc[ACC.SUM_STEP_A_PAPER] += sums[LP.SUM_RAW] * _U26 / n_ctrl
 
 
+_U32, _U26 = 2.0**-32, 2.0**-26  # [-] the units of the fixed-point sums (lane_passes.FIX_BITS)
 SEGMENT_M = 50.0        # [m] the authors' fuel-economy segment
 SEGMENT_MPG_MAX = 100.0  # [mile/gal] recorded segment values at or above this are discarded (the authors' filter)
 SEGMENT_EPS_GAL = 1e-6  # [gal] added to a segment's fuel before dividing (the authors' code)
@@ -327,7 +331,7 @@ def record_frame(p, b, st, f, rec_x, rec_v, rec_lane, rec_av):
 # not inline="always": inlined into run_batch's prange body it compiled faster but ran wrong
 # (numba 0.68's parfor lowering; the i210 grid counted no vehicle-updates), docs/performance-log.md
 @kernel
-def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, rs):
+def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, full):
     """Advance scenario b by n_steps. The step loop is in here, not around a call per step: the
     call would pass every array of the state and the buffers each step, a fixed cost a step that
     small scenarios feel most (docs/performance-log.md)."""
@@ -337,7 +341,7 @@ def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol
     for _ in range(n_steps):
         s = st.step[b]
         if s == w and av_mode(p) and not st.placed[b]:
-            place_avs(p, b, st, n_lanes, rs)
+            place_avs(p, b, st, n_lanes, st.rng[b])
             st.placed[b] = True
         if rec.every > 0 and s >= w and (s - w) % rec.every == 0:
             f = (s - w) // rec.every
@@ -346,38 +350,25 @@ def run_scenario(P, b, st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol
         # one call site for advance_lanes: LLVM inlines it once, not three times (the cold compile)
         split = p.lc_on > 0.0  # lane changes sit between the accelerations and the move
         for half in range(2 if split else 1):
-            advance_lanes(p, geo, b, s, st, wk, n_lanes, rs, pol, data, energy_models, coeffs, half == 0,
-                          half == 1 or not split)
+            advance_lanes(p, geo, b, s, st, wk, n_lanes, pol, data, energy_models, coeffs, half == 0,
+                          half == 1 or not split, full)
             if split and half == 0:
-                lane_changes(p, geo, b, st, wk, n_lanes, rs)
+                lane_changes(p, geo, b, st, wk, n_lanes)
         if int(p.road_kind) != RoadKind.RING:
             eval_window = s >= w
             exits(p, b, st, n_lanes, eval_window)
             if p.geo > 0.0:
-                inflow_lanes(p, geo, b, st, n_lanes, (s + 1) * p.dt, eval_window, rs)
+                inflow_lanes(p, geo, b, st, n_lanes, (s + 1) * p.dt, eval_window, st.rng[b])
             else:
-                inflow(p, b, st, n_lanes, (s + 1) * p.dt, eval_window, rs)
+                inflow(p, b, st, n_lanes, (s + 1) * p.dt, eval_window, st.rng[b])
         st.step[b] = s + 1
 
 
-@kernel
-def _copy_words(src, dst):
-    # an explicit loop in its own function: a slice assignment into st.rng written directly in
-    # the prange body was silently dropped (numba 0.68 parfor lowering)
-    for q in range(src.shape[0]):
-        dst[q] = src[q]
-
-
 @kernel(parallel=True)
-def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec, pol, data):
+def run_batch(P, st, wk, n_steps, energy_models, coeffs, rec, pol, data, full):
     """Advance every scenario of the batch by n_steps; scenarios are independent, so prange is race-free."""
     n_lanes = st.order.shape[1]
     for b in nb.prange(st.x.shape[0]):
-        # the stream lives in a padded copy while stepping: rows of st.rng share cache lines,
-        # and two threads drawing from neighbouring scenarios would fight over them
-        rs = wk.rng_pad[b, RNG_PAD:RNG_PAD + 4]
-        _copy_words(st.rng[b], rs)
         # b is int64 where numba types this body but uint64 in the parallel loop it then lowers, and
         # run_scenario compiled once for each; the one cast here leaves one (docs/performance-log.md)
-        run_scenario(P, np.uint64(b), st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, rs)
-        _copy_words(rs, st.rng[b])
+        run_scenario(P, np.uint64(b), st, wk, n_steps, n_lanes, energy_models, coeffs, rec, pol, data, full)

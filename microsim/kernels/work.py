@@ -7,9 +7,6 @@ import numpy as np
 from microsim.kernels import lane_change as LC
 from microsim.kernels import lane_passes as LP
 
-RNG_PAD = 8  # uint64 words before (and after) each scenario's stream copy in Work.rng_pad: 128-byte rows
-
-
 
 class Work(NamedTuple):
     """Per-step scratch buffers (B, N); never part of a snapshot. The first five are column views of
@@ -34,13 +31,13 @@ class Work(NamedTuple):
     obs_in: np.ndarray   # (B, D) float64 policy input of the AV being evaluated
     mlp_a: np.ndarray    # (B, W) float64 MLP scratch
     mlp_b: np.ndarray    # (B, W) float64 MLP scratch
-    rng_pad: np.ndarray  # (B, 16) uint64 the stream being stepped, at words 8..11, away from its neighbours' lines
     ext_a: np.ndarray    # float64 input: the caller's acceleration for each AV slot, controller "external" [m/s^2]
-    eval_sums: np.ndarray  # (B, N_SUMS) float64 this step's sums over the evaluated vehicle-steps (lane_passes.evaluation_sums)
+    eval_sums: np.ndarray  # (B, N_SUMS) int64 this step's exact fixed-point sums over the evaluated vehicle-steps (lane_passes.evaluation_sums)
     rows: np.ndarray     # (B, K, LANE_ROWS, LANE_RUN) float64 the run of a lane being stepped, in lane order
     #                      (microsim.kernels.lane_passes): K = lanes + 1 on a multi-lane road, where a lane
     #                      that fits in one run keeps rows [l] from the accelerations to the move, else 1
     row_flags: np.ndarray  # (B, K, FLAG_ROWS, LANE_RUN) uint8 its flags, in the same order
+    row_seeds: np.ndarray  # (B, K, LANE_RUN) uint64 its stream seeds, where its slots are not consecutive (lane_passes.stream_seeds)
     lane_moved: np.ndarray  # (B, L) uint8 1 where this step's lane changes rebuilt the lane (lane_change)
     yield_x: np.ndarray  # float64 the changer a human makes room for: its position, +inf: none (yielding) [m]
     yield_v: np.ndarray  # float64 and its speed [m/s]
@@ -48,6 +45,8 @@ class Work(NamedTuple):
 
 def make_work(batch, lanes, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE_RUN):
     B, N = batch, capacity
+    if N > LP.MAX_VEHICLES:  # the step's fixed-point sums would overflow (lane_passes.FIX_BITS)
+        raise ValueError(f"capacity={N} vehicles a scenario; at most {LP.MAX_VEHICLES} are allowed")
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
     rec = np.zeros((B, N, LP.REC_COLS))  # one 64-byte record per slot; the five fields are column views of it
@@ -58,7 +57,8 @@ def make_work(batch, lanes, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE
                 prop_nf=i(), prop_a=f(), prop_raw=f(), lc_rows=np.zeros((B, LC.CANDIDATE_ROWS, N), np.int32),
                 lc_x=np.zeros((B, lanes, N + LC.WINDOW)), tmp=i(), inc=i(), obs_in=np.zeros((B, input_dim)),
                 mlp_a=np.zeros((B, mlp_width)), mlp_b=np.zeros((B, mlp_width)),
-                rng_pad=np.zeros((B, 2 * RNG_PAD), np.uint64), ext_a=f(),
-                eval_sums=np.zeros((B, LP.N_SUMS)), rows=np.zeros((B, K, LP.LANE_ROWS, lane_run)),
-                row_flags=np.zeros((B, K, LP.FLAG_ROWS, lane_run), np.uint8), lane_moved=np.zeros((B, lanes), np.uint8),
+                ext_a=f(),
+                eval_sums=np.zeros((B, LP.N_SUMS), np.int64), rows=np.zeros((B, K, LP.LANE_ROWS, lane_run)),
+                row_flags=np.zeros((B, K, LP.FLAG_ROWS, lane_run), np.uint8), row_seeds=np.zeros((B, K, lane_run), np.uint64),
+                lane_moved=np.zeros((B, lanes), np.uint8),
                 yield_x=np.full((B, N), np.inf), yield_v=f())
