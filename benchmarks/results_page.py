@@ -28,7 +28,7 @@ ROOT = HERE.parent
 RESULTS = HERE / "results"
 PAGE = HERE / "RESULTS.md"
 LOG = "docs/performance-log.md"
-MAX_LINES = 300   # [lines] the page's length, at most
+MAX_LINES = 340   # [lines] the page's length, at most
 NA = "n/a"        # a figure the file does not have
 MACHINE_KEYS = ("cpu_model", "logical_cores", "physical_cores", "usable_cores", "numba_num_threads_max", "python",
                 "numba", "numpy", "platform", "env")  # what makes two machine blocks the same machine
@@ -489,6 +489,39 @@ def state_hashes(d):
             "`--against FILE` (exit 1 if any hash differs).", ""]
 
 
+def rng_quality(d):
+    tests = d.get("tests", [])
+    rows = []
+    for sec in dict.fromkeys(t["section"] for t in tests):
+        ts = [t for t in tests if t["section"] == sec]
+        zs = [abs(t["z"]) for t in ts if valid(t.get("z"))]
+        ps = [t["p"] for t in ts if valid(t.get("p"))]
+        rows.append([sec, str(len(ts)), str(sum(bool(t["pass"]) for t in ts)), num(max(zs)) if zs else "",
+                     num(min(ps)) if ps else ""])
+    acc = [[a["set"], num(a["max_ulp"]), num(a["mean_ulp"]), num(a["libm_max_ulp"])] for a in d.get("accuracy", [])]
+    sp, c = d.get("speed", {}), d.get("counts", {})
+    n = c.get("draws", 0)
+    lines = block(f"Tests on {mega(n)} M normals and their looks (pass: |z| < 5, p > 1e-4, ulp within the bound):",
+                  ["section", "tests", "passed", "largest abs(z)", "smallest p"], rows)
+    lines += block("exp_neg and log_unit against mpmath at 40 digits, in ulps of the exact value:",
+                   ["set", "max", "mean", "host libm's max"], acc)
+    if n:
+        lines += [f"Edge path: {100 * c['miss'] / n:.3f} % of draws miss the fast path, {100 * c['beyond_r'] / n:.4f} % "
+                  f"land beyond R. One thread draws {mega(sp.get('normals_alone_per_s_1thread'))} M normals/s "
+                  f"({mega(sp.get('raw_draws_alone_per_s_1thread'))} M raw 64-bit draws/s, vectorised). "
+                  f"Summary: {d.get('summary', '')}", ""]
+    return lines
+
+
+def cpu_targets(d):
+    rows = [[t, yes_no(r.get("ran")), str(r.get("hashes", "")), str(len(r.get("differences", []))) if r.get("ran") else ""]
+            for t, r in d.get("targets", {}).items()]
+    verdict = ("Every hash of every target equals the host's." if d.get("identical")
+               else "**Not identical**: the differences are in the file.")
+    return block("benchmarks.state_hashes, compiled for each target in a process of its own (NUMBA_CPU_NAME):",
+                 ["target", "ran", "hashes", "differ from the host's"], rows) + [verdict, ""]
+
+
 @dataclass(frozen=True)
 class Bench:
     """One benchmark: its module and file name, its section and how it was run."""
@@ -523,6 +556,9 @@ BENCHES = (
     Bench("ab", "A/B of the step", 3, ab, ab_flags, default=("--a", ".", "--b", "."),
           after="then `rm -r DIR/ab_jit`, its compile caches"),
     Bench("state_hashes", "Bit-identity fingerprint", 1, state_hashes),
+    Bench("cpu_targets", "The same bits on every CPU target", 8, cpu_targets),
+    Bench("rng_quality", "The random numbers at scale", 2, rng_quality,
+          lambda d: quick(d) + option("--draws", (d.get("settings") or {}).get("draws"), 1e9)),
 )
 
 

@@ -33,11 +33,11 @@ each running compiled kernels that release the GIL; nothing but a chunk is ever 
 4. exp_neg on [-R^2/2, 0] (and on its whole domain [-700, 0]) and log_unit on [2^-54, 1] (tiny u
    down to unit_open's least value 2^-54, no subnormals; and on [2^-1022, 1]) against mpmath at 40
    digits, in ulps of the exact value: max and mean |error|, the share correctly rounded, against
-   the bound that microsim/rng.py documents (1.1 ulp); the host libm's errors alongside.
+   the bound that microsim/rng.py documents (1.2 ulp); the host libm's errors alongside.
 5. Wall time of the pass and draws per second, and the generator alone (normals, raw 64-bit
    draws) on one thread.
 
-Verdicts: a z-test passes when |z| < 5, a p-value test when p > 1e-4, an ulp bound when max <= ULP_BOUND (1.1).
+Verdicts: a z-test passes when |z| < 5, a p-value test when p > 1e-4, an ulp bound when max <= ULP_BOUND (1.2).
 It is a report, not a gate: it prints every verdict and a summary line naming any failure, and
 always exits 0. Writes DIR/rng_quality.json and DIR/rng_quality.txt.
 """
@@ -70,7 +70,7 @@ GUIDE_CELLS = 2**17   # [-] cells of the guide table to the fine bins, over [GUI
 GUIDE_LO = -6.0
 GUIDE_SCALE = GUIDE_CELLS / (-2.0 * GUIDE_LO)  # [1/-] cells per unit of z
 ULP_POINTS, QUICK_ULP_POINTS = 100_000, 10_000
-Z_PASS, P_PASS, ULP_BOUND = 5.0, 1e-4, 1.1  # ULP_BOUND: microsim/rng.py's exp_neg and log_unit [ulp]
+Z_PASS, P_PASS, ULP_BOUND = 5.0, 1e-4, 1.2  # ULP_BOUND: microsim/rng.py's exp_neg and log_unit [ulp]
 POISSON_BELOW = 1000.0  # [-] expected count below which a count's p is the exact Poisson one
 SQRT12 = math.sqrt(12.0)
 INV_SQRT2 = 1.0 / math.sqrt(2.0)

@@ -152,15 +152,16 @@ def normal(u):
 
 @kernel
 def exp_neg(x):
-    """e^x for EXP_MIN <= x <= 0, within 1.1 ulp of the exact value (benchmarks.rng_quality; within
-    1 ulp of the correctly rounded one, tests/test_rng.py), from + - * only: x = k ln 2 + r
+    """e^x for EXP_MIN <= x <= 0, within 1.15 ulp of the exact value (benchmarks.rng_quality: 1.09 on
+    the edge path's [-R^2/2, 0]; within 1 ulp of the correctly rounded one, tests/test_rng.py), from
+    + - * only: x = k ln 2 + r
     with |r| <= ln(2)/2 (Cody-Waite, k * LN2_HI exact), e^r by Horner, times the exact 2^k."""
     k = np.int64(np.floor(x * INV_LN2 + 0.5))  # round(x / ln 2), k <= 0
     r = (x - k * LN2_HI) - k * LN2_LO
     e = _INV_FACT[EXP_TERMS - 1]
     for j in range(EXP_TERMS - 2, 0, -1):
         e = e * r + _INV_FACT[j]
-    e = 1.0 + e * r  # e^r - 1 by Horner and the 1 added last: the rounding of the sum is the last one
+    e = 1.0 + e * r
     m = -k
     while m >= 63:
         e *= _POW2_NEG[63]

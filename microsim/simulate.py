@@ -176,7 +176,8 @@ def run_warmups(configs, threads=None, progress=False):
     set_threads(threads, len(configs))
     sub = [replace(c, obs=replace(c.obs, history=0)) for c in configs]
     st = make_state(sub)
-    runner = Stepper(np.stack([pack(c) for c in configs]), st)
+    # the configs' own metrics variant: the warm-up sums nothing either way, and one variant compiles
+    runner = Stepper(np.stack([pack(c) for c in configs]), st, metrics=configs[0].sim.metrics)
     runner.compile()
     w = configs[0].sim.warmup_steps
     bar = _progress(w * len(sub), f"warm-up x{len(sub)}", progress)
@@ -255,7 +256,7 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
     pol, pol_index = load_policies(configs, policies)
     salts = salts if salts is not None else [c.sim.seed for c in configs]
     P = np.stack([pack(c, collect, s, k) for c, s, k in zip(configs, salts, pol_index)])
-    compile_s = Stepper(P[:1], make_state(configs[:1]), pol=pol).compile()
+    compile_s = Stepper(P[:1], make_state(configs[:1]), pol=pol, metrics=c0.sim.metrics).compile()
     n_cached = 0
     warm_wall = 0.0
     if state is None:
@@ -275,7 +276,7 @@ def simulate(configs, *, threads=None, record=False, progress=False, use_cache=N
         D = input_dim(c0.obs.history)
         data = Data(np.zeros((B, data_capacity, D), np.float32), np.zeros((B, data_capacity), np.float32),
                     np.zeros(B, np.int64))
-    runner = Stepper(P, state, rec, pol, data)
+    runner = Stepper(P, state, rec, pol, data, metrics=c0.sim.metrics)
     updates_before = state.acc[:, VEH_UPDATES].copy()
     bar = _progress(H, "evaluate", progress)
     wall = runner.step(H, bar)

@@ -51,9 +51,10 @@ def concat(states):
 
 
 def warmup_key(cfg):
-    """Hash of everything that shapes the warm-up (AV, observation, energy, horizon and record settings do not)."""
+    """Hash of everything that shapes the warm-up (AV, observation, energy, horizon, record and metrics
+    settings do not: no metric is summed before the window)."""
     base = replace(cfg, name="", av=AVConfig(), energy=EnergyConfig(), obs=ObsConfig(),
-                   sim=replace(cfg.sim, horizon=1.0, record_every=0.0))
+                   sim=replace(cfg.sim, horizon=1.0, record_every=0.0, metrics="full"))
     # the source hash retires every cached warm-up whenever the simulator's code changes
     blob = json.dumps({"v": SNAPSHOT_VERSION, "code": source_hash(), "cfg": to_dict(base)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:20]

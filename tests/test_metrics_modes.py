@@ -4,6 +4,7 @@ import math
 import numpy as np
 import pytest
 
+from microsim import accumulators as ACC
 from microsim import rng, scenarios
 from microsim.errors import ConfigError
 from microsim.metrics import LEAN_MISSING
@@ -15,7 +16,7 @@ CASES = {  # a ring, a straight road with lane changes and AVs, a road of segmen
                              "av.penetration": 0.1}),
     "merge": ("merge", {"sim.warmup": 60.0, "sim.horizon": 40.0}),
 }
-DYNAMICS = ("x", "v", "a", "lane", "active", "is_av", "order", "count", "rng", "vseed", "wait")
+DYNAMICS = ("x", "v", "a", "lane", "active", "is_av", "order", "count", "rng", "vseed", "wait", "vid", "hist")
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -33,6 +34,10 @@ def test_lean_keeps_the_dynamics_and_the_rewards_sums(name):
         if k in mf:
             assert math.isnan(ml[k]) and not math.isnan(mf[k]), k
     assert (ml["metrics"], mf["metrics"]) == ("lean", "full")
+    # the lean step left the paper's segments and the speeds' squares out (the kernel, not the report)
+    assert not lean.state.seg.any() and full.state.seg.any()
+    assert lean.state.acc[0, ACC.SUM_V2] == 0.0 < full.state.acc[0, ACC.SUM_V2]
+    assert lean.state.acc[0, ACC.SUM_V] == full.state.acc[0, ACC.SUM_V]
 
 
 def test_a_bad_metrics_value_and_a_mixed_batch_are_refused():

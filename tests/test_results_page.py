@@ -1,6 +1,6 @@
 """The results page (benchmarks/results_page.py): its figures come from the benchmarks' JSON files and nothing
 else, it names each file's command, commit and machine, it says "not measured" for a missing file, it stays
-within 300 lines, and the committed page is what the generator makes of the committed files."""
+within MAX_LINES lines, and the committed page is what the generator makes of the committed files."""
 import json
 
 import numba
@@ -138,6 +138,13 @@ FAKES = {
                    "summary": [{"case": c, "best_a": [70.1, 68.6, 55.8], "best_b": [69.2, 67.6, 67.9],
                                 "ratio_by_round": [0.99, 0.99, 1.22], "ratio_median": 0.99}
                                for c in ("ring1k", "ring100k", "i210")]},
+    "cpu_targets": lambda: {"targets": {t: {"ran": True, "wall_s": 90.0, "hashes": 700, "differences": []}
+                                        for t in ("host", "generic", "haswell", "skylake-avx512")}, "identical": True},
+    "rng_quality": lambda: {"settings": {"draws": 1e9}, "counts": {"draws": 1e9, "miss": 2.7e7, "beyond_r": 5.7e5},
+                            "tests": [{"section": "normal", "test": "mean", "z": 1.2, "p": 0.23, "pass": True}],
+                            "accuracy": [{"set": "exp_neg", "max_ulp": 1.1, "mean_ulp": 0.3, "libm_max_ulp": 0.5}],
+                            "speed": {"normals_alone_per_s_1thread": 2.8e8, "raw_draws_alone_per_s_1thread": 9.6e9},
+                            "summary": "ALL 1 TESTS PASS"},
 }
 
 

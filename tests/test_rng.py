@@ -59,23 +59,15 @@ def py_normal(u):
 # ---- batched draws inside numba -------------------------------------------------------------
 
 @numba.njit
-def grid_normals(key, n_vid, n_step):
-    """The noise of vehicles 0..n_vid-1 at steps 0..n_step-1, (step, vehicle)."""
+def grid_draws(key, n_vid, n_step, purpose):
+    """The draws of vehicles 0..n_vid-1 at steps 0..n_step-1, (step, vehicle): normals for NOISE,
+    uniforms for LOOK, as the step uses them."""
     out = np.empty((n_step, n_vid))
     for s in range(n_step):
-        w = rng.step_word(s, rng.NOISE)
+        w = rng.step_word(s, purpose)
         for v in range(n_vid):
-            out[s, v] = rng.normal(rng.vehicle_draw(key, v, w))
-    return out
-
-
-@numba.njit
-def grid_looks(key, n_vid, n_step):
-    out = np.empty((n_step, n_vid))
-    for s in range(n_step):
-        w = rng.step_word(s, rng.LOOK)
-        for v in range(n_vid):
-            out[s, v] = rng.unit(rng.vehicle_draw(key, v, w))
+            u = rng.vehicle_draw(key, v, w)
+            out[s, v] = rng.normal(u) if purpose == rng.NOISE else rng.unit(u)
     return out
 
 
@@ -109,7 +101,7 @@ def key_of(seed):
 
 @pytest.fixture(scope="module")
 def normals():
-    return grid_normals(key_of(SEED), N_VID, N_STEP)
+    return grid_draws(key_of(SEED), N_VID, N_STEP, rng.NOISE)
 
 
 def norm_sf(x):
@@ -279,7 +271,7 @@ def test_neighbours_in_id_and_in_time_are_uncorrelated(normals):
 
 
 def test_look_uniforms(normals):
-    u = grid_looks(key_of(SEED), N_VID, 500)
+    u = grid_draws(key_of(SEED), N_VID, 500, rng.LOOK)
     n = u.size
     assert u.min() >= 0.0 and u.max() < 1.0
     assert np.all(u * 2.0**53 == np.floor(u * 2.0**53))  # 53 random bits

@@ -74,13 +74,15 @@ def action_steps(cfg, scenario):
 
 
 def resolve(scenario, num_envs, overrides=None, configs=None, base=None):
-    """(scenario configs, EnvConfig) of an environment: `num_envs` copies of the preset `scenario`,
-    or the given `configs`, with the dotted `overrides` (scenario keys and env.* keys) applied."""
+    """(scenario configs, EnvConfig) of an environment: `num_envs` copies of the preset `scenario`
+    (under sim.metrics = lean unless the overrides say otherwise: docs/model.md section 7), or the
+    given `configs` as they are, with the dotted `overrides` (scenario keys and env.* keys) applied."""
     scenario_ov, env_ov = split_overrides(overrides)
     cfg = env_config(env_ov, base)
     if configs is None:
         check_range("num_envs", num_envs, 1, 100_000)
-        configs = [scenarios.get(scenario, scenario_ov)] * int(num_envs)
+        # a preset's episodes sum only what the rewards read, unless the caller asks for every metric
+        configs = [scenarios.get(scenario, {"sim.metrics": "lean", **scenario_ov})] * int(num_envs)
     else:
         configs = [apply_overrides(c, scenario_ov) for c in configs]
         if not configs:
