@@ -205,7 +205,7 @@ def test_render_draws_a_time_space_strip():
 
 @pytest.mark.parametrize("overrides, match", [
     ({"env.foo": 1}, r"unknown key 'env.foo'"),
-    ({"env.reward.fuel": -1.0}, r"unknown key 'env.reward.fuel'; known keys under env.reward: accel, energy"),
+    ({"env.reward.fuel": -1.0}, r"unknown key 'env.reward.fuel'; known keys under env.reward: accel, av_action, energy"),
     ({"env.max_avs": -3}, r"env.max_avs=-3 is out of range"),
     ({"env.action_every": 0.5}, r"env.action_every=0.5 must be a whole number"),
     ({"env.action_every": 1.6, "sim.horizon": 2.0}, r"env.action_every=1.6 must divide sim.horizon=2"),
@@ -341,3 +341,20 @@ def test_sb3_ppo_runs_on_the_ring_through_the_adapter(tmp_path):
     for final, truncated in ends.ends:
         assert truncated and final.shape == venv.observation_space.shape and (final != 0).any()
     venv.close()
+
+
+def test_av_action_is_the_mean_clipped_asked_acceleration_of_the_controlled_avs():
+    """Flow's ring reward, 0.2 x mean speed - 4 x |AV action|: the action term by hand, over the rows
+    the mask marks, after the kernel's +-av.fs.a_max clip (1 m/s^2 here); rows without an AV ignored."""
+    ov = {"sim.warmup": 60.0, "sim.horizon": 4.0, "av.penetration": 0.1, "env.reward.energy": 0.0,
+          "env.reward.accel": 0.0, "env.reward.speed": 0.2, "env.reward.av_action": -4.0}
+    env = MixedAutonomyEnv("ring", overrides=ov)
+    _, info = env.reset(seed=3)
+    mask = np.asarray(info["mask"], bool)
+    assert mask.sum() == 2
+    action = np.full(env.action_space.shape, 7.0, np.float32)  # rows without an AV: never read
+    rows = np.flatnonzero(mask)
+    action[rows] = [0.5, -3.0]
+    _, reward, _, _, info = env.step(action)
+    assert info["av_action_m_per_s2"] == pytest.approx((0.5 + 1.0) / 2.0, rel=1e-12)
+    assert reward == pytest.approx(0.2 * info["speed_m_per_s"] - 4.0 * 0.75, rel=1e-12)

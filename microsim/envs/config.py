@@ -17,9 +17,10 @@ class RewardWeights:
     accel: float = -1.0            # per m/s^2 of mean |acceleration| in the control range [s^2/m]
     speed: float = 0.0             # per m/s of mean speed in the control range [s/m]
     throughput: float = 0.0        # per veh/s leaving the road (rings: passing a point) [s/veh]
+    av_action: float = 0.0         # per m/s^2 of the controlled AVs' mean asked |acceleration| [s^2/m]
 
     def __post_init__(self):
-        for name in ("energy", "accel", "speed", "throughput"):
+        for name in ("energy", "accel", "speed", "throughput", "av_action"):
             check_range(name, getattr(self, name), -1e6, 1e6)
 
 

@@ -16,7 +16,7 @@ from controllers.observations import SPEED_SCALE, input_dim
 from microsim.errors import ConfigError
 from microsim import external
 from microsim.envs.config import action_steps
-from microsim.envs.rewards import ScenarioComponents
+from microsim.envs.rewards import ScenarioComponents, asked_accel
 from microsim.envs.slots import arrange, gather_actions
 from microsim.simulate import Stepper, set_threads, warm_states
 from microsim.state import copy_state, set_streams
@@ -77,6 +77,8 @@ class EpisodeBatch:
         self.by_state_slot = np.full((self.B, N), -1, np.int64)
         self.view, self.slots = None, None
         self.row_of = np.zeros((self.B, self.M), np.int64)
+        self.a_max = np.array([c.av.fs.a_max for c in configs])  # the kernel's clip of an asked acceleration [m/s^2]
+        self.av_action = np.zeros(self.B)  # each row's mean asked |acceleration| of the last act() [m/s^2]
 
     # ---- episodes ---------------------------------------------------------------------------
 
@@ -113,6 +115,9 @@ class EpisodeBatch:
                              "(sub-environments, env.max_avs rows)")
         in_view = np.zeros((self.B, self.M))
         gather_actions(actions, self.row_of, self.view.n, in_view)
+        n = self.view.n[:self.B]
+        asked = asked_accel(in_view, self.a_max[:, None]) * (np.arange(self.M)[None] < n[:, None])
+        self.av_action = np.divide(asked.sum(axis=1), n, out=np.zeros(self.B), where=n > 0)
         # an AV that enters the control range between two observations holds 0 until its first
         # action, never a value its state slot kept from an earlier vehicle, step or episode
         self.stepper.work.ext_a.fill(0.0)
@@ -129,7 +134,7 @@ class EpisodeBatch:
                 watch.before(self.state)
                 self.stepper.step(1)
                 watch.after(self.state)
-        return self.components(before, self.state.acc)
+        return self.components(before, self.state.acc, self.av_action)
 
     def truncated(self):
         return self.state.step - self.warmup_steps >= self.horizon_steps

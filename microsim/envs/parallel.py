@@ -32,7 +32,7 @@ from microsim.envs import spaces
 from microsim.envs.config import resolve
 from microsim.envs.episodes import EpisodeBatch, draw_stream_seed
 from microsim.envs.render import TimeSpaceStrip
-from microsim.envs.rewards import AgentSums, weighted
+from microsim.envs.rewards import AgentSums, asked_accel, weighted
 from microsim.envs.vector import RENDER_FPS, check_render_mode, road_lengths
 
 
@@ -139,7 +139,8 @@ class MixedAutonomyParallelEnv(ParallelEnv):
         scenario = self.batch.advance(self.sums)
         obs = self._run_until_agents(self._observed())
         truncated = bool(self.batch.truncated()[0])
-        own = self.sums.components(scenario["throughput_veh_per_s"][0])
+        asked = asked_accel(row_actions[0, list(acting.values())], self.batch.a_max[0])
+        own = self.sums.components(scenario["throughput_veh_per_s"][0], asked)
         reward = weighted(own, self.env_config.reward)
         rewards, terms, truncs, infos = {}, {}, {}, {}
         zero = np.zeros(self._obs_space.shape, np.float32)

@@ -7,6 +7,9 @@ metrics measure, over the vehicles inside the control range (a ring is one all r
     speed       mean speed                                                    [m/s]
     throughput  vehicles leaving the road per second; on a ring, the rate at
                 which vehicles pass a point (distance / circumference / time) [veh/s]
+    av_action   mean |acceleration the caller asked for| over the AVs it controls, after the
+                +-av.fs.a_max clip the kernel applies (Flow's ring reward: speed 0.2, av_action
+                -4, the others 0)                                             [m/s^2]
 
 The distance under `energy` counts as at least MIN_SPEED times the vehicle-time in range: a
 stopped vehicle burns fuel going nowhere, and the floor keeps the ratio finite. With no vehicle
@@ -34,7 +37,13 @@ COMPONENTS = (
     Component("accel", "accel_abs_m_per_s2", "mean |commanded acceleration| in the control range [m/s^2]"),
     Component("speed", "speed_m_per_s", "mean speed in the control range [m/s]"),
     Component("throughput", "throughput_veh_per_s", "vehicles leaving the road (rings: passing a point) [veh/s]"),
+    Component("av_action", "av_action_m_per_s2", "mean |asked acceleration| of the controlled AVs, clipped [m/s^2]"),
 )
+
+
+def asked_accel(actions, a_max):
+    """|actions| after the kernel's +-a_max clip [m/s^2] (a NaN stays NaN)."""
+    return np.abs(np.clip(np.asarray(actions, np.float64), -a_max, a_max))
 
 
 def _ratio(num, den):
@@ -52,8 +61,9 @@ class ScenarioComponents:
         self.circumference = np.array([c.ring.length if c.is_ring else np.inf for c in configs])  # [m]
         self.seconds = seconds
 
-    def __call__(self, before, after):
-        """{info key: (B,) float64} from the accumulator rows (B, NACC) before and after the step."""
+    def __call__(self, before, after, av_action):
+        """{info key: (B,) float64} from the accumulator rows (B, NACC) before and after the step;
+        av_action (B,) is each row's mean asked |acceleration| (Episodes.act)."""
         d = after - before
         n = d[:, ACC.VEH_STEPS]
         leaving = np.where(self.ring, d[:, ACC.DIST] / self.circumference, d[:, ACC.EXITS])
@@ -62,6 +72,7 @@ class ScenarioComponents:
             "accel_abs_m_per_s2": _ratio(d[:, ACC.SUM_ABS_A], n),
             "speed_m_per_s": _ratio(d[:, ACC.SUM_V], n),
             "throughput_veh_per_s": leaving / self.seconds,
+            "av_action_m_per_s2": np.asarray(av_action, np.float64),
         }
 
 
@@ -103,11 +114,13 @@ class AgentSums:
         self.abs_a += w * np.abs(a)
         self.v += w * self.v0
 
-    def components(self, throughput):
-        """{info key: (n,)} per agent; throughput is the scenario's [veh/s], shared by its agents."""
+    def components(self, throughput, av_action):
+        """{info key: (n,)} per agent; throughput is the scenario's [veh/s], shared by its agents;
+        av_action (n,) each agent's own asked |acceleration| after the clip [m/s^2]."""
         return {
             "energy_g_per_m": _ratio(self.fuel, np.maximum(self.dist, MIN_SPEED * self.steps * self.dt)),
             "accel_abs_m_per_s2": _ratio(self.abs_a, self.steps),
             "speed_m_per_s": _ratio(self.v, self.steps),
             "throughput_veh_per_s": np.full(self.steps.shape, float(throughput)),
+            "av_action_m_per_s2": np.asarray(av_action, np.float64),
         }
