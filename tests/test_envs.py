@@ -284,6 +284,7 @@ def test_pettingzoo_agents_earn_their_own_reward_and_leave_once():
         for a in actions:
             if not term[a]:
                 assert infos[a]["vid"] == int(a[3:]) and infos[a]["energy_g_per_m"] >= 0.0  # 0 when coasting
+                assert infos[a]["av_action_m_per_s2"] == 0.5  # its own asked |acceleration|, within the clip
                 rewards.append(rew[a])
         assert set(obs) == set(rew) == set(term) == set(trunc) == set(infos)
     assert len(gone) >= 3 and np.isfinite(rewards).all() and np.std(rewards) > 0.0
