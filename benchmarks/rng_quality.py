@@ -139,20 +139,13 @@ def chunk_pass(seeds, seeds_next, s0, steps, edges, guide, zbuf, hist, lhist, ac
             az = abs(z)
             if az > R:
                 beyond += 1
-            if az > 1.0:
-                a1 += 1
-                if az > 2.0:
-                    a2 += 1
-                    if az > 3.0:
-                        a3 += 1
-                        if az > 4.0:
-                            a4 += 1
-                            if az > 5.0:
-                                a5 += 1
-                                if z > 0:
-                                    hi5 += 1
-                                else:
-                                    lo5 += 1
+            a1 += az > 1.0  # the tails, counted without a branch
+            a2 += az > 2.0
+            a3 += az > 3.0
+            a4 += az > 4.0
+            a5 += az > 5.0
+            hi5 += z > 5.0
+            lo5 += z < -5.0
             # the fine bin j, edges[j] <= z < edges[j + 1]: from the guide's cell, a step or two on
             j = np.int64(guide[min(max(np.int64((z - GUIDE_LO) * GUIDE_SCALE), 0), top)])
             while j < last and z >= edges[j + 1]:
@@ -455,6 +448,18 @@ def ulp_errors(fn_compiled, fn_mp, fn_libm, x):
     return err, err_libm, exact_hits / x.size
 
 
+def around(c, ulps, lo, hi):
+    """c and the `ulps` doubles on each side of it that lie within [lo, hi]."""
+    out = [c]
+    for toward in (lo - 1.0, hi + 1.0):
+        y = c
+        for _ in range(ulps):
+            y = float(np.nextafter(y, toward))
+            if lo <= y <= hi:
+                out.append(y)
+    return out
+
+
 def exp_points(n, lo, gen):
     """n points of [lo, 0]: the ends, tiny negatives, the range reduction's switch points (k + 1/2)
     ln 2 give or take 20 ulps, and uniform ones."""
@@ -462,16 +467,7 @@ def exp_points(n, lo, gen):
     for k in range(int(-lo / math.log(2)) + 1):
         c = -(k + 0.5) * math.log(2)
         if c >= lo:
-            y = c
-            for _ in range(20):
-                y = np.nextafter(y, 0.0)
-                special.append(float(y))
-            y = c
-            for _ in range(20):
-                y = np.nextafter(y, -np.inf)
-                if y >= lo:
-                    special.append(float(y))
-            special.append(c)
+            special += around(c, 20, lo, 0.0)
     special = special[:n // 2]
     return np.concatenate([np.array(special), gen.uniform(lo, 0.0, n - len(special))])
 
@@ -484,14 +480,7 @@ def log_points(n, lo_exp, gen):
     special += [1.0 - k * 2.0 ** -53 for k in range(1, 200)]
     special += [(k + 0.5) * 2.0 ** -53 for k in range(200) if (k + 0.5) * 2.0 ** -53 >= 2.0 ** lo_exp]
     for c in (rng.SQRT_HALF, 2.0 ** -32):
-        y = c
-        for _ in range(20):
-            y = np.nextafter(y, 0.0)
-            special.append(float(y))
-        y = c
-        for _ in range(20):
-            y = np.nextafter(y, 2.0)
-            special.append(float(y))
+        special += around(c, 20, 0.0, 1.0)
     special = special[:n // 2]
     rest = n - len(special)
     k = gen.integers(0, 2**53, rest // 2, dtype=np.uint64)
