@@ -359,3 +359,23 @@ def test_av_action_is_the_mean_clipped_asked_acceleration_of_the_controlled_avs(
     _, reward, _, _, info = env.step(action)
     assert info["av_action_m_per_s2"] == pytest.approx((0.5 + 1.0) / 2.0, rel=1e-12)
     assert reward == pytest.approx(0.2 * info["speed_m_per_s"] - 4.0 * 0.75, rel=1e-12)
+
+
+def test_a_non_finite_action_names_its_sub_env_and_row_and_changes_nothing():
+    env = MixedAutonomyVectorEnv("ring", num_envs=2, overrides={**RING, "av.penetration": 0.1})
+    _, info = env.reset(seed=0)
+    mask = np.asarray(info["mask"], bool)
+    b, r = 1, int(np.flatnonzero(mask[1])[0])
+    before = env.batch.state.x.copy()
+    for bad in (np.nan, np.inf):
+        actions = np.zeros(env.action_space.shape, np.float32)
+        actions[b, r] = bad
+        with pytest.raises(ValueError, match=rf"^actions\[{b}, {r}\]=.* is not finite \(sub-env {b}, row {r}"):
+            env.step(actions)
+        np.testing.assert_array_equal(env.batch.state.x, before)
+    actions = np.zeros(env.action_space.shape, np.float32)
+    actions[~mask] = np.nan  # rows without an AV are never read
+    actions[mask] = 1e30  # clipped to +-av.fs.a_max
+    obs, reward, _, _, info = env.step(actions)
+    assert np.isfinite(obs).all() and np.isfinite(reward).all()
+    assert np.allclose(info["av_action_m_per_s2"][info["n_avs"] > 0], 1.0)

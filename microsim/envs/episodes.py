@@ -113,9 +113,16 @@ class EpisodeBatch:
         if actions.shape != (self.B, self.M):
             raise ValueError(f"actions have shape {actions.shape}; the env takes {(self.B, self.M)} "
                              "(sub-environments, env.max_avs rows)")
+        n = self.view.n[:self.B]
+        for b in np.flatnonzero(n > 0):
+            rows = self.row_of[b, :n[b]]
+            bad = rows[~np.isfinite(actions[b, rows])]
+            if bad.size:
+                r = int(bad[0])
+                raise ValueError(f"actions[{b}, {r}]={actions[b, r]!r} is not finite (sub-env {b}, row {r}, an AV's); "
+                                 f"allowed: a finite acceleration [m/s^2], which the step clips to +-av.fs.a_max")
         in_view = np.zeros((self.B, self.M))
         gather_actions(actions, self.row_of, self.view.n, in_view)
-        n = self.view.n[:self.B]
         asked = asked_accel(in_view, self.a_max[:, None]) * (np.arange(self.M)[None] < n[:, None])
         self.av_action = np.divide(asked.sum(axis=1), n, out=np.zeros(self.B), where=n > 0)
         # an AV that enters the control range between two observations holds 0 until its first
