@@ -379,3 +379,72 @@ def test_a_non_finite_action_names_its_sub_env_and_row_and_changes_nothing():
     obs, reward, _, _, info = env.step(actions)
     assert np.isfinite(obs).all() and np.isfinite(reward).all()
     assert np.allclose(info["av_action_m_per_s2"][info["n_avs"] > 0], 1.0)
+
+
+# ---- the vector env under abuse: a hypothesis state machine ---------------------------------
+
+from hypothesis import HealthCheck, settings  # noqa: E402
+from hypothesis import strategies as hst  # noqa: E402
+from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule  # noqa: E402
+
+ACTION = hst.one_of(hst.floats(-5.0, 5.0), hst.sampled_from([0.0, 1.0, -1.0, 1e30, -1e30]))
+
+
+class VectorEnvUnderAbuse(RuleBasedStateMachine):
+    """Random resets (whole, masked, seeded), actions in and far beyond the bounds, non-finite actions
+    and steps after the end, in both autoreset modes: never a crash other than the documented
+    errors, never a non-finite observation, reward or state."""
+
+    @initialize(mode=hst.sampled_from(["SameStep", "Disabled"]), seed=hst.integers(0, 2**31))
+    def start(self, mode, seed):
+        self.env = MixedAutonomyVectorEnv("ring", num_envs=2, overrides={**RING, "av.penetration": 0.1},
+                                          autoreset_mode=mode)
+        self.obs, info = self.env.reset(seed=seed)
+        self.mask = np.asarray(info["mask"], bool)
+        self.ended = np.zeros(2, bool)
+
+    @rule(rows=hst.sampled_from([(True, False), (False, True), (True, True)]), seed=hst.integers(0, 2**31))
+    def reset_some(self, rows, seed):
+        obs, info = self.env.reset(seed=seed, options={"reset_mask": np.array(rows)})
+        self.obs = obs
+        self.mask = np.asarray(info["mask"], bool) if "mask" in info else self.mask
+        self.ended &= ~np.array(rows)
+
+    @precondition(lambda self: not self.ended.any())
+    @rule(values=hst.lists(ACTION, min_size=1, max_size=4), nan=hst.booleans())
+    def step(self, values, nan):
+        actions = np.resize(np.array(values, np.float32), self.env.action_space.shape).astype(np.float32)
+        if nan and self.mask.any():
+            b, r = np.argwhere(self.mask)[0]
+            actions[b, r] = np.nan
+            with pytest.raises(ValueError, match="is not finite"):
+                self.env.step(actions)
+            return
+        self.obs, reward, terminated, truncated, info = self.env.step(actions)
+        assert np.isfinite(reward).all()
+        ended = info.get("final_info", {})  # rows autoreset this step report their last step there
+        for values in (info, ended):
+            if "av_action_m_per_s2" in values:
+                asked = values["av_action_m_per_s2"]
+                assert np.isfinite(asked).all() and (asked <= 1.0).all()  # within the clip
+        self.mask = np.asarray(info["mask"], bool)
+        if self.env.autoreset_mode.value == "Disabled":
+            self.ended |= np.asarray(terminated) | np.asarray(truncated)
+
+    @precondition(lambda self: self.ended.any())
+    @rule()
+    def step_after_the_end(self):
+        with pytest.raises(RuntimeError, match="reset"):
+            self.env.step(np.zeros(self.env.action_space.shape, np.float32))
+
+    @invariant()
+    def finite(self):
+        if hasattr(self, "env"):
+            assert np.isfinite(self.obs).all()
+            st = self.env.batch.state
+            assert np.isfinite(st.x[st.active]).all() and np.isfinite(st.v[st.active]).all()
+
+
+VectorEnvUnderAbuse.TestCase.settings = settings(max_examples=30, stateful_step_count=20, deadline=None,
+                                                 suppress_health_check=list(HealthCheck))
+test_vector_env_under_abuse = VectorEnvUnderAbuse.TestCase
