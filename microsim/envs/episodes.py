@@ -114,16 +114,16 @@ class EpisodeBatch:
             raise ValueError(f"actions have shape {actions.shape}; the env takes {(self.B, self.M)} "
                              "(sub-environments, env.max_avs rows)")
         n = self.view.n[:self.B]
-        for b in np.flatnonzero(n > 0):
-            rows = self.row_of[b, :n[b]]
-            bad = rows[~np.isfinite(actions[b, rows])]
-            if bad.size:
-                r = int(bad[0])
-                raise ValueError(f"actions[{b}, {r}]={actions[b, r]!r} is not finite (sub-env {b}, row {r}, an AV's); "
-                                 f"allowed: a finite acceleration [m/s^2], which the step clips to +-av.fs.a_max")
+        seen = np.arange(self.M)[None] < n[:, None]  # view entries that hold an AV
         in_view = np.zeros((self.B, self.M))
         gather_actions(actions, self.row_of, self.view.n, in_view)
-        asked = asked_accel(in_view, self.a_max[:, None]) * (np.arange(self.M)[None] < n[:, None])
+        bad = seen & ~np.isfinite(in_view)
+        if bad.any():
+            b, q = (int(i) for i in np.argwhere(bad)[0])
+            r = int(self.row_of[b, q])
+            raise ValueError(f"actions[{b}, {r}]={actions[b, r]!r} is not finite (sub-env {b}, row {r}, an AV's); "
+                             f"allowed: a finite acceleration [m/s^2], which the step clips to +-av.fs.a_max")
+        asked = asked_accel(in_view, self.a_max[:, None]) * seen
         self.av_action = np.divide(asked.sum(axis=1), n, out=np.zeros(self.B), where=n > 0)
         # an AV that enters the control range between two observations holds 0 until its first
         # action, never a value its state slot kept from an earlier vehicle, step or episode

@@ -42,17 +42,15 @@ REC_COLS = 8  # [-] 64 bytes: one cache line
 # entries of Work.eval_sums: a step's sums over its evaluated vehicle-steps (evaluation_sums)
 SUM_V, SUM_V2, SUM_A, SUM_FUEL1, SUM_FUEL2, SUM_D, SUM_A_REAL, SUM_V_APPR, SUM_RAW = range(9)
 N_SUMS = 9
-# The sums are exact: each value is rounded to a fixed point, a whole number of 2^-FIX_BITS[j] of its
-# unit (below FIX_TOP[j], to which a larger value is clipped), and added as an int64, so a sum is the
-# same in any order and a loop of them vectorises without reassociating floating point. Each entry's
-# bits and top make 2^(bits + log2 top) = 2^42, so a step of up to MAX_VEHICLES evaluated vehicles
-# cannot overflow; the rounding is at most 2^-33 of the unit per value (2^-27 for v^2 and the raw
-# command, whose tops are 2^16), unbiased, far below any digit a metric reports.
-FIX_BITS = (32, 26, 32, 32, 32, 32, 32, 32, 26)  # [-] SUM_V .. SUM_RAW
-FIX_TOP = (1024.0, 65536.0, 1024.0, 1024.0, 1024.0, 1024.0, 1024.0, 1024.0, 65536.0)  # [unit of each]
+# The sums are exact: each value is rounded to a fixed point, a whole number of 1/FINE_SCALE of its
+# unit (1/WIDE_SCALE for v^2 and the raw command), below FINE_TOP (WIDE_TOP), to which a larger value
+# is clipped, and added as an int64, so a sum is the same in any order and a loop of them vectorises
+# without reassociating floating point. Scale x top = 2^42 on both grids, so a step of up to
+# MAX_VEHICLES evaluated vehicles cannot overflow; the rounding is at most half a grid step per value
+# (2^-33, 2^-27 of the unit), unbiased, far below any digit a metric reports.
+FINE_SCALE, FINE_TOP = 2.0**32, 2.0**10  # [1/unit], [unit] speeds, |accelerations|, fuel rates, distances
+WIDE_SCALE, WIDE_TOP = 2.0**26, 2.0**16  # [1/unit], [unit] v^2 and the raw command
 MAX_VEHICLES = 2**20  # [-] evaluated vehicles a scenario's step can sum
-_S32, _S26 = 2.0**32, 2.0**26
-_T10, _T16 = 1024.0, 65536.0
 # rows of Work.row_flags
 AV, OK, CODE, MISS = range(4)
 FLAG_ROWS = 4
@@ -292,7 +290,7 @@ def fixed(x, scale, top):
 @kernel
 def evaluation_sums(p, m, xs, vs, xn, ar, am, rw, avs, f1, f2, sums, full):
     """Add m evaluated vehicle-steps (views of the lane's rows) to the step's exact sums (int64 in
-    fixed point, FIX_BITS): speed, its square, |metric acceleration|, the two fuel rates, distance,
+    fixed point: FINE_SCALE, WIDE_SCALE): speed, its square, |metric acceleration|, the two fuel rates, distance,
     realised |acceleration|, approach-zone speed, |raw command|; and count the AVs and those in the
     approach zone. With `full` None (sim.metrics = lean) only speed, |metric acceleration|, fuel and
     distance are summed and the AVs counted, and ar is not read: the rest is pruned at compile time.
@@ -304,18 +302,18 @@ def evaluation_sums(p, m, xs, vs, xn, ar, am, rw, avs, f1, f2, sums, full):
     for k in range(m):
         vk, xk = vs[k], xs[k]
         appr = xk >= x_appr  # the control range ends where the slow segment starts
-        q_v = fixed(vk, _S32, _T10)
+        q_v = fixed(vk, FINE_SCALE, FINE_TOP)
         s_v += q_v
-        s_a += fixed(abs(am[k]), _S32, _T10)
-        s_f1 += fixed(f1[k], _S32, _T10)
-        s_f2 += fixed(f2[k], _S32, _T10)
-        s_d += fixed(xn[k] - xk, _S32, _T10)
+        s_a += fixed(abs(am[k]), FINE_SCALE, FINE_TOP)
+        s_f1 += fixed(f1[k], FINE_SCALE, FINE_TOP)
+        s_f2 += fixed(f2[k], FINE_SCALE, FINE_TOP)
+        s_d += fixed(xn[k] - xk, FINE_SCALE, FINE_TOP)
         n_av += avs[k]
         if full is not None:
-            s_v2 += fixed(vk * vk, _S26, _T16)
-            s_ar += fixed(ar[k], _S32, _T10)
+            s_v2 += fixed(vk * vk, WIDE_SCALE, WIDE_TOP)
+            s_ar += fixed(ar[k], FINE_SCALE, FINE_TOP)
             s_ap += q_v if appr else 0
-            s_r += fixed(abs(rw[k]), _S26, _T16)
+            s_r += fixed(abs(rw[k]), WIDE_SCALE, WIDE_TOP)
             n_appr += appr
     sums[SUM_V], sums[SUM_V2], sums[SUM_A], sums[SUM_FUEL1], sums[SUM_FUEL2] = s_v, s_v2, s_a, s_f1, s_f2
     sums[SUM_D], sums[SUM_A_REAL], sums[SUM_V_APPR], sums[SUM_RAW] = s_d, s_ar, s_ap, s_r

@@ -239,21 +239,20 @@ def advance_lanes(p, geo, b, s, st, wk, n_lanes, pol, data, energy_models, coeff
             acc[ACC.AV_STEPS] += n_av
             acc[ACC.N_APPROACH] += n_appr
             acc[ACC.LANE_END_WAITS] += n_wait
-            # the step's exact sums (fixed point, lane_passes.FIX_BITS) in their units, added in step order
-            acc[ACC.SUM_V] += sums[LP.SUM_V] * _U32
-            acc[ACC.SUM_V2] += sums[LP.SUM_V2] * _U26
-            acc[ACC.SUM_ABS_A] += sums[LP.SUM_A] * _U32
-            acc[ACC.FUEL_RAV4] += sums[LP.SUM_FUEL1] * _U32 * p.dt
-            acc[ACC.FUEL_PAPER] += sums[LP.SUM_FUEL2] * _U32 * p.dt
-            acc[ACC.DIST] += sums[LP.SUM_D] * _U32
-            acc[ACC.SUM_ABS_A_REAL] += sums[LP.SUM_A_REAL] * _U32
-            acc[ACC.SUM_V_APPROACH] += sums[LP.SUM_V_APPR] * _U32
+            # the step's exact sums (fixed point, lane_passes.FINE_SCALE) in their units, added in step order
+            acc[ACC.SUM_V] += sums[LP.SUM_V] / LP.FINE_SCALE
+            acc[ACC.SUM_V2] += sums[LP.SUM_V2] / LP.WIDE_SCALE
+            acc[ACC.SUM_ABS_A] += sums[LP.SUM_A] / LP.FINE_SCALE
+            acc[ACC.FUEL_RAV4] += sums[LP.SUM_FUEL1] / LP.FINE_SCALE * p.dt
+            acc[ACC.FUEL_PAPER] += sums[LP.SUM_FUEL2] / LP.FINE_SCALE * p.dt
+            acc[ACC.DIST] += sums[LP.SUM_D] / LP.FINE_SCALE
+            acc[ACC.SUM_ABS_A_REAL] += sums[LP.SUM_A_REAL] / LP.FINE_SCALE
+            acc[ACC.SUM_V_APPROACH] += sums[LP.SUM_V_APPR] / LP.FINE_SCALE
             if n_ctrl > 0:  # the paper's |accel|: this step's mean over the evaluated vehicles of |raw command|
                 acc[ACC.EVAL_STEPS] += 1.0
-                acc[ACC.SUM_STEP_A_PAPER] += sums[LP.SUM_RAW] * _U26 / n_ctrl
+                acc[ACC.SUM_STEP_A_PAPER] += sums[LP.SUM_RAW] / LP.WIDE_SCALE / n_ctrl
 
 
-_U32, _U26 = 2.0**-32, 2.0**-26  # [-] the units of the fixed-point sums (lane_passes.FIX_BITS)
 SEGMENT_M = 50.0        # [m] the authors' fuel-economy segment
 SEGMENT_MPG_MAX = 100.0  # [mile/gal] recorded segment values at or above this are discarded (the authors' filter)
 SEGMENT_EPS_GAL = 1e-6  # [gal] added to a segment's fuel before dividing (the authors' code)

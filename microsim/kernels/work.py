@@ -4,6 +4,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from microsim.errors import ConfigError
 from microsim.kernels import lane_change as LC
 from microsim.kernels import lane_passes as LP
 
@@ -45,8 +46,8 @@ class Work(NamedTuple):
 
 def make_work(batch, lanes, capacity, input_dim=3, mlp_width=1, lane_run=LP.LANE_RUN):
     B, N = batch, capacity
-    if N > LP.MAX_VEHICLES:  # the step's fixed-point sums would overflow (lane_passes.FIX_BITS)
-        raise ValueError(f"capacity={N} vehicles a scenario; at most {LP.MAX_VEHICLES} are allowed")
+    if N > LP.MAX_VEHICLES:  # the step's fixed-point sums would overflow (lane_passes.FINE_SCALE)
+        raise ConfigError(f"capacity={N} vehicle slots a scenario; allowed: at most {LP.MAX_VEHICLES}", "capacity")
     f = lambda: np.zeros((B, N))
     i = lambda: np.zeros((B, N), np.int32)
     rec = np.zeros((B, N, LP.REC_COLS))  # one 64-byte record per slot; the five fields are column views of it
